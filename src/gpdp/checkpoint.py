@@ -1,0 +1,265 @@
+"""Atomic outputs, run provenance, and parameter checkpoints (params + resolved config + versions).
+
+Every file the library writes goes through `atomic_write_bytes`: written to a temporary file in the
+same directory, flushed and fsynced, then renamed over the target, so an interruption or a full disk
+never leaves a half-written output and never destroys the previous one.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import platform
+import subprocess
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gpdp.errors import CheckpointError, GPDPError, OutputExistsError
+
+CHECKPOINT_FORMAT = 1
+
+
+def check_output(path: str | os.PathLike, force: bool) -> Path:
+    """Refuse to overwrite an existing output unless `force`; check that its folder is writable."""
+    path = Path(path)
+    if path.exists() and not force:
+        raise OutputExistsError(f"{path} already exists; pass --force to overwrite it")
+    parent = path.parent if str(path.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GPDPError(f"cannot create output folder {parent}: {exc.strerror}") from None
+    if not os.access(parent, os.W_OK):
+        raise GPDPError(f"output folder {parent} is not writable")
+    return path
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[Any], None], mode: str = "wb") -> Path:
+    """Call `write(fileobj)` on a temporary file beside `path`, then rename it onto `path`."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
+    except OSError as exc:
+        raise GPDPError(f"cannot write {path}: {exc.strerror or exc}") from None
+    try:
+        with os.fdopen(fd, mode) as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except OSError as exc:
+        _unlink_quietly(tmp)
+        raise GPDPError(f"cannot write {path}: {exc.strerror or exc}; the previous file is untouched") from None
+    except BaseException:
+        _unlink_quietly(tmp)
+        raise
+    return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _unlink_quietly(p: str) -> None:
+    try:
+        os.unlink(p)
+    except OSError:
+        pass
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    return atomic_write(path, lambda f: f.write(data))
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
+    text = json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n"
+    return atomic_write_bytes(path, text.encode())
+
+
+def _json_default(o: Any):
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    if isinstance(o, tuple):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def read_json(path: str | os.PathLike, what: str = "file") -> dict:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{what} not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"cannot read {what} {path}: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{what} {path} is not valid JSON (truncated or corrupt?): {exc}") from None
+
+
+def git_commit() -> str | None:
+    """The commit of the source tree this package runs from, with '+dirty' if it has local changes."""
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                             timeout=5)
+        if sha.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=5)
+        return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def versions() -> dict[str, str]:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for pkg in ("gpdp", "jax", "jaxlib", "flax", "optax", "numpy", "gymnasium", "mujoco"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def provenance() -> dict[str, Any]:
+    return {
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "git_commit": git_commit(),
+        "versions": versions(),
+        "machine": {"cpus": os.cpu_count(), "processor": platform.machine()},
+    }
+
+
+# ---------------------------------------------------------------------------------------------------
+# Parameter checkpoints: a msgpack file of a pytree of arrays plus a JSON header.
+
+
+def tree_to_bytes(tree: Any) -> bytes:
+    from flax import serialization
+
+    return serialization.msgpack_serialize(_to_numpy(tree))
+
+
+def tree_from_bytes(data: bytes, path: Path | str = "checkpoint") -> Any:
+    from flax import serialization
+
+    try:
+        return serialization.msgpack_restore(data)
+    except Exception as exc:  # msgpack raises several unrelated types for truncated input
+        raise CheckpointError(f"cannot decode {path}: truncated or corrupt ({type(exc).__name__})") from None
+
+
+def _to_numpy(tree: Any) -> Any:
+    import jax
+
+    return jax.tree_util.tree_map(lambda x: np.asarray(x), tree)
+
+
+def params_hash(tree: Any) -> str:
+    """SHA-256 over every leaf (path, dtype, shape, bytes) of a pytree, in sorted path order."""
+    import jax
+
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    items = sorted((jax.tree_util.keystr(p), np.asarray(v)) for p, v in leaves)
+    h = hashlib.sha256()
+    for key, arr in items:
+        arr = np.ascontiguousarray(arr)
+        h.update(key.encode())
+        h.update(str(arr.dtype).encode())
+        h.update(str(arr.shape).encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()
+
+
+def save_params(directory: str | os.PathLike, name: str, params: Any, header: dict) -> Path:
+    """Write `<name>.msgpack` (params) and `<name>.json` (header + format + hash + provenance)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    blob = tree_to_bytes(params)
+    meta = dict(header)
+    meta["format"] = CHECKPOINT_FORMAT
+    meta["params_hash"] = params_hash(params)
+    meta.setdefault("provenance", provenance())
+    atomic_write_bytes(directory / f"{name}.msgpack", blob)
+    atomic_write_json(directory / f"{name}.json", meta)
+    return directory / f"{name}.msgpack"
+
+
+def load_params(directory: str | os.PathLike, name: str, kind: str | None = None) -> tuple[Any, dict]:
+    directory = Path(directory)
+    if not directory.exists():
+        raise CheckpointError(f"checkpoint not found: {directory}")
+    meta = read_json(directory / f"{name}.json", what="checkpoint header")
+    fmt = meta.get("format")
+    if not isinstance(fmt, int) or fmt > CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"checkpoint {directory} has format {fmt!r}; this gpdp reads format <= {CHECKPOINT_FORMAT} "
+            "(upgrade gpdp)")
+    if kind is not None and meta.get("kind") != kind:
+        raise CheckpointError(f"checkpoint {directory} holds a {meta.get('kind')!r} agent, not {kind!r}")
+    blob_path = directory / f"{name}.msgpack"
+    try:
+        blob = blob_path.read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint file not found: {blob_path}") from None
+    params = tree_from_bytes(blob, blob_path)
+    if meta.get("params_hash") and params_hash(params) != meta["params_hash"]:
+        raise CheckpointError(f"checkpoint {blob_path} does not match the hash in its header (corrupt?)")
+    return params, meta
+
+
+def describe_checkpoint(directory: str | os.PathLike) -> str:
+    """A summary of a checkpoint folder: kind, environment, steps, and `params-hash:` of its parameters.
+
+    The hash is recomputed from the parameter file (not copied from the header), so two runs can be
+    compared by this line alone.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise CheckpointError(f"checkpoint folder not found: {directory}")
+    headers = sorted(p for p in directory.glob("*.json")
+                     if p.with_suffix(".msgpack").exists())
+    if not headers:
+        raise CheckpointError(f"{directory} holds no checkpoint (no NAME.json beside a NAME.msgpack)")
+    lines = [f"checkpoint: {directory}"]
+    for header in headers:
+        name = header.stem
+        meta = read_json(header, "checkpoint header")
+        if "format" not in meta:
+            continue
+        params, meta = load_params(directory, name)
+        lines.append(f"[{name}] kind: {meta.get('kind')}  env: {meta.get('env_id')}  "
+                     f"trained steps: {meta.get('trained_steps')}  format: {meta.get('format')}")
+        prov = meta.get("provenance") or {}
+        if prov:
+            lines.append(f"[{name}] created: {prov.get('created')}  commit: {prov.get('git_commit')}")
+        n = sum(int(np.asarray(x).size) for x in _leaves(params))
+        lines.append(f"[{name}] parameters: {n}")
+        lines.append(f"params-hash: {params_hash(params)}" if name in ("policy", "agent")
+                     else f"params-hash[{name}]: {params_hash(params)}")
+    return "\n".join(lines)
+
+
+def _leaves(tree: Any) -> list:
+    import jax
+
+    return jax.tree_util.tree_leaves(tree)

@@ -1,0 +1,243 @@
+"""The `gpdp` command: evaluate | dataset | collect | train | info | bench | reproduce | render.
+
+Every expected failure (bad input, missing file, existing output) prints one line, `gpdp: error: ...`,
+and exits with status 2; Ctrl-C exits with 130 after the last checkpoint has been kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from gpdp.errors import GPDPError
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip() != "")
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(float(text)) if "e" in text.lower() else int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _add_shift_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("shifted condition (actuator failure, PROTOCOL.md section 1)")
+    g.add_argument("--shift-joints", type=_int_list, default=(3, 4, 5), metavar="I,J,K",
+                   help="action indices that fail (default 3,4,5: Walker2d's left thigh, leg and foot)")
+    g.add_argument("--shift-start", type=int, default=301, metavar="T",
+                   help="first failed step, 0-based within the episode (default 301, the protocol's 300 < t)")
+    g.add_argument("--shift-steps", type=int, default=99, metavar="N",
+                   help="number of failed steps (default 99: steps 301..399, the protocol's t < 400)")
+    g.add_argument("--shift-keep-termination", action="store_true",
+                   help="end shifted episodes on termination (default: ignore it and run to the time limit)")
+
+
+def _shift_from_args(args):
+    from gpdp.envs import ActuatorFailureConfig
+
+    return ActuatorFailureConfig(joints=tuple(args.shift_joints), first_step=args.shift_start,
+                                 num_steps=args.shift_steps, ignore_termination=not args.shift_keep_termination)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="gpdp", description="Gaussian Process Diffusion Policy: offline RL robust to distribution shift.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    # evaluate -------------------------------------------------------------------------------------
+    p = sub.add_parser("evaluate", help="evaluate a policy with the protocol (normal and/or shifted)",
+                       description="Evaluate a policy with the paper's protocol: EPISODES episodes per condition, "
+                       "stepped together with one batched policy call per time step; prints a table and "
+                       "writes a JSON record.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--policy", default="random",
+                   help="KIND or KIND:PATH: random, sac-s:PATH, sac-d:PATH (PATH may be an env id for the "
+                   "shipped agent, e.g. sac-d:Walker2d-v5), gpdp:PATH, diffusion:PATH (GPDP without guidance), "
+                   "dql:PATH")
+    p.add_argument("--env", default="Walker2d-v5", help="Gymnasium environment id")
+    p.add_argument("--condition", choices=("normal", "shifted", "both"), default="both",
+                   help="normal environment, actuator failure, or both")
+    p.add_argument("--episodes", type=_positive_int, default=10, help="evaluation episodes per condition")
+    p.add_argument("--seed", type=int, default=0,
+                   help="run seed: episode n resets with seed + 2203 + n*7**n (0 gives the paper's seeds)")
+    p.add_argument("--out", type=Path, default=None, help="write the JSON results record here")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.add_argument("--no-guidance", action="store_true", help="gpdp policies: act without GP guidance (ablation)")
+    p.add_argument("--dql-selection", choices=("softmax", "argmax"), default=None,
+                   help="dql policies: pick among the sampled candidates by softmax(Q) or argmax Q")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_shift_options(p)
+
+    # dataset ------------------------------------------------------------------------------------------
+    p = sub.add_parser("dataset", help="inspect or convert offline datasets")
+    dsub = p.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
+    q = dsub.add_parser("info", help="print transitions, episodes, return statistics and the content hash",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    q.add_argument("path", help="dataset .npz file, or minari:DATASET_ID for a local Minari dataset")
+    q.add_argument("--env", default=None, help="also check the dimensions against this environment")
+    q.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    q = dsub.add_parser("convert", help="convert between .npz and Minari's local format",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    q.add_argument("source", help="dataset .npz file or minari:DATASET_ID")
+    q.add_argument("dest", help="dataset .npz file or minari:DATASET_ID (e.g. minari:gpdp/walker2d/medium-expert-v0)")
+    q.add_argument("--force", action="store_true", help="overwrite the destination if it exists")
+
+    # collect ------------------------------------------------------------------------------------------
+    p = sub.add_parser("collect", help="train the behaviour policy or roll out the offline dataset")
+    csub = p.add_subparsers(dest="collect_command", required=True, metavar="WHAT")
+    q = csub.add_parser("sac", help="train SAC online (checkpointed, resumable)",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    q.add_argument("--env", default="Walker2d-v5", help="Gymnasium environment id")
+    q.add_argument("--steps", type=_positive_int, default=1_000_000, help="environment steps")
+    q.add_argument("--seed", type=int, default=0, help="training seed")
+    q.add_argument("--out", type=Path, default=Path("runs/sac"), help="run folder")
+    q.add_argument("--warmup-steps", type=int, default=10_000, help="uniform-random steps before updates start")
+    q.add_argument("--eval-every", type=_positive_int, default=20_000, help="evaluate every N steps")
+    q.add_argument("--eval-episodes", type=_positive_int, default=5, help="episodes per periodic evaluation")
+    q.add_argument("--checkpoint-every", type=_positive_int, default=50_000,
+                   help="checkpoint at the first episode end after every N steps")
+    q.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    q.add_argument("--force", action="store_true", help="start over even if --out holds a run")
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    q = csub.add_parser("dataset", help="roll out the medium-expert dataset (PROTOCOL.md section 2)",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    q.add_argument("--policy", default="Walker2d-v5",
+                   help="SAC behaviour policy: an env id (the shipped agent) or a SAC checkpoint folder")
+    q.add_argument("--env", default=None, help="environment id (default: the policy's)")
+    q.add_argument("--size", type=_positive_int, default=1_000_000, help="transitions in total (half per source)")
+    q.add_argument("--seed", type=int, default=0, help="dataset seed")
+    q.add_argument("--num-envs", type=_positive_int, default=16, help="parallel environments per half")
+    q.add_argument("--out", type=Path, default=Path("data/walker2d-medium-expert.npz"),
+                   help="output .npz file (with --format minari: the Minari dataset id)")
+    q.add_argument("--format", choices=("npz", "minari"), default="npz", help="output format")
+    q.add_argument("--force", action="store_true", help="overwrite the output if it exists")
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    # info ---------------------------------------------------------------------------------------------
+    p = sub.add_parser("info", help="summarise a checkpoint folder, with a hash of all its parameters")
+    p.add_argument("checkpoint", type=Path, help="checkpoint folder (a run folder or a shipped agent)")
+
+    return parser
+
+
+def cmd_evaluate(args) -> int:
+    from gpdp.checkpoint import atomic_write_json, check_output
+    from gpdp.evaluate import evaluate, evaluation_record, format_table
+    from gpdp.policies import load_policy
+
+    if args.out is not None:
+        check_output(args.out, args.force)
+    options = {}
+    if args.dql_selection:
+        options["selection"] = args.dql_selection
+    policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance, **options)
+    shift = _shift_from_args(args)
+    conditions = ("normal", "shifted") if args.condition == "both" else (args.condition,)
+    results = {}
+    for cond in conditions:
+        results[cond] = evaluate(policy, args.env, cond, args.episodes, args.seed, shift=shift,
+                                 progress=False if args.quiet else None)
+    name = args.policy + (" (no guidance)" if args.no_guidance else "")
+    print(format_table({name: results}))
+    for cond, rec in results.items():
+        lengths = [e["length"] for e in rec["episodes"]]
+        returns = ", ".join(f"{e['return']:.1f}" for e in rec["episodes"])
+        print(f"{cond}: returns {returns}; lengths {min(lengths)}-{max(lengths)}")
+    if args.out is not None:
+        record = evaluation_record(args.policy, args.env, results, args.seed, args.episodes,
+                                   {"guidance": not args.no_guidance, "condition": args.condition,
+                                    **({"dql_selection": args.dql_selection} if args.dql_selection else {})})
+        atomic_write_json(args.out, record)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _load_any_dataset(path: str):
+    from gpdp.data import OfflineDataset
+
+    if path.startswith("minari:"):
+        return OfflineDataset.from_minari(path[len("minari:"):])
+    return OfflineDataset.load(path)
+
+
+def cmd_dataset(args) -> int:
+    from gpdp.data import format_summary
+
+    if args.dataset_command == "info":
+        ds = _load_any_dataset(args.path)
+        if args.env:
+            from gpdp.envs import env_spec
+
+            es = env_spec(args.env)
+            ds.check_env(es.obs_dim, es.action_dim, args.env)
+        s = ds.summary()
+        print(json.dumps(s, indent=2) if args.json else format_summary(s))
+        return 0
+    if args.dataset_command == "convert":
+        ds = _load_any_dataset(args.source)
+        if args.dest.startswith("minari:"):
+            ds.to_minari(args.dest[len("minari:"):], force=args.force)
+        else:
+            ds.save(args.dest, force=args.force)
+        print(f"wrote {args.dest} ({len(ds)} transitions, {ds.num_episodes} episodes, hash {ds.content_hash()})")
+        return 0
+    raise GPDPError(f"unknown dataset action {args.dataset_command}")
+
+
+def cmd_collect(args) -> int:
+    if args.collect_command == "sac":
+        from gpdp.sac import SACConfig, train_sac
+
+        cfg = SACConfig(env_id=args.env, total_steps=args.steps, seed=args.seed, warmup_steps=args.warmup_steps,
+                        eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                        checkpoint_every=args.checkpoint_every)
+        res = train_sac(cfg, args.out, resume=args.resume, force=args.force, progress=False if args.quiet else None)
+        print(json.dumps(res))
+        if res["interrupted"] and not res["done"]:
+            print(f"interrupted at step {res['step']}; resume with --resume (from the last checkpoint)",
+                  file=sys.stderr)
+            return 130
+        return 0
+    if args.collect_command == "dataset":
+        from gpdp.collect import collect_dataset_cli
+
+        return collect_dataset_cli(args)
+    raise GPDPError(f"unknown collect target {args.collect_command}")
+
+
+def cmd_info(args) -> int:
+    from gpdp.checkpoint import describe_checkpoint
+
+    print(describe_checkpoint(args.checkpoint))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handlers = {"evaluate": cmd_evaluate, "dataset": cmd_dataset, "collect": cmd_collect, "info": cmd_info}
+    try:
+        return handlers[args.command](args)
+    except GPDPError as exc:
+        print(f"gpdp: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("gpdp: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

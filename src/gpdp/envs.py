@@ -1,0 +1,156 @@
+"""Environments: `make_env` for any continuous-control Gymnasium task and the actuator-failure shift.
+
+The shifted condition of PROTOCOL.md section 1: on Walker2d the actions of joints 3, 4, 5 (the left
+thigh, leg and foot) are forced to 0 for every step t with 300 < t < 400 (t counts environment steps
+from 0 within the episode, so steps 301..399, 99 steps), and the episode ignores `terminated` and runs
+until the time limit truncates it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from gpdp.errors import GPDPError
+
+
+@dataclass(frozen=True)
+class ActuatorFailureConfig:
+    """Parameters of the actuator-failure shift (defaults: the paper's Walker2d protocol)."""
+
+    joints: tuple[int, ...] = (3, 4, 5)
+    """Action indices forced to `value` during the failure (Walker2d: 3-5 are the left leg)."""
+    first_step: int = 301
+    """First failed step, 0-based within the episode (the protocol's `300 < t`)."""
+    num_steps: int = 99
+    """Number of consecutive failed steps (the protocol's `t < 400` gives 99)."""
+    ignore_termination: bool = True
+    """Ignore `terminated` so every episode runs to the time limit (the protocol's shifted condition)."""
+    value: float = 0.0
+    """Value the failed actuators receive."""
+
+    def failed(self, t: int) -> bool:
+        """Whether step t (0-based) lies inside the failure window."""
+        return self.first_step <= t < self.first_step + self.num_steps
+
+    def to_dict(self) -> dict:
+        return {
+            "joints": list(self.joints),
+            "first_step": self.first_step,
+            "num_steps": self.num_steps,
+            "ignore_termination": self.ignore_termination,
+            "value": self.value,
+        }
+
+
+class ActuatorFailure(gym.Wrapper):
+    """Zero (or set to `value`) some action components during a window of steps within each episode.
+
+    `info["actuator_failure"]` says whether the step just taken was inside the window. With
+    `ignore_termination`, `terminated` is always reported as False (the underlying simulation keeps
+    going), so episodes end only by truncation.
+    """
+
+    def __init__(self, env: gym.Env, config: ActuatorFailureConfig = ActuatorFailureConfig()):
+        super().__init__(env)
+        if not isinstance(env.action_space, gym.spaces.Box):
+            raise GPDPError(f"actuator failure needs a continuous (Box) action space, got {env.action_space}")
+        act_dim = env.action_space.shape[0]
+        bad = [j for j in config.joints if not 0 <= j < act_dim]
+        if bad:
+            raise GPDPError(f"actuator failure joints {bad} are outside the action dimension {act_dim}")
+        if config.first_step < 0 or config.num_steps < 0:
+            raise GPDPError("actuator failure first_step and num_steps must be >= 0")
+        self.config = config
+        self._joints = np.asarray(config.joints, dtype=np.int64)
+        self._t = 0
+
+    def reset(self, **kwargs):
+        self._t = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        failed = self.config.failed(self._t)
+        if failed:
+            action = np.array(action, dtype=self.env.action_space.dtype, copy=True)
+            action[self._joints] = self.config.value
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._t += 1
+        info = dict(info)
+        info["actuator_failure"] = failed
+        if self.config.ignore_termination:
+            terminated = False
+        return obs, reward, terminated, truncated, info
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """What a dataset or agent needs to know about an environment."""
+
+    env_id: str
+    obs_dim: int
+    action_dim: int
+    action_low: np.ndarray = field(repr=False)
+    action_high: np.ndarray = field(repr=False)
+    max_episode_steps: int | None
+
+
+def make_env(env_id: str, seed: int | None = None, shift: ActuatorFailureConfig | None = None,
+             **kwargs) -> gym.Env:
+    """Make a continuous-control Gymnasium environment, optionally with the actuator-failure shift.
+
+    `seed` seeds the action space; episodes are seeded by `env.reset(seed=...)` as usual.
+    """
+    try:
+        env = gym.make(env_id, **kwargs)
+    except gym.error.Error as exc:
+        raise GPDPError(f"cannot make environment {env_id!r}: {exc}") from None
+    except ModuleNotFoundError as exc:
+        raise GPDPError(f"cannot make environment {env_id!r}: missing module {exc.name}") from None
+    if not isinstance(env.action_space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
+        env.close()
+        raise GPDPError(f"{env_id} is not a continuous-control task (needs Box observations and actions)")
+    if shift is not None:
+        env = ActuatorFailure(env, shift)
+    if seed is not None:
+        env.action_space.seed(seed)
+    return env
+
+
+def env_spec(env_id: str) -> EnvSpec:
+    env = make_env(env_id)
+    try:
+        return EnvSpec(
+            env_id=env_id,
+            obs_dim=int(np.prod(env.observation_space.shape)),
+            action_dim=int(env.action_space.shape[0]),
+            action_low=np.asarray(env.action_space.low, dtype=np.float32),
+            action_high=np.asarray(env.action_space.high, dtype=np.float32),
+            max_episode_steps=env.spec.max_episode_steps if env.spec else None,
+        )
+    finally:
+        env.close()
+
+
+# D4RL reference returns (Fu et al. 2020) for the normalised score 100 (R - random) / (expert - random).
+# Measured on older MuJoCo versions of these tasks: only indicative on the v5 environments.
+D4RL_REFERENCE = {
+    "Walker2d": (1.629008, 4592.3),
+    "Hopper": (-20.272305, 3234.3),
+    "HalfCheetah": (-280.178953, 12135.0),
+    "Ant": (-325.6, 3879.7),
+}
+
+
+def d4rl_reference(env_id: str) -> tuple[float, float] | None:
+    return D4RL_REFERENCE.get(env_id.split("-")[0])
+
+
+def normalized_score(env_id: str, ret: float) -> float | None:
+    ref = d4rl_reference(env_id)
+    if ref is None:
+        return None
+    lo, hi = ref
+    return 100.0 * (ret - lo) / (hi - lo)

@@ -1,0 +1,169 @@
+"""The evaluation protocol of PROTOCOL.md section 1, and the results record.
+
+All episodes of a condition step together: one batched `policy.act(observations)` call per time step
+on the observations of every episode (finished episodes keep their last observation, so the batch
+shape never changes and a jitted policy compiles once); only the still-running episodes are stepped.
+
+Episode n (0-based) of a run with seed `s` resets its environment with `s + 2203 + n * 7**n`: with
+`s = 0` these are the seeds of the authors' evaluation code. A policy with a `seed(int)` method is
+reseeded with `s` at the start of each condition, so a run is a pure function of (policy, seed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from gpdp.envs import ActuatorFailureConfig, make_env, normalized_score
+from gpdp.errors import GPDPError
+
+CONDITIONS = ("normal", "shifted")
+RECORD_SCHEMA = 1
+
+
+@runtime_checkable
+class Policy(Protocol):
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        """observations: (batch, obs_dim) -> actions: (batch, action_dim)."""
+        ...
+
+
+def episode_seed(n: int, seed: int = 0) -> int:
+    """Reset seed of evaluation episode n: the authors' `2203 + n * 7**n`, offset by the run's seed."""
+    return int(seed + 2203 + n * 7**n)
+
+
+class RandomPolicy:
+    """Uniform random actions in the action space's bounds."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, seed: int = 0):
+        self.low = np.asarray(low, dtype=np.float32)
+        self.high = np.asarray(high, dtype=np.float32)
+        self.rng = np.random.default_rng(seed)
+
+    def seed(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        shape = (observations.shape[0], self.low.shape[0])
+        return self.rng.uniform(self.low, self.high, size=shape).astype(np.float32)
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    total_return: float
+    length: int
+    rewards: np.ndarray  # (length,) per-step rewards
+
+    def to_dict(self, with_rewards: bool = True) -> dict[str, Any]:
+        d: dict[str, Any] = {"seed": self.seed, "return": self.total_return, "length": self.length}
+        if with_rewards:
+            d["rewards"] = [float(r) for r in self.rewards]
+        return d
+
+
+def run_episodes(policy: Policy, env_id: str, seeds: list[int], shift: ActuatorFailureConfig | None = None,
+                 progress: bool | None = None, desc: str = "evaluate") -> list[EpisodeResult]:
+    """Run one episode per seed, all in lock-step with one batched policy call per time step."""
+    from tqdm.auto import tqdm
+
+    envs = [make_env(env_id, shift=shift) for _ in seeds]
+    try:
+        obs0 = [env.reset(seed=s)[0] for env, s in zip(envs, seeds, strict=True)]
+        obs = np.stack(obs0).astype(np.float32)
+        n = len(envs)
+        alive = np.ones(n, dtype=bool)
+        rewards: list[list[float]] = [[] for _ in range(n)]
+        horizon = envs[0].spec.max_episode_steps if envs[0].spec else None
+        bar = tqdm(total=horizon, desc=desc, unit="step", disable=(None if progress is None else not progress),
+                   leave=False)
+        lo, hi = envs[0].action_space.low, envs[0].action_space.high
+        while alive.any():
+            actions = np.asarray(policy.act(obs))
+            if actions.shape != (n, lo.shape[0]):
+                raise GPDPError(f"policy returned actions of shape {actions.shape}, expected {(n, lo.shape[0])}")
+            if not np.isfinite(actions).all():
+                raise GPDPError("policy returned a non-finite action")
+            actions = np.clip(actions, lo, hi)
+            for i in np.flatnonzero(alive):
+                o, r, terminated, truncated, _ = envs[i].step(actions[i])
+                obs[i] = o
+                rewards[i].append(float(r))
+                if terminated or truncated:
+                    alive[i] = False
+            bar.update(1)
+        bar.close()
+    finally:
+        for env in envs:
+            env.close()
+    return [EpisodeResult(int(s), float(np.sum(r, dtype=np.float64)), len(r), np.asarray(r))
+            for s, r in zip(seeds, rewards, strict=True)]
+
+
+def summarize(episodes: list[EpisodeResult], env_id: str) -> dict[str, Any]:
+    rets = np.array([e.total_return for e in episodes], dtype=np.float64)
+    lengths = np.array([e.length for e in episodes])
+    avg = float(rets.mean())
+    out = {
+        "average": avg,
+        "maximum": float(rets.max()),
+        "minimum": float(rets.min()),
+        "median": float(np.median(rets)),
+        "std": float(rets.std()),
+        "mean_length": float(lengths.mean()),
+        "normalized_average": normalized_score(env_id, avg),
+        "normalized_maximum": normalized_score(env_id, float(rets.max())),
+    }
+    return out
+
+
+def evaluate(policy: Policy, env_id: str, condition: str = "normal", episodes: int = 10, seed: int = 0,
+             shift: ActuatorFailureConfig | None = None, progress: bool | None = None) -> dict[str, Any]:
+    """Evaluate `policy` on `episodes` episodes of one condition; returns the condition's record."""
+    if condition not in CONDITIONS:
+        raise GPDPError(f"unknown condition {condition!r}; choose one of {', '.join(CONDITIONS)}")
+    if episodes < 1:
+        raise GPDPError("episodes must be >= 1")
+    if condition == "shifted":
+        shift = shift or ActuatorFailureConfig()
+    else:
+        shift = None
+    if hasattr(policy, "seed"):
+        policy.seed(seed)
+    seeds = [episode_seed(n, seed) for n in range(episodes)]
+    results = run_episodes(policy, env_id, seeds, shift=shift, progress=progress, desc=condition)
+    rec = summarize(results, env_id)
+    rec["episodes"] = [e.to_dict() for e in results]
+    rec["shift"] = shift.to_dict() if shift else None
+    return rec
+
+
+def evaluation_record(policy_spec: str, env_id: str, conditions: dict[str, dict], seed: int,
+                      episodes: int, extra_config: dict | None = None) -> dict[str, Any]:
+    from gpdp.checkpoint import provenance
+
+    return {
+        "schema": RECORD_SCHEMA,
+        "kind": "gpdp-evaluation",
+        "policy": policy_spec,
+        "env_id": env_id,
+        "config": {"episodes": episodes, "seed": seed, "episode_seeds": [episode_seed(n, seed) for n in range(episodes)],
+                   **(extra_config or {})},
+        **provenance(),
+        "conditions": conditions,
+    }
+
+
+def format_table(rows: dict[str, dict[str, dict]]) -> str:
+    """rows: {policy_name: {condition: record}} -> a Markdown table of average / max / std / length."""
+    lines = ["| policy | condition | average | maximum | std | mean length | normalised avg |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    for name, conds in rows.items():
+        for cond, rec in conds.items():
+            norm = rec.get("normalized_average")
+            lines.append(f"| {name} | {cond} | {rec['average']:.2f} | {rec['maximum']:.2f} | {rec['std']:.2f} | "
+                         f"{rec['mean_length']:.1f} | {'' if norm is None else f'{norm:.1f}'} |")
+    return "\n".join(lines)

@@ -1,0 +1,518 @@
+"""Soft Actor-Critic (Haarnoja et al. 2018, "SAC Algorithms and Applications") with automatic entropy
+tuning: the behaviour policy that makes the offline dataset, and the SAC-S / SAC-D baselines.
+
+Update order (one jitted function, `update`): critic TD step on r + gamma (1 - terminated)
+(min target Q(s', a') - alpha log pi(a'|s')), actor step on alpha log pi - min Q, temperature step on
+-log alpha (log pi + target entropy), Polyak update of the target critics.
+
+The agent works in the normalised action space [-1, 1]^d (the tanh's range) and `to_env` maps it to the
+environment's bounds. Randomness: every key is `fold_in(root, step)` of one root key per stream, so a
+resumed run draws exactly what an uninterrupted run would without saving key state.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import serialization, struct
+
+from gpdp.checkpoint import (
+    atomic_write,
+    atomic_write_bytes,
+    atomic_write_json,
+    load_params,
+    params_hash,
+    provenance,
+    read_json,
+    save_params,
+    tree_from_bytes,
+    tree_to_bytes,
+)
+from gpdp.envs import make_env
+from gpdp.errors import CheckpointError, GPDPError
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+KIND = "sac"
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC hyper-parameters (defaults: the usual MuJoCo settings of Haarnoja et al. 2018)."""
+
+    env_id: str = "Walker2d-v5"
+    """Gymnasium environment id."""
+    total_steps: int = 1_000_000
+    """Environment steps (one gradient update per step after warm-up)."""
+    seed: int = 0
+    """Seed for the environment episodes, network initialisation, exploration and replay sampling."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of the actor and both critics."""
+    learning_rate: float = 3e-4
+    """Adam learning rate for actor, critics and temperature."""
+    batch_size: int = 256
+    """Replay mini-batch size."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity (transitions)."""
+    warmup_steps: int = 10_000
+    """Uniform-random actions and no updates for this many steps."""
+    discount: float = 0.99
+    """Discount factor gamma."""
+    polyak: float = 0.005
+    """Soft target update rate."""
+    target_entropy: float | None = None
+    """Target entropy for the temperature; None means -action_dim."""
+    init_temperature: float = 1.0
+    """Initial entropy temperature alpha."""
+    eval_every: int = 20_000
+    """Evaluate the deterministic policy every this many steps."""
+    eval_episodes: int = 5
+    """Episodes per periodic evaluation."""
+    checkpoint_every: int = 50_000
+    """Checkpoint (params, optimiser, replay buffer, RNG) at the first episode end after this many steps."""
+
+
+class Batch(NamedTuple):
+    observations: jax.Array  # (batch, obs_dim)
+    actions: jax.Array  # (batch, action_dim), normalised to [-1, 1]
+    rewards: jax.Array  # (batch,)
+    next_observations: jax.Array  # (batch, obs_dim)
+    terminations: jax.Array  # (batch,) float 0/1
+
+
+class Actor(nn.Module):
+    """obs (batch, obs_dim) -> mean, log_std (batch, action_dim) of the pre-tanh Gaussian."""
+
+    hidden: tuple[int, ...]
+    action_dim: int
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for w in self.hidden:
+            x = nn.relu(nn.Dense(w)(x))
+        mean = nn.Dense(self.action_dim)(x)
+        log_std = jnp.clip(nn.Dense(self.action_dim)(x), LOG_STD_MIN, LOG_STD_MAX)
+        return mean, log_std
+
+
+class Critic(nn.Module):
+    """Twin Q: (obs, action) -> (2, batch)."""
+
+    hidden: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, obs, action):
+        from gpdp.nets import MLP
+
+        x = jnp.concatenate([obs, action], axis=-1)
+        return jnp.stack([MLP(self.hidden, 1, "relu")(x)[..., 0] for _ in range(2)])
+
+
+def sample_action(mean, log_std, key):
+    """Reparameterised tanh-Gaussian sample and its log-density (batch,)."""
+    std = jnp.exp(log_std)
+    u = mean + std * jax.random.normal(key, mean.shape)
+    a = jnp.tanh(u)
+    logp_u = -0.5 * (((u - mean) / std) ** 2 + 2 * log_std + jnp.log(2 * jnp.pi))
+    # log |d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+    log_det = 2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    return a, jnp.sum(logp_u - log_det, axis=-1)
+
+
+@struct.dataclass
+class SACState:
+    actor: Any
+    critic: Any
+    target_critic: Any
+    log_alpha: jax.Array
+    actor_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    updates: jax.Array
+
+
+class SAC:
+    """Networks, optimiser and the pure update/act functions for one configuration."""
+
+    def __init__(self, config: SACConfig, obs_dim: int, action_dim: int):
+        self.config = config
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.actor_net = Actor(tuple(config.hidden), action_dim)
+        self.critic_net = Critic(tuple(config.hidden))
+        self.opt = optax.adam(config.learning_rate)
+        self.target_entropy = (-float(action_dim) if config.target_entropy is None
+                               else float(config.target_entropy))
+        self.update = jax.jit(self._update)
+        self.act_stochastic = jax.jit(self._act_stochastic)
+        self.act_deterministic = jax.jit(self._act_deterministic)
+
+    def init(self, key) -> SACState:
+        k1, k2 = jax.random.split(key)
+        obs = jnp.zeros((1, self.obs_dim))
+        act = jnp.zeros((1, self.action_dim))
+        actor = self.actor_net.init(k1, obs)["params"]
+        critic = self.critic_net.init(k2, obs, act)["params"]
+        log_alpha = jnp.asarray(np.log(self.config.init_temperature), dtype=jnp.float32)
+        return SACState(actor=actor, critic=critic, target_critic=jax.tree_util.tree_map(jnp.copy, critic), log_alpha=log_alpha,
+                        actor_opt=self.opt.init(actor), critic_opt=self.opt.init(critic),
+                        alpha_opt=self.opt.init(log_alpha), updates=jnp.zeros((), jnp.int32))
+
+    def _update(self, state: SACState, batch: Batch, key) -> tuple[SACState, dict]:
+        cfg = self.config
+        k_next, k_pi = jax.random.split(key)
+        alpha = jnp.exp(state.log_alpha)
+
+        # critic: soft Bellman target with a terminal mask (truncation is not termination)
+        mean, log_std = self.actor_net.apply({"params": state.actor}, batch.next_observations)
+        next_a, next_logp = sample_action(mean, log_std, k_next)
+        target_q = self.critic_net.apply({"params": state.target_critic}, batch.next_observations, next_a).min(0)
+        y = batch.rewards + cfg.discount * (1.0 - batch.terminations) * (target_q - alpha * next_logp)
+        y = jax.lax.stop_gradient(y)
+
+        def critic_loss(p):
+            q = self.critic_net.apply({"params": p}, batch.observations, batch.actions)
+            return ((q - y[None]) ** 2).mean(axis=1).sum(), q.mean()
+
+        (c_loss, q_mean), c_grad = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
+        c_upd, critic_opt = self.opt.update(c_grad, state.critic_opt, state.critic)
+        critic = optax.apply_updates(state.critic, c_upd)
+
+        # actor: minimise alpha log pi - min Q. As in the original softlearning implementation, all three
+        # losses use the parameters from before this update, which leaves the critic and actor steps
+        # independent so that XLA can run them concurrently on the CPU's cores.
+        def actor_loss(p):
+            m, ls = self.actor_net.apply({"params": p}, batch.observations)
+            a, logp = sample_action(m, ls, k_pi)
+            q = self.critic_net.apply({"params": state.critic}, batch.observations, a).min(0)
+            return (alpha * logp - q).mean(), logp
+
+        (a_loss, logp), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
+        a_upd, actor_opt = self.opt.update(a_grad, state.actor_opt, state.actor)
+        actor = optax.apply_updates(state.actor, a_upd)
+
+        # temperature: drive the policy entropy toward the target
+        entropy_gap = jax.lax.stop_gradient(logp + self.target_entropy).mean()
+
+        def alpha_loss(la):
+            return -la * entropy_gap
+
+        t_loss, t_grad = jax.value_and_grad(alpha_loss)(state.log_alpha)
+        t_upd, alpha_opt = self.opt.update(t_grad, state.alpha_opt, state.log_alpha)
+        log_alpha = optax.apply_updates(state.log_alpha, t_upd)
+
+        target = optax.incremental_update(critic, state.target_critic, cfg.polyak)
+        new = SACState(actor=actor, critic=critic, target_critic=target, log_alpha=log_alpha,
+                       actor_opt=actor_opt, critic_opt=critic_opt, alpha_opt=alpha_opt,
+                       updates=state.updates + 1)
+        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "alpha": alpha, "q_mean": q_mean,
+                   "entropy": -logp.mean()}
+        return new, metrics
+
+    def _act_stochastic(self, actor_params, obs, key):
+        mean, log_std = self.actor_net.apply({"params": actor_params}, obs)
+        return sample_action(mean, log_std, key)[0]
+
+    def _act_deterministic(self, actor_params, obs):
+        mean, _ = self.actor_net.apply({"params": actor_params}, obs)
+        return jnp.tanh(mean)
+
+
+def to_env(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Map a normalised action in [-1, 1] to the environment's [low, high]."""
+    return low + (np.asarray(action) + 1.0) * 0.5 * (high - low)
+
+
+def from_env(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    return 2.0 * (np.asarray(action) - low) / (high - low) - 1.0
+
+
+class SACPolicy:
+    """A trained SAC actor as an evaluation policy: `deterministic` gives SAC-D (tanh of the mean),
+    otherwise SAC-S (a fresh sample of the stochastic policy per step)."""
+
+    def __init__(self, actor_params, obs_dim: int, action_dim: int, hidden: tuple[int, ...],
+                 low: np.ndarray, high: np.ndarray, deterministic: bool, seed: int = 0, name: str = "sac"):
+        self.net = Actor(tuple(hidden), action_dim)
+        self.params = jax.tree_util.tree_map(jnp.asarray, actor_params)
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+        self.deterministic = deterministic
+        self.name = name
+
+        def _det(p, obs):
+            mean, _ = self.net.apply({"params": p}, obs)
+            return jnp.tanh(mean)
+
+        def _sto(p, obs, key):
+            mean, log_std = self.net.apply({"params": p}, obs)
+            return sample_action(mean, log_std, key)[0]
+
+        self._det, self._sto = jax.jit(_det), jax.jit(_sto)
+        self.seed(seed)
+
+    def seed(self, seed: int) -> None:
+        self._key = jax.random.PRNGKey(seed)
+        self._t = 0
+
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        obs = jnp.asarray(observations, dtype=jnp.float32)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise GPDPError(f"{self.name} policy expects observations of shape (batch, {self.obs_dim}), "
+                            f"got {tuple(obs.shape)}")
+        if self.deterministic:
+            a = self._det(self.params, obs)
+        else:
+            a = self._sto(self.params, obs, jax.random.fold_in(self._key, self._t))
+            self._t += 1
+        return to_env(np.asarray(a), self.low, self.high)
+
+    @classmethod
+    def load(cls, path: str | Path, deterministic: bool, seed: int = 0) -> SACPolicy:
+        params, meta = load_params(path, "policy", kind=KIND)
+        return cls(params, meta["obs_dim"], meta["action_dim"], tuple(meta["config"]["hidden"]),
+                   np.asarray(meta["action_low"]), np.asarray(meta["action_high"]), deterministic, seed,
+                   name="sac-d" if deterministic else "sac-s")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Training loop with exact resume
+
+
+class ReplayBuffer:
+    """Preallocated numpy ring buffer of normalised transitions."""
+
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int):
+        self.capacity = capacity
+        self.observations = np.zeros((capacity, obs_dim), np.float32)
+        self.actions = np.zeros((capacity, action_dim), np.float32)
+        self.rewards = np.zeros((capacity,), np.float32)
+        self.next_observations = np.zeros((capacity, obs_dim), np.float32)
+        self.terminations = np.zeros((capacity,), np.float32)
+        self.position = 0
+        self.size = 0
+
+    def add(self, obs, action, reward, next_obs, terminated):
+        i = self.position
+        self.observations[i] = obs
+        self.actions[i] = action
+        self.rewards[i] = reward
+        self.next_observations[i] = next_obs
+        self.terminations[i] = float(terminated)
+        self.position = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, rng: np.random.Generator, batch_size: int) -> Batch:
+        idx = rng.integers(0, self.size, size=batch_size)
+        return Batch(self.observations[idx], self.actions[idx], self.rewards[idx],
+                     self.next_observations[idx], self.terminations[idx])
+
+    def save(self, path: Path) -> None:
+        n = self.size
+        arrays = {k: getattr(self, k)[:n] for k in ("observations", "actions", "rewards", "next_observations",
+                                                      "terminations")}
+        arrays["position"] = np.asarray(self.position)
+        atomic_write(path, lambda f: np.savez(f, **arrays))
+
+    def load(self, path: Path) -> None:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                n = len(z["rewards"])
+                if n > self.capacity:
+                    raise CheckpointError(f"replay buffer {path} holds {n} transitions, more than the capacity")
+                for k in ("observations", "actions", "rewards", "next_observations", "terminations"):
+                    getattr(self, k)[:n] = z[k]
+                self.position = int(z["position"])
+                self.size = n
+        except FileNotFoundError:
+            raise CheckpointError(f"replay buffer not found: {path}") from None
+        except (ValueError, OSError, KeyError) as exc:
+            raise CheckpointError(f"cannot read replay buffer {path}: {type(exc).__name__}") from None
+
+
+@dataclass
+class _Loop:
+    step: int = 0
+    episode: int = 0
+    episode_return: float = 0.0
+    episode_length: int = 0
+
+
+def _episode_seed(seed: int, episode: int) -> int:
+    return int(np.random.SeedSequence([seed, 1, episode]).generate_state(1)[0])
+
+
+def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: bool = False,
+              progress: bool | None = None, stop_after: int | None = None) -> dict:
+    """Train SAC online; checkpoints into `out` and resumes exactly from the last checkpoint.
+
+    `stop_after` stops the process after that many steps of this call (for tests of resume).
+    Returns a summary dict. Writes: config.json, progress.csv, state.msgpack + replay.npz + loop.json
+    (the resumable checkpoint) and policy.msgpack/policy.json (the actor alone, for evaluation).
+    """
+    from tqdm.auto import tqdm
+
+    from gpdp.evaluate import evaluate
+
+    out = Path(out)
+    ckpt_file = out / "loop.json"
+    if out.exists() and any(out.iterdir()) and not resume:
+        if not force:
+            raise GPDPError(f"{out} already holds a run; pass --resume to continue it or --force to start over")
+    out.mkdir(parents=True, exist_ok=True)
+
+    env = make_env(config.env_id, seed=config.seed)
+    obs_dim = int(np.prod(env.observation_space.shape))
+    action_dim = int(env.action_space.shape[0])
+    low = env.action_space.low.astype(np.float32)
+    high = env.action_space.high.astype(np.float32)
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise GPDPError(f"{config.env_id} has unbounded actions; SAC here needs a bounded action space")
+
+    agent = SAC(config, obs_dim, action_dim)
+    root = jax.random.PRNGKey(config.seed)
+    k_init, k_explore, k_update = jax.random.split(root, 3)
+    state = agent.init(k_init)
+    buffer = ReplayBuffer(config.buffer_size, obs_dim, action_dim)
+    rng = np.random.default_rng(np.random.SeedSequence([config.seed, 2]))
+    warm_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 3]))
+    loop = _Loop()
+
+    config_dict = asdict(config)
+    if resume and ckpt_file.exists():
+        saved_cfg = read_json(out / "config.json", "run config")
+        diff = {k: (saved_cfg.get(k), v) for k, v in json.loads(json.dumps(config_dict)).items()
+                if k != "total_steps" and saved_cfg.get(k) != v}
+        if diff:
+            raise CheckpointError(f"cannot resume {out}: configuration differs ({diff}) (saved, requested)")
+        meta = read_json(ckpt_file, "loop state")
+        template = serialization.to_state_dict(state)
+        restored = tree_from_bytes((out / "state.msgpack").read_bytes(), out / "state.msgpack")
+        state = serialization.from_state_dict(state, jax.tree_util.tree_map(jnp.asarray, restored))
+        del template
+        if params_hash(serialization.to_state_dict(state)) != meta["state_hash"]:
+            raise CheckpointError(f"{out}/state.msgpack does not match its loop.json (corrupt checkpoint?)")
+        buffer.load(out / "replay.npz")
+        rng.bit_generator.state = meta["rng_state"]
+        warm_rng.bit_generator.state = meta["warm_rng_state"]
+        loop = _Loop(step=meta["step"], episode=meta["episode"])
+    else:
+        atomic_write_json(out / "config.json", {**config_dict, "obs_dim": obs_dim, "action_dim": action_dim})
+        atomic_write_bytes(out / "progress.csv", b"")
+
+    def checkpoint():
+        sd = serialization.to_state_dict(state)
+        atomic_write_bytes(out / "state.msgpack", tree_to_bytes(sd))
+        buffer.save(out / "replay.npz")
+        atomic_write_json(ckpt_file, {"step": loop.step, "episode": loop.episode, "state_hash": params_hash(sd),
+                                      "rng_state": rng.bit_generator.state,
+                                      "warm_rng_state": warm_rng.bit_generator.state})
+        save_policy(out, state.actor, config, obs_dim, action_dim, low, high, loop.step)
+
+    fields = ["step", "episode", "eval_return_mean", "eval_return_std", "eval_return_max", "train_return_mean",
+              "critic_loss", "actor_loss", "alpha", "q_mean", "entropy", "steps_per_s", "elapsed_s"]
+    progress_path = out / "progress.csv"
+    if progress_path.stat().st_size == 0:
+        with open(progress_path, "w", newline="") as f:
+            csv.writer(f).writerow(fields)
+
+    interrupted = {"flag": False}
+
+    def _sigterm(signum, frame):
+        interrupted["flag"] = True
+
+    old_term = signal.signal(signal.SIGTERM, _sigterm)
+
+    obs, _ = env.reset(seed=_episode_seed(config.seed, loop.episode))
+    act_params = state.actor
+    next_checkpoint = (loop.step // config.checkpoint_every + 1) * config.checkpoint_every
+    next_eval = (loop.step // config.eval_every + 1) * config.eval_every
+    recent_returns: list[float] = []
+    metrics: dict = {}
+    t0 = time.perf_counter()
+    t_mark, step_mark = t0, loop.step
+    steps_this_call = 0
+    bar = tqdm(total=config.total_steps, initial=loop.step, desc="sac", unit="step", smoothing=0.05,
+               disable=(None if progress is None else not progress))
+    try:
+        while loop.step < config.total_steps:
+            if loop.step < config.warmup_steps:
+                a = warm_rng.uniform(-1.0, 1.0, size=action_dim).astype(np.float32)
+            else:
+                # act with the actor from before the update dispatched last step: that update then runs
+                # (asynchronously) while this step's action and environment step are computed
+                a = np.asarray(agent.act_stochastic(act_params, obs[None].astype(np.float32),
+                                                    jax.random.fold_in(k_explore, loop.step))[0])
+            next_obs, reward, terminated, truncated, _ = env.step(to_env(a, low, high))
+            buffer.add(obs, a, reward, next_obs, terminated)
+            loop.episode_return += float(reward)
+            loop.episode_length += 1
+            loop.step += 1
+            steps_this_call += 1
+            act_params = state.actor
+            if loop.step > config.warmup_steps:
+                batch = buffer.sample(rng, config.batch_size)
+                state, metrics = agent.update(state, batch, jax.random.fold_in(k_update, loop.step))
+            episode_end = terminated or truncated
+            if episode_end:
+                recent_returns.append(loop.episode_return)
+                loop.episode += 1
+                loop.episode_return, loop.episode_length = 0.0, 0
+                obs, _ = env.reset(seed=_episode_seed(config.seed, loop.episode))
+                # a new episode starts with the current actor, so a run resumed from a checkpoint (taken at
+                # episode ends) acts exactly as the uninterrupted run
+                act_params = state.actor
+            else:
+                obs = next_obs
+            if loop.step >= next_eval or loop.step == config.total_steps:
+                next_eval += config.eval_every
+                policy = SACPolicy(state.actor, obs_dim, action_dim, config.hidden, low, high, deterministic=True)
+                rec = evaluate(policy, config.env_id, "normal", config.eval_episodes, seed=10_000 + loop.step,
+                               progress=False)
+                now = time.perf_counter()
+                sps = (loop.step - step_mark) / max(now - t_mark, 1e-9)
+                t_mark, step_mark = now, loop.step
+                m = {k: float(v) for k, v in metrics.items()}
+                row = [loop.step, loop.episode, rec["average"], rec["std"], rec["maximum"],
+                       float(np.mean(recent_returns)) if recent_returns else "",
+                       m.get("critic_loss", ""), m.get("actor_loss", ""), m.get("alpha", ""), m.get("q_mean", ""),
+                       m.get("entropy", ""), round(sps, 1), round(now - t0, 1)]
+                with open(progress_path, "a", newline="") as f:
+                    csv.writer(f).writerow(row)
+                recent_returns = []
+                bar.set_postfix(eval=f"{rec['average']:.0f}", sps=f"{sps:.0f}")
+            if episode_end and (loop.step >= next_checkpoint or loop.step == config.total_steps):
+                next_checkpoint = (loop.step // config.checkpoint_every + 1) * config.checkpoint_every
+                checkpoint()
+            bar.update(1)
+            if interrupted["flag"] or (stop_after is not None and steps_this_call >= stop_after):
+                break
+    except KeyboardInterrupt:
+        interrupted["flag"] = True
+    finally:
+        bar.close()
+        signal.signal(signal.SIGTERM, old_term)
+        env.close()
+    if loop.step >= config.total_steps:
+        checkpoint()
+    done = loop.step >= config.total_steps
+    return {"step": loop.step, "done": done, "interrupted": interrupted["flag"],
+            "elapsed_s": time.perf_counter() - t0, "steps_this_call": steps_this_call}
+
+
+def save_policy(directory: Path, actor_params, config: SACConfig, obs_dim: int, action_dim: int,
+                low: np.ndarray, high: np.ndarray, step: int) -> Path:
+    header = {"kind": KIND, "env_id": config.env_id, "obs_dim": obs_dim, "action_dim": action_dim,
+              "action_low": np.asarray(low).tolist(), "action_high": np.asarray(high).tolist(),
+              "config": asdict(config), "trained_steps": step, "provenance": provenance()}
+    return save_params(directory, "policy", jax.tree_util.tree_map(np.asarray, actor_params), header)
