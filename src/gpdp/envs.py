@@ -45,7 +45,7 @@ class ActuatorFailureConfig:
         }
 
 
-class ActuatorFailure(gym.Wrapper):
+class ActuatorFailure(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Zero (or set to `value`) some action components during a window of steps within each episode.
 
     `info["actuator_failure"]` says whether the step just taken was inside the window. With
@@ -54,7 +54,8 @@ class ActuatorFailure(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, config: ActuatorFailureConfig = ActuatorFailureConfig()):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, config=config)
+        gym.Wrapper.__init__(self, env)
         if not isinstance(env.action_space, gym.spaces.Box):
             raise GPDPError(f"actuator failure needs a continuous (Box) action space, got {env.action_space}")
         act_dim = env.action_space.shape[0]

@@ -164,7 +164,8 @@ class SAC:
         actor = self.actor_net.init(k1, obs)["params"]
         critic = self.critic_net.init(k2, obs, act)["params"]
         log_alpha = jnp.asarray(np.log(self.config.init_temperature), dtype=jnp.float32)
-        return SACState(actor=actor, critic=critic, target_critic=jax.tree_util.tree_map(jnp.copy, critic), log_alpha=log_alpha,
+        target = jax.tree_util.tree_map(jnp.copy, critic)  # a copy: the target must not alias the critic
+        return SACState(actor=actor, critic=critic, target_critic=target, log_alpha=log_alpha,
                         actor_opt=self.opt.init(actor), critic_opt=self.opt.init(critic),
                         alpha_opt=self.opt.init(log_alpha), updates=jnp.zeros((), jnp.int32))
 

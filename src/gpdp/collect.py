@@ -1,0 +1,256 @@
+"""The medium-expert dataset of PROTOCOL.md section 2, rolled out from a trained SAC agent.
+
+- expert half: whole episodes of the stochastic SAC policy (SAC-S);
+- medium half: the deterministic policy (SAC-D) acts until a switch step drawn uniformly in
+  [100, 800), then uniformly random actions until the episode ends.
+
+Each half runs `num_envs` environments in lock-step with one batched policy call per step. The dataset
+is a pure function of (policy, size, seed): episode e of half h resets with a seed derived from
+(seed, h, e); the expert's noise for step t of episode e is `normal(fold_in(fold_in(key, e), t))`; the
+medium episode's switch step and random actions come from a generator seeded with (seed, h, e). So
+any transition can be recomputed on its own, which the tests do.
+
+Completed episodes are kept in order of episode index until the half holds `size // 2` transitions;
+the last one is cut to fit and marked truncated (a cut is a time limit, not a terminal state).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gpdp.data import OfflineDataset
+from gpdp.envs import make_env
+from gpdp.errors import GPDPError
+from gpdp.sac import Actor, sample_action, to_env
+
+EXPERT, MEDIUM = 0, 1
+SOURCE_NAMES = ["expert", "medium"]
+SWITCH_RANGE = (100, 800)
+
+
+@dataclass
+class _Slot:
+    episode: int
+    t: int
+    switch: int
+    rng: np.random.Generator | None
+    obs: list
+    actions: list
+    rewards: list
+    next_obs: list
+    terms: list
+    truncs: list
+
+
+def episode_reset_seed(seed: int, half: int, episode: int) -> int:
+    return int(np.random.SeedSequence([seed, 10 + half, episode]).generate_state(1)[0])
+
+
+def medium_rng(seed: int, episode: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, 20, episode]))
+
+
+def expert_key(seed: int) -> jax.Array:
+    return jax.random.PRNGKey(np.uint32(np.random.SeedSequence([seed, 30]).generate_state(1)[0]))
+
+
+class BehaviourPolicy:
+    """The SAC actor used for collection: batched deterministic and per-(episode, step)-keyed sampling."""
+
+    def __init__(self, params, meta: dict):
+        self.meta = meta
+        self.net = Actor(tuple(meta["config"]["hidden"]), meta["action_dim"])
+        self.params = jax.tree_util.tree_map(jnp.asarray, params)
+        self.low = np.asarray(meta["action_low"], np.float32)
+        self.high = np.asarray(meta["action_high"], np.float32)
+
+        def det(p, obs):
+            return jnp.tanh(self.net.apply({"params": p}, obs)[0])
+
+        def sto(p, obs, key, episodes, steps):
+            mean, log_std = self.net.apply({"params": p}, obs)
+            keys = jax.vmap(lambda e, t: jax.random.fold_in(jax.random.fold_in(key, e), t))(episodes, steps)
+            return jax.vmap(lambda m, s, k: sample_action(m[None], s[None], k)[0][0])(mean, log_std, keys)
+
+        self._det, self._sto = jax.jit(det), jax.jit(sto)
+
+    def deterministic(self, obs: np.ndarray) -> np.ndarray:
+        return to_env(np.asarray(self._det(self.params, jnp.asarray(obs, jnp.float32))), self.low, self.high)
+
+    def stochastic(self, obs: np.ndarray, key, episodes: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        a = self._sto(self.params, jnp.asarray(obs, jnp.float32), key, jnp.asarray(episodes, jnp.uint32),
+                      jnp.asarray(steps, jnp.uint32))
+        return to_env(np.asarray(a), self.low, self.high)
+
+
+def load_behaviour_policy(spec: str) -> BehaviourPolicy:
+    from gpdp.checkpoint import load_params
+    from gpdp.policies import resolve_sac_path
+
+    params, meta = load_params(resolve_sac_path(spec), "policy", kind="sac")
+    return BehaviourPolicy(params, meta)
+
+
+def _rollout_half(policy: BehaviourPolicy, env_id: str, half: int, target: int, seed: int, num_envs: int,
+                  bar=None) -> list[dict]:
+    envs = [make_env(env_id) for _ in range(num_envs)]
+    key = expert_key(seed)
+    finished: dict[int, dict] = {}
+    next_episode = 0
+    collected = 0  # transitions in finished episodes with index below every unfinished one
+    slots: list[_Slot | None] = [None] * num_envs
+    obs = np.zeros((num_envs, envs[0].observation_space.shape[0]), np.float32)
+    act_dim = policy.low.shape[0]
+
+    def start(i):
+        nonlocal next_episode
+        e = next_episode
+        next_episode += 1
+        o, _ = envs[i].reset(seed=episode_reset_seed(seed, half, e))
+        rng = medium_rng(seed, e) if half == MEDIUM else None
+        switch = int(rng.integers(*SWITCH_RANGE)) if rng is not None else -1
+        slots[i] = _Slot(e, 0, switch, rng, [], [], [], [], [], [])
+        obs[i] = o
+
+    prefix = {"episode": 0, "total": 0}
+
+    def enough() -> bool:
+        # episodes are kept in index order; stop once the contiguous finished prefix covers the target
+        while prefix["episode"] in finished and prefix["total"] < target:
+            prefix["total"] += len(finished[prefix["episode"]]["rewards"])
+            prefix["episode"] += 1
+        return prefix["total"] >= target
+
+    try:
+        for i in range(num_envs):
+            start(i)
+        while not enough():
+            active = [i for i in range(num_envs) if slots[i] is not None]
+            if half == EXPERT:
+                eps = np.array([slots[i].episode if slots[i] else 0 for i in range(num_envs)])
+                ts = np.array([slots[i].t if slots[i] else 0 for i in range(num_envs)])
+                actions = policy.stochastic(obs, key, eps, ts)
+            else:
+                actions = policy.deterministic(obs)
+            for i in active:
+                s = slots[i]
+                a = actions[i]
+                if half == MEDIUM and s.t >= s.switch:
+                    a = s.rng.uniform(policy.low, policy.high, size=act_dim).astype(np.float32)
+                o2, r, term, trunc, _ = envs[i].step(a)
+                s.obs.append(obs[i].copy())
+                s.actions.append(np.asarray(a, np.float32))
+                s.rewards.append(float(r))
+                s.next_obs.append(np.asarray(o2, np.float32))
+                s.terms.append(bool(term))
+                s.truncs.append(bool(trunc))
+                s.t += 1
+                obs[i] = o2
+                if term or trunc:
+                    finished[s.episode] = {"observations": s.obs, "actions": s.actions, "rewards": s.rewards,
+                                           "next_observations": s.next_obs, "terminations": s.terms,
+                                           "truncations": s.truncs, "switch": s.switch}
+                    collected += len(s.rewards)
+                    if bar is not None:
+                        bar.update(len(s.rewards))
+                    slots[i] = None
+                    if collected < target:
+                        start(i)
+            if all(s is None for s in slots):
+                break
+    finally:
+        for env in envs:
+            env.close()
+    out, total, e = [], 0, 0
+    while e in finished and total < target:
+        ep = finished[e]
+        n = len(ep["rewards"])
+        if total + n > target:
+            keep = target - total
+            ep = {k: (v[:keep] if isinstance(v, list) else v) for k, v in ep.items()}
+            if not ep["terminations"][-1]:
+                ep["truncations"][-1] = True
+            n = keep
+        out.append(ep)
+        total += n
+        e += 1
+    if total < target:
+        raise GPDPError(f"rollout ended with {total} transitions, fewer than the {target} requested")
+    return out
+
+
+def collect_dataset(policy: BehaviourPolicy, size: int, seed: int, env_id: str | None = None,
+                    num_envs: int = 16, progress: bool | None = None) -> OfflineDataset:
+    """Roll out the medium-expert dataset: size // 2 expert transitions, then size - size // 2 medium ones."""
+    from tqdm.auto import tqdm
+
+    env_id = env_id or policy.meta["env_id"]
+    if size < 2:
+        raise GPDPError("dataset size must be at least 2")
+    probe = make_env(env_id)
+    obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
+    probe.close()
+    if obs_dim != policy.meta["obs_dim"] or act_dim != policy.meta["action_dim"]:
+        raise GPDPError(f"the behaviour policy was trained for obs/action dims {policy.meta['obs_dim']}/"
+                        f"{policy.meta['action_dim']}, but {env_id} has {obs_dim}/{act_dim}")
+    targets = {EXPERT: size // 2, MEDIUM: size - size // 2}
+    parts = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminations",
+                             "truncations", "sources")}
+    switches = []
+    t0 = time.perf_counter()
+    with tqdm(total=size, desc="collect", unit="tr", disable=(None if progress is None else not progress)) as bar:
+        for half in (EXPERT, MEDIUM):
+            episodes = _rollout_half(policy, env_id, half, targets[half], seed, num_envs, bar)
+            for ep in episodes:
+                n = len(ep["rewards"])
+                parts["observations"].append(np.asarray(ep["observations"], np.float32))
+                parts["actions"].append(np.asarray(ep["actions"], np.float32))
+                parts["rewards"].append(np.asarray(ep["rewards"], np.float32))
+                parts["next_observations"].append(np.asarray(ep["next_observations"], np.float32))
+                parts["terminations"].append(np.asarray(ep["terminations"], bool))
+                parts["truncations"].append(np.asarray(ep["truncations"], bool))
+                parts["sources"].append(np.full(n, half, np.int8))
+                if half == MEDIUM:
+                    switches.append(ep["switch"])
+    arrays = {k: np.concatenate(v) for k, v in parts.items()}
+    meta = {
+        "env_id": env_id,
+        "obs_dim": int(obs_dim),
+        "action_dim": int(act_dim),
+        "action_low": policy.low.tolist(),
+        "action_high": policy.high.tolist(),
+        "made_by": "gpdp collect dataset (medium-expert recipe, PROTOCOL.md section 2)",
+        "seed": seed,
+        "size": size,
+        "num_envs": num_envs,
+        "source_names": SOURCE_NAMES,
+        "medium_switch_steps": switches,
+        "behaviour_policy_hash": policy.meta.get("params_hash"),
+        "collect_seconds": round(time.perf_counter() - t0, 1),
+    }
+    return OfflineDataset.from_arrays(arrays, meta)
+
+
+def collect_dataset_cli(args) -> int:
+    from gpdp.checkpoint import check_output
+    from gpdp.data import format_summary
+
+    policy = load_behaviour_policy(args.policy)
+    if args.format == "npz":
+        check_output(args.out, args.force)
+    t0 = time.perf_counter()
+    ds = collect_dataset(policy, args.size, args.seed, env_id=args.env, num_envs=args.num_envs,
+                         progress=False if args.quiet else None)
+    elapsed = time.perf_counter() - t0
+    if args.format == "npz":
+        ds.save(args.out, force=args.force)
+    else:
+        ds.to_minari(str(args.out), force=args.force)
+    print(format_summary(ds.summary()))
+    print(f"collected in {elapsed:.1f} s; wrote {args.out}")
+    return 0

@@ -1,0 +1,80 @@
+import numpy as np
+import pytest
+
+from gpdp.cli import main
+from gpdp.collect import (
+    EXPERT,
+    MEDIUM,
+    SWITCH_RANGE,
+    collect_dataset,
+    expert_key,
+    load_behaviour_policy,
+    medium_rng,
+)
+from gpdp.data import OfflineDataset
+
+
+@pytest.fixture(scope="module")
+def small(tiny_sac_dir):
+    policy = load_behaviour_policy(str(tiny_sac_dir))
+    return policy, collect_dataset(policy, size=3000, seed=7, num_envs=4, progress=False)
+
+
+def test_same_seed_same_hash_other_seed_differs(small, tiny_sac_dir):
+    policy, ds = small
+    again = collect_dataset(policy, size=3000, seed=7, num_envs=4, progress=False)
+    assert again.content_hash() == ds.content_hash()
+    other = collect_dataset(policy, size=3000, seed=8, num_envs=4, progress=False)
+    assert other.content_hash() != ds.content_hash()
+
+
+def test_halves_sizes_and_labels(small):
+    _, ds = small
+    assert len(ds) == 3000
+    assert (ds.sources == EXPERT).sum() == 1500 and (ds.sources == MEDIUM).sum() == 1500
+    assert np.all(np.diff(ds.sources) >= 0)  # expert block then medium block
+    # every episode lies within one half
+    for ep in ds.episodes():
+        assert len(set(ds.sources[ep.start:ep.stop].tolist())) == 1
+    # within episodes, next_observations[t] == observations[t + 1]
+    for ep in ds.episodes():
+        np.testing.assert_array_equal(ep.next_observations[:-1], ep.observations[1:])
+
+
+def test_medium_switches_to_uniform_random_and_expert_is_the_policy(small):
+    policy, ds = small
+    seed = 7
+    med_eps = [ep for ep in ds.episodes() if ds.sources[ep.start] == MEDIUM]
+    switches = ds.metadata["medium_switch_steps"]
+    assert len(switches) == len(med_eps)
+    for e, (ep, switch) in enumerate(zip(med_eps, switches, strict=True)):
+        assert SWITCH_RANGE[0] <= switch < SWITCH_RANGE[1]
+        rng = medium_rng(seed, e)
+        assert int(rng.integers(*SWITCH_RANGE)) == switch
+        det = policy.deterministic(ep.observations)
+        k = min(switch, len(ep))
+        np.testing.assert_allclose(ep.actions[:k], det[:k], rtol=0, atol=1e-6)
+        if len(ep) > switch:  # the uniform draws the recipe makes, in order
+            expected = np.stack([rng.uniform(policy.low, policy.high, size=6).astype(np.float32)
+                                 for _ in range(len(ep) - switch)])
+            np.testing.assert_array_equal(ep.actions[switch:], expected)
+            assert not np.allclose(ep.actions[switch:], det[switch:], atol=1e-3)
+    exp_eps = [ep for ep in ds.episodes() if ds.sources[ep.start] == EXPERT]
+    key = expert_key(seed)
+    for e, ep in enumerate(exp_eps[:3]):
+        recomputed = policy.stochastic(ep.observations, key, np.full(len(ep), e), np.arange(len(ep)))
+        np.testing.assert_allclose(ep.actions, recomputed, rtol=0, atol=1e-6)
+        assert not np.allclose(ep.actions, policy.deterministic(ep.observations), atol=1e-3)
+
+
+def test_cli_collect_and_info(tiny_sac_dir, tmp_path, capsys):
+    out = tmp_path / "d.npz"
+    assert main(["collect", "dataset", "--policy", str(tiny_sac_dir), "--size", "800", "--num-envs", "2",
+                 "--out", str(out), "--quiet"]) == 0
+    ds = OfflineDataset.load(out)
+    capsys.readouterr()
+    assert main(["dataset", "info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert f"hash: {ds.content_hash()}" in text and "source medium: 400 transitions" in text
+    assert main(["collect", "dataset", "--policy", str(tiny_sac_dir), "--size", "800", "--out", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err

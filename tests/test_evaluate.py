@@ -1,0 +1,83 @@
+import json
+
+import numpy as np
+import pytest
+
+from gpdp.cli import main
+from gpdp.envs import env_spec
+from gpdp.evaluate import RandomPolicy, episode_seed, evaluate
+
+
+@pytest.fixture(scope="module")
+def random_policy():
+    es = env_spec("Walker2d-v5")
+    return RandomPolicy(es.action_low, es.action_high)
+
+
+def test_protocol_seeds():
+    assert [episode_seed(n) for n in range(3)] == [2203, 2210, 2301]
+    assert episode_seed(9) == 2203 + 9 * 7**9
+
+
+def test_shifted_runs_to_time_limit_and_normal_terminates(random_policy):
+    shifted = evaluate(random_policy, "Walker2d-v5", "shifted", episodes=3, seed=0, progress=False)
+    assert [e["length"] for e in shifted["episodes"]] == [1000, 1000, 1000]
+    normal = evaluate(random_policy, "Walker2d-v5", "normal", episodes=3, seed=0, progress=False)
+    assert all(e["length"] < 1000 for e in normal["episodes"])
+    for rec in (shifted, normal):
+        rets = [e["return"] for e in rec["episodes"]]
+        assert rec["average"] == pytest.approx(np.mean(rets))
+        assert rec["maximum"] == max(rets) and rec["std"] == pytest.approx(np.std(rets))
+        for e in rec["episodes"]:
+            assert len(e["rewards"]) == e["length"]
+            assert sum(e["rewards"]) == pytest.approx(e["return"])
+
+
+def test_same_seed_same_returns_other_seed_differs(random_policy):
+    a = evaluate(random_policy, "Walker2d-v5", "normal", episodes=2, seed=0, progress=False)
+    b = evaluate(random_policy, "Walker2d-v5", "normal", episodes=2, seed=0, progress=False)
+    c = evaluate(random_policy, "Walker2d-v5", "normal", episodes=2, seed=1, progress=False)
+    ra = [e["return"] for e in a["episodes"]]
+    assert ra == [e["return"] for e in b["episodes"]]
+    assert ra != [e["return"] for e in c["episodes"]]
+
+
+def test_one_batched_call_per_step():
+    calls = []
+
+    class Counting:
+        def act(self, obs):
+            calls.append(obs.shape)
+            return np.zeros((obs.shape[0], 6), np.float32)
+
+    rec = evaluate(Counting(), "Walker2d-v5", "normal", episodes=4, seed=0, progress=False)
+    assert len(calls) == max(e["length"] for e in rec["episodes"])
+    assert set(calls) == {(4, 17)}
+
+
+def test_cli_evaluate_writes_record_and_refuses_overwrite(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    args = ["evaluate", "--policy", "random", "--episodes", "2", "--condition", "both", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "| random | shifted |" in text
+    rec = json.loads(out.read_text())
+    for cond in ("normal", "shifted"):
+        c = rec["conditions"][cond]
+        assert {"average", "maximum", "std", "episodes"} <= set(c)
+        assert {"seed", "return", "length"} <= set(c["episodes"][0])
+    assert rec["config"]["episode_seeds"] == [2203, 2210]
+    assert "versions" in rec and "git_commit" in rec
+    before = out.read_bytes()
+    assert main(args) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert out.read_bytes() == before
+
+
+def test_cli_rejects_bad_policy_and_shift(capsys):
+    assert main(["evaluate", "--policy", "nonsense"]) == 2
+    assert "unknown policy kind" in capsys.readouterr().err
+    assert main(["evaluate", "--policy", "sac-d:/no/such/dir", "--episodes", "1"]) == 2
+    assert "no SAC checkpoint" in capsys.readouterr().err
+    assert main(["evaluate", "--episodes", "1", "--condition", "shifted", "--shift-joints", "9"]) == 2
+    assert "outside the action dimension" in capsys.readouterr().err

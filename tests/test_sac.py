@@ -1,0 +1,107 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gpdp.checkpoint import describe_checkpoint, params_hash
+from gpdp.errors import CheckpointError, GPDPError
+from gpdp.sac import SAC, Batch, SACConfig, SACPolicy, sample_action, train_sac
+
+
+def _batch(n=32, obs_dim=17, act_dim=6, seed=0):
+    rng = np.random.default_rng(seed)
+    return Batch(rng.normal(size=(n, obs_dim)).astype(np.float32), rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+                 rng.normal(size=n).astype(np.float32), rng.normal(size=(n, obs_dim)).astype(np.float32),
+                 (rng.random(n) < 0.1).astype(np.float32))
+
+
+def test_update_moves_every_parameter_and_target_by_polyak():
+    agent = SAC(SACConfig(hidden=(32, 32)), 17, 6)
+    s0 = agent.init(jax.random.PRNGKey(0))
+    snap = jax.tree_util.tree_map(np.asarray, s0)
+    s1, metrics = agent.update(s0, _batch(), jax.random.PRNGKey(1))
+    for name in ("actor", "critic"):
+        for a, b in zip(jax.tree_util.tree_leaves(getattr(snap, name)), jax.tree_util.tree_leaves(getattr(s1, name)),
+                        strict=True):
+            assert not np.allclose(a, b), name
+    assert float(s1.log_alpha) != float(snap.log_alpha)
+    for old_t, new_c, new_t in zip(jax.tree_util.tree_leaves(snap.target_critic), jax.tree_util.tree_leaves(s1.critic),
+                                   jax.tree_util.tree_leaves(s1.target_critic), strict=True):
+        np.testing.assert_allclose(new_t, 0.005 * np.asarray(new_c) + 0.995 * old_t, rtol=1e-5, atol=1e-7)
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+
+
+def test_tanh_gaussian_log_prob_matches_change_of_variables():
+    mean = np.array([[0.3, -1.0]])
+    log_std = np.array([[-0.5, 0.2]])
+    a, logp = sample_action(jnp.asarray(mean), jnp.asarray(log_std), jax.random.PRNGKey(0))
+    u = np.arctanh(np.asarray(a, np.float64))
+    std = np.exp(np.asarray(log_std, np.float64))
+    ref = np.sum(-0.5 * ((u - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi) - np.log(1 - np.tanh(u) ** 2))
+    assert float(logp[0]) == pytest.approx(ref, rel=1e-4)
+
+
+def test_policy_modes_and_bounds(tiny_sac_dir):
+    d = SACPolicy.load(tiny_sac_dir, deterministic=True)
+    s = SACPolicy.load(tiny_sac_dir, deterministic=False, seed=0)
+    obs = np.random.default_rng(0).normal(size=(5, 17)).astype(np.float32)
+    np.testing.assert_array_equal(d.act(obs), d.act(obs))
+    a1 = s.act(obs)
+    s.seed(0)
+    np.testing.assert_array_equal(a1, s.act(obs))  # same seed, same actions
+    assert not np.allclose(a1, s.act(obs))  # a fresh sample each step
+    assert np.all(np.abs(a1) <= 1.0)
+    with pytest.raises(GPDPError, match="expects observations of shape"):
+        d.act(np.zeros((2, 5)))
+
+
+def test_checkpoint_kind_mismatch_and_corruption(tiny_sac_dir, tmp_path):
+    from gpdp.checkpoint import load_params
+
+    with pytest.raises(CheckpointError, match="holds a 'sac' agent, not 'gpdp'"):
+        load_params(tiny_sac_dir, "policy", kind="gpdp")
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_sac_dir, bad)
+    blob = (bad / "policy.msgpack").read_bytes()
+    (bad / "policy.msgpack").write_bytes(blob[: len(blob) // 3])
+    with pytest.raises(CheckpointError, match="truncated or corrupt|does not match"):
+        SACPolicy.load(bad, deterministic=True)
+
+
+def test_resume_is_bit_identical(tmp_path):
+    cfg = SACConfig(total_steps=900, warmup_steps=200, hidden=(32, 32), batch_size=32, eval_every=400,
+                    eval_episodes=1, checkpoint_every=300)
+    train_sac(cfg, tmp_path / "a", progress=False)
+    part = train_sac(cfg, tmp_path / "b", progress=False, stop_after=700)
+    assert not part["done"]
+    with pytest.raises(GPDPError, match="already holds a run"):
+        train_sac(cfg, tmp_path / "b", progress=False)
+    rest = train_sac(cfg, tmp_path / "b", progress=False, resume=True)
+    assert rest["done"] and rest["step"] == 900 and rest["steps_this_call"] < 900 - 300
+    ha = [ln for ln in describe_checkpoint(tmp_path / "a").splitlines() if ln.startswith("params-hash:")]
+    hb = [ln for ln in describe_checkpoint(tmp_path / "b").splitlines() if ln.startswith("params-hash:")]
+    assert ha == hb and len(ha) == 1
+    from gpdp.sac import ReplayBuffer
+
+    ra, rb = ReplayBuffer(10_000, 17, 6), ReplayBuffer(10_000, 17, 6)
+    ra.load(tmp_path / "a" / "replay.npz")
+    rb.load(tmp_path / "b" / "replay.npz")
+    assert ra.size == rb.size == 900
+    np.testing.assert_array_equal(ra.observations[:900], rb.observations[:900])
+
+
+def test_resume_refuses_other_config(tmp_path):
+    cfg = SACConfig(total_steps=300, warmup_steps=100, hidden=(16, 16), batch_size=16, eval_every=300,
+                    eval_episodes=1, checkpoint_every=100)
+    train_sac(cfg, tmp_path / "a", progress=False)
+    other = SACConfig(**{**cfg.__dict__, "learning_rate": 1e-3, "total_steps": 400})
+    with pytest.raises(CheckpointError, match="configuration differs"):
+        train_sac(other, tmp_path / "a", progress=False, resume=True)
+
+
+def test_params_hash_is_order_independent_and_sensitive():
+    t = {"a": np.ones(3), "b": {"c": np.zeros(2)}}
+    assert params_hash(t) == params_hash({"b": {"c": np.zeros(2)}, "a": np.ones(3)})
+    assert params_hash(t) != params_hash({"a": np.ones(3) * 2, "b": {"c": np.zeros(2)}})
