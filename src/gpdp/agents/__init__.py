@@ -1,0 +1,1 @@
+"""Offline agents: GPDP and the Diffusion-QL baseline."""

@@ -1,0 +1,439 @@
+"""Gaussian Process Diffusion Policy (Horprasert et al., IEEE SSP 2025): the whole algorithm in one file.
+
+Training (`update`, one jitted function for all networks):
+  1. diffusion policy: epsilon loss on dataset actions (eq. 4), behaviour cloning;
+  2. IQL value: expectile regression of min target-Q(s, a) on V(s) (eq. 14);
+  3. IQL critic: twin Q toward r + gamma (1 - terminated) V(s') (eq. 13), with the V just updated;
+  4. target critic: Polyak step, rate `target_update_rate` (eta).
+The policy never sees Q during training: policy improvement comes from the guidance.
+
+Guidance (`fit_guidance`): the dataset's best episode (first `gp_points` states); for each state draw
+`num_action_samples` actions from the unguided policy and keep the argmax of min(Q1, Q2) ("altered
+observations", eq. 11); fit an exact GP state -> action on them (eqs. 7-10).
+
+Acting (`GPDPPolicy.act`): the reverse process of eq. 6, where every step's mean becomes
+    mu_theta - Sigma_theta Sigma_omega^-1 (mu_theta - mu_omega),  Sigma_theta = beta_i I,
+    Sigma_omega = max(GP variance, beta_i) I  (the clamp keeps the step from overshooting mu_omega),
+i.e. mu = (1 - w) mu_theta + w mu_omega with w = beta_i / max(var, beta_i). Far from the GP's data
+mu_omega -> 0 and var -> sigma_p^2, so w -> beta_i / sigma_p^2 (PROTOCOL.md section 3): the policy is
+pulled toward the zero action with that weight. `guidance_mode="confidence"` multiplies w by the GP's
+confidence 1 - var / sigma_p^2, which makes the far-field fall-back to the plain diffusion policy exact.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from gpdp.checkpoint import atomic_write, load_params, provenance, save_params
+from gpdp.data import OfflineDataset
+from gpdp.diffusion import SCHEDULES, NoiseNet, Schedule, epsilon_loss, make_schedule, sample
+from gpdp.errors import CheckpointError, GPDPError
+from gpdp.gp import ExactGP, GPHyperparameters
+from gpdp.iql import TwinQ, ValueNet, bellman_target, expectile_loss, soft_update
+from gpdp.training import Batch, normalise_actions, run_training
+
+KIND = "gpdp"
+GUIDANCE_MODES = ("eq6", "confidence")
+GP_TARGETS = ("altered", "dataset")
+
+
+@dataclass(frozen=True)
+class GPDPConfig:
+    """GPDP hyper-parameters; defaults are the paper's (PROTOCOL.md section 3)."""
+
+    num_diffusion_steps: int = 5
+    """N, reverse-process steps."""
+    schedule: str = "vp"
+    """Noise schedule: vp (paper), linear or cosine."""
+    beta_min: float = 0.1
+    """VP schedule beta_min (paper 0.1; the public code used 1)."""
+    beta_max: float = 10.0
+    """VP schedule beta_max."""
+    hidden: tuple[int, ...] = (256, 256, 256)
+    """Hidden widths of every network (noise net, twin Q, V)."""
+    activation: str = "mish"
+    """Activation of every network."""
+    time_embed_dim: int = 16
+    """Width of the diffusion-step embedding."""
+    learning_rate: float = 3e-4
+    """Adam learning rate for all networks."""
+    batch_size: int = 256
+    """Mini-batch size."""
+    expectile: float = 0.7
+    """IQL expectile tau."""
+    discount: float = 0.99
+    """Discount gamma."""
+    target_update_rate: float = 0.005
+    """Polyak rate eta of the target critic."""
+    gp_points: int = 1000
+    """Maximum GP training states (the first ones of the best episode)."""
+    num_action_samples: int = 10
+    """M, unguided samples per GP state for the altered observations (eq. 11)."""
+    gp_targets: str = "altered"
+    """GP targets: altered (argmax-Q samples, the paper) or dataset (raw best-episode actions, the public code)."""
+    gp_ard: bool = False
+    """One lengthscale per state dimension instead of one shared lengthscale."""
+    gp_standardize: bool = True
+    """Standardise GP inputs with the dataset's state mean/std (Walker2d's state dims differ in scale)."""
+    gp_max_iter: int = 200
+    """L-BFGS iterations for the GP hyper-parameters."""
+    guidance_mode: str = "eq6"
+    """eq6 (the paper) or confidence (weight by 1 - var / sigma_p^2: exact fall-back far from the data)."""
+
+    def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise GPDPError(f"unknown schedule {self.schedule!r}; choose one of {', '.join(SCHEDULES)}")
+        if self.guidance_mode not in GUIDANCE_MODES:
+            raise GPDPError(f"unknown guidance mode {self.guidance_mode!r}; choose one of {', '.join(GUIDANCE_MODES)}")
+        if self.gp_targets not in GP_TARGETS:
+            raise GPDPError(f"unknown gp targets {self.gp_targets!r}; choose one of {', '.join(GP_TARGETS)}")
+        if not 0.0 < self.expectile < 1.0:
+            raise GPDPError("expectile must be in (0, 1)")
+        if self.gp_points < 1 or self.num_action_samples < 1 or self.num_diffusion_steps < 1:
+            raise GPDPError("gp_points, num_action_samples and num_diffusion_steps must be >= 1")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GPDPConfig:
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise CheckpointError(f"checkpoint config has fields this gpdp does not know: {sorted(unknown)}")
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**d)
+
+
+@struct.dataclass
+class GPDPState:
+    noise: Any
+    q: Any
+    target_q: Any
+    v: Any
+    noise_opt: Any
+    q_opt: Any
+    v_opt: Any
+
+
+class GPDP:
+    """Networks, schedule and the pure update for one configuration and environment."""
+
+    def __init__(self, config: GPDPConfig, obs_dim: int, action_dim: int):
+        self.config = config
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.noise_net = NoiseNet(action_dim, tuple(config.hidden), config.activation, config.time_embed_dim)
+        self.q_net = TwinQ(tuple(config.hidden), config.activation)
+        self.v_net = ValueNet(tuple(config.hidden), config.activation)
+        self.schedule: Schedule = make_schedule(config.schedule, config.num_diffusion_steps, config.beta_min,
+                                                config.beta_max)
+        self.opt = optax.adam(config.learning_rate)
+
+    def init(self, key) -> GPDPState:
+        k1, k2, k3 = jax.random.split(key, 3)
+        obs = jnp.zeros((1, self.obs_dim))
+        act = jnp.zeros((1, self.action_dim))
+        noise = self.noise_net.init(k1, obs, act, jnp.zeros((1,), jnp.int32))["params"]
+        q = self.q_net.init(k2, obs, act)["params"]
+        v = self.v_net.init(k3, obs)["params"]
+        return GPDPState(noise=noise, q=q, target_q=jax.tree_util.tree_map(jnp.copy, q), v=v,
+                         noise_opt=self.opt.init(noise), q_opt=self.opt.init(q), v_opt=self.opt.init(v))
+
+    def eps_fn(self, noise_params):
+        return lambda obs, a, step: self.noise_net.apply({"params": noise_params}, obs, a, step)
+
+    def update(self, state: GPDPState, batch: Batch, key) -> tuple[GPDPState, dict]:
+        cfg = self.config
+
+        # 1. diffusion policy, eq. 4
+        def policy_loss(p):
+            return epsilon_loss(self.eps_fn(p), self.schedule, batch.observations, batch.actions, key)
+
+        eps_loss, g = jax.value_and_grad(policy_loss)(state.noise)
+        upd, noise_opt = self.opt.update(g, state.noise_opt, state.noise)
+        noise = optax.apply_updates(state.noise, upd)
+
+        # 2. value by expectile regression on the target critic, eq. 14
+        q_target_sa = self.q_net.apply({"params": state.target_q}, batch.observations, batch.actions).min(axis=0)
+
+        def v_loss_fn(p):
+            v = self.v_net.apply({"params": p}, batch.observations)
+            return expectile_loss(q_target_sa - v, cfg.expectile), v
+
+        (v_loss, v), g = jax.value_and_grad(v_loss_fn, has_aux=True)(state.v)
+        upd, v_opt = self.opt.update(g, state.v_opt, state.v)
+        v_params = optax.apply_updates(state.v, upd)
+
+        # 3. twin Q toward r + gamma (1 - terminated) V(s'), eq. 13
+        target = bellman_target(self.v_net, v_params, batch.rewards, batch.next_observations, batch.terminations,
+                                cfg.discount)
+
+        def q_loss_fn(p):
+            q = self.q_net.apply({"params": p}, batch.observations, batch.actions)
+            return jnp.mean(jnp.sum((q - target[None]) ** 2, axis=0)), q
+
+        (q_loss, q), g = jax.value_and_grad(q_loss_fn, has_aux=True)(state.q)
+        upd, q_opt = self.opt.update(g, state.q_opt, state.q)
+        q_params = optax.apply_updates(state.q, upd)
+
+        # 4. target critic
+        target_q = soft_update(state.target_q, q_params, cfg.target_update_rate)
+        new = GPDPState(noise=noise, q=q_params, target_q=target_q, v=v_params, noise_opt=noise_opt, q_opt=q_opt,
+                        v_opt=v_opt)
+        return new, {"eps_loss": eps_loss, "v_loss": v_loss, "q_loss": q_loss, "q_mean": q.mean(),
+                     "v_mean": v.mean()}
+
+    def sample_unguided(self, noise_params, obs, key):
+        return sample(self.eps_fn(noise_params), self.schedule, obs, key, self.action_dim)
+
+    def q_min(self, q_params, obs, actions):
+        return self.q_net.apply({"params": q_params}, obs, actions).min(axis=0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Guidance
+
+
+@dataclass
+class Guidance:
+    """The fitted GP and how its inputs are standardised."""
+
+    gp: ExactGP
+    state_mean: np.ndarray  # (obs_dim,)
+    state_std: np.ndarray  # (obs_dim,)
+    targets: str
+    episode_index: int
+    episode_return: float
+    fit_seconds: float
+
+    def save(self, path: Path) -> None:
+        hp = self.gp.hyper
+        arrays = {"x": self.gp.x, "y": self.gp.y, "noise_variance": np.asarray(hp.noise_variance),
+                  "signal_variance": np.asarray(hp.signal_variance), "lengthscale": np.asarray(hp.lengthscale),
+                  "state_mean": self.state_mean, "state_std": self.state_std,
+                  "episode_index": np.asarray(self.episode_index), "episode_return": np.asarray(self.episode_return),
+                  "targets": np.frombuffer(self.targets.encode(), np.uint8),
+                  "fit_seconds": np.asarray(self.fit_seconds)}
+        atomic_write(path, lambda f: np.savez(f, **arrays))
+
+    @classmethod
+    def load(cls, path: Path) -> Guidance:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                hp = GPHyperparameters(float(z["noise_variance"]), float(z["signal_variance"]),
+                                       np.asarray(z["lengthscale"]))
+                gp = ExactGP.from_hyperparameters(z["x"], z["y"], hp)
+                return cls(gp, z["state_mean"], z["state_std"], z["targets"].tobytes().decode(),
+                           int(z["episode_index"]), float(z["episode_return"]), float(z["fit_seconds"]))
+        except FileNotFoundError:
+            raise CheckpointError(f"guidance file not found: {path} (was the run finished?)") from None
+        except (KeyError, ValueError, OSError) as exc:
+            raise CheckpointError(f"cannot read guidance {path}: {type(exc).__name__}: {exc}") from None
+
+    def summary(self) -> dict:
+        return {"points": int(len(self.gp.x)), "targets": self.targets, "episode_index": self.episode_index,
+                "episode_return": self.episode_return, "nll": self.gp.nll, "jitter": self.gp.jitter,
+                "fit_seconds": round(self.fit_seconds, 2), **self.gp.hyper.to_dict()}
+
+
+def state_statistics(ds: OfflineDataset) -> tuple[np.ndarray, np.ndarray]:
+    mean = ds.observations.mean(axis=0).astype(np.float64)
+    std = ds.observations.std(axis=0).astype(np.float64)
+    std = np.where(std > 1e-6, std, 1.0)  # a constant state dimension is left unscaled
+    return mean, std
+
+
+def altered_actions(agent: GPDP, params: dict, states: np.ndarray, num_samples: int, key) -> np.ndarray:
+    """Eq. 11: for each state, the argmax over `num_samples` unguided samples of min(Q1, Q2)."""
+
+    @jax.jit
+    def pick(noise_params, q_params, obs, key):
+        n = obs.shape[0]
+        rep = jnp.repeat(obs, num_samples, axis=0)
+        acts = agent.sample_unguided(noise_params, rep, key)
+        q = agent.q_min(q_params, rep, acts).reshape(n, num_samples)
+        best = jnp.argmax(q, axis=1)
+        return acts.reshape(n, num_samples, -1)[jnp.arange(n), best]
+
+    return np.asarray(pick(params["noise"], params["q"], jnp.asarray(states, jnp.float32), key))
+
+
+def fit_guidance(agent: GPDP, params: dict, ds: OfflineDataset, key) -> Guidance:
+    cfg = agent.config
+    t0 = time.perf_counter()
+    best = ds.best_episode()
+    states = best.observations[: cfg.gp_points].astype(np.float64)
+    if cfg.gp_targets == "altered":
+        targets = altered_actions(agent, params, states, cfg.num_action_samples, key)
+    else:
+        targets = normalise_actions(best.actions[: cfg.gp_points], ds.metadata.get("action_low", -1.0),
+                                    ds.metadata.get("action_high", 1.0))
+    if cfg.gp_standardize:
+        mean, std = state_statistics(ds)
+    else:
+        mean, std = np.zeros(ds.observations.shape[1]), np.ones(ds.observations.shape[1])
+    gp = ExactGP.fit((states - mean) / std, targets, ard=cfg.gp_ard, max_iter=cfg.gp_max_iter)
+    return Guidance(gp, mean, std, cfg.gp_targets, best.index, best.total_return, time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Training entry point
+
+
+def train_gpdp(config: GPDPConfig, dataset: OfflineDataset, out: str | Path, steps: int, seed: int = 0,
+               resume: bool = False, force: bool = False, progress: bool | None = None,
+               updates_per_dispatch: int = 500, checkpoint_every: int = 50_000, log_every: int = 5_000,
+               stop_after: int | None = None, dataset_path: str | None = None) -> dict:
+    env_id = dataset.metadata.get("env_id")
+    obs_dim, action_dim = dataset.observations.shape[1], dataset.actions.shape[1]
+    agent = GPDP(config, obs_dim, action_dim)
+    upd = min(updates_per_dispatch, steps)
+    log_every = max(upd, (log_every // upd) * upd)
+    checkpoint_every = max(upd, (checkpoint_every // upd) * upd)
+    res = run_training(name=KIND, config=config, out=Path(out), dataset=dataset,
+                       init_state=agent.init(jax.random.PRNGKey(seed)), update=agent.update, total_steps=steps,
+                       batch_size=config.batch_size, updates_per_dispatch=upd, checkpoint_every=checkpoint_every,
+                       log_every=log_every, seed=seed, resume=resume, force=force, progress=progress,
+                       stop_after=stop_after,
+                       extra_config={"seed": seed, "steps": steps, "dataset_hash": dataset.content_hash(),
+                                     "updates_per_dispatch": upd})
+    if not res["done"]:
+        return {k: v for k, v in res.items() if k != "state"}
+    state = res["state"]
+    params = {"noise": state.noise, "q": state.q, "v": state.v}
+    guidance = fit_guidance(agent, params, dataset, jax.random.fold_in(jax.random.PRNGKey(seed), 2))
+    out = Path(out)
+    guidance.save(out / "guidance.npz")
+    header = {"kind": KIND, "env_id": env_id, "obs_dim": obs_dim, "action_dim": action_dim,
+              "action_low": np.broadcast_to(dataset.metadata.get("action_low", -1.0), (action_dim,)).tolist(),
+              "action_high": np.broadcast_to(dataset.metadata.get("action_high", 1.0), (action_dim,)).tolist(),
+              "config": asdict(config), "trained_steps": res["step"], "seed": seed,
+              "dataset_hash": dataset.content_hash(), "dataset_path": dataset_path,
+              "guidance": guidance.summary(), "provenance": provenance()}
+    save_params(out, "agent", jax.device_get(params), header)
+    return {k: v for k, v in res.items() if k != "state"} | {"guidance": guidance.summary()}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Acting
+
+
+def guidance_weight(var: jax.Array, beta: jax.Array, signal_variance: float, mode: str) -> jax.Array:
+    """Sigma_theta Sigma_omega^-1 with Sigma_omega clamped to >= Sigma_theta: (batch,) in (0, 1]."""
+    w = beta / jnp.maximum(var, beta)
+    if mode == "confidence":
+        w = w * jnp.clip(1.0 - var / signal_variance, 0.0, 1.0)
+    return w
+
+
+class GPDPPolicy:
+    """A trained GPDP agent as a batched policy: `act(obs (batch, obs_dim)) -> actions (batch, action_dim)`.
+
+    With `guidance=False` it is the plain diffusion policy (the ablation).
+    """
+
+    def __init__(self, agent: GPDP, params: dict, guidance: Guidance | None, low, high, seed: int = 0,
+                 guidance_mode: str | None = None):
+        self.agent = agent
+        self.obs_dim, self.action_dim = agent.obs_dim, agent.action_dim
+        self.params = jax.tree_util.tree_map(jnp.asarray, params)
+        self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+        self.guided = guidance is not None
+        mode = guidance_mode or agent.config.guidance_mode
+        if mode not in GUIDANCE_MODES:
+            raise GPDPError(f"unknown guidance mode {mode!r}; choose one of {', '.join(GUIDANCE_MODES)}")
+        self.guidance_mode = mode
+        schedule = agent.schedule
+        if guidance is not None:
+            gp = guidance.gp
+            ls = np.broadcast_to(np.asarray(gp.hyper.lengthscale, np.float64), (self.obs_dim,))
+            # fold standardisation and lengthscale into one input scaling: z = (s - mean) / (std * l)
+            scale = 1.0 / (guidance.state_std * ls)
+            xz = gp.x / ls  # gp.x is already standardised
+            g = {"x": jnp.asarray(xz, jnp.float32), "x_sq": jnp.asarray(np.sum(xz**2, 1), jnp.float32),
+                 "mean": jnp.asarray(guidance.state_mean, jnp.float32), "scale": jnp.asarray(scale, jnp.float32),
+                 "alpha": jnp.asarray(gp.alpha, jnp.float32), "w_t": jnp.asarray(gp.chol_inv.T, jnp.float32)}
+            self.gp_arrays = g
+            sp2 = float(gp.hyper.signal_variance)
+        else:
+            self.gp_arrays = None
+            sp2 = 1.0
+
+        def gp_predict(g, obs):
+            z = (obs - g["mean"]) * g["scale"]
+            d2 = jnp.maximum(jnp.sum(z * z, 1)[:, None] + g["x_sq"][None] - 2.0 * z @ g["x"].T, 0.0)
+            k = sp2 * jnp.exp(-0.5 * d2)  # (batch, n)
+            mu = k @ g["alpha"]
+            v = k @ g["w_t"]
+            var = jnp.maximum(sp2 - jnp.sum(v * v, axis=1), 0.0)
+            return mu, var
+
+        def act(params, g, obs, key):
+            eps_fn = agent.eps_fn(params["noise"])
+            if g is None:
+                return sample(eps_fn, schedule, obs, key, agent.action_dim)
+            mu_w, var = gp_predict(g, obs)
+
+            def guide(mu, step):  # eq. 6: -Sigma_theta Sigma_omega^-1 (mu_theta - mu_omega)
+                w = guidance_weight(var, schedule.betas[step], sp2, mode)
+                return -w[:, None] * (mu - mu_w)
+
+            return sample(eps_fn, schedule, obs, key, agent.action_dim, guidance=guide)
+
+        self._act = jax.jit(act)
+        self._gp_predict = jax.jit(gp_predict)
+        self.seed(seed)
+
+    def seed(self, seed: int) -> None:
+        self._key = jax.random.PRNGKey(seed)
+        self._t = 0
+
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        obs = jnp.asarray(observations, jnp.float32)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise GPDPError(f"GPDP policy expects observations of shape (batch, {self.obs_dim}), "
+                            f"got {tuple(obs.shape)}")
+        a = self._act(self.params, self.gp_arrays if self.guided else None, obs,
+                      jax.random.fold_in(self._key, self._t))
+        self._t += 1
+        a = np.asarray(a)
+        return self.low + (a + 1.0) * 0.5 * (self.high - self.low)
+
+    def gp_posterior(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """GP mean (batch, action_dim) and variance (batch,) at these states, as the policy sees them."""
+        if not self.guided:
+            raise GPDPError("this policy has no guidance")
+        mu, var = self._gp_predict(self.gp_arrays, jnp.asarray(observations, jnp.float32))
+        return np.asarray(mu), np.asarray(var)
+
+    @classmethod
+    def load(cls, path: str | Path, guidance: bool = True, seed: int = 0, guidance_mode: str | None = None):
+        path = Path(path)
+        params, meta = load_params(path, "agent", kind=KIND)
+        config = GPDPConfig.from_dict(meta["config"])
+        agent = GPDP(config, meta["obs_dim"], meta["action_dim"])
+        _check_params(agent, params, path)
+        g = Guidance.load(path / "guidance.npz") if guidance else None
+        return cls(agent, params, g, meta["action_low"], meta["action_high"], seed, guidance_mode)
+
+
+def _check_params(agent: GPDP, params: dict, path: Path) -> None:
+    """Fail with a message naming the difference if params do not fit the agent's networks."""
+    template = jax.eval_shape(agent.init, jax.random.PRNGKey(0))
+    expected = {"noise": template.noise, "q": template.q, "v": template.v}
+    got_shapes = jax.tree_util.tree_map(lambda x: tuple(np.shape(x)), params)
+    exp_shapes = jax.tree_util.tree_map(lambda x: tuple(x.shape), expected)
+    if got_shapes != exp_shapes:
+        flat_g = dict(jax.tree_util.tree_flatten_with_path(got_shapes, is_leaf=lambda x: isinstance(x, tuple))[0])
+        flat_e = dict(jax.tree_util.tree_flatten_with_path(exp_shapes, is_leaf=lambda x: isinstance(x, tuple))[0])
+        diffs = [f"{jax.tree_util.keystr(k)}: checkpoint {flat_g.get(k)} vs config {v}"
+                 for k, v in flat_e.items() if flat_g.get(k) != v][:3]
+        raise CheckpointError(f"checkpoint {path} does not match its configuration: {'; '.join(diffs)}")

@@ -1,0 +1,78 @@
+"""Implicit Q-Learning critic (Kostrikov et al. 2022) as pure functions (paper eqs. 13-14).
+
+    L_V(psi) = E[ L2^tau( min_k Qhat_k(s, a) - V_psi(s) ) ],  L2^tau(u) = |tau - 1(u < 0)| u^2   (eq. 14)
+    L_Q(phi) = E[ (r + gamma (1 - terminated) V_psi(s') - Q_phi(s, a))^2 ]  for each twin Q    (eq. 13)
+
+with Qhat a Polyak-averaged copy of Q. The terminal mask is applied (the public code omitted it), and
+time-limit truncation is not termination.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+from gpdp.nets import MLP, activation
+
+
+def expectile_loss(diff: jax.Array, expectile: float) -> jax.Array:
+    """Mean of |tau - 1(u < 0)| u^2 over u = diff (eq. 14); at tau = 0.5 it is half the MSE."""
+    weight = jnp.where(diff < 0, 1.0 - expectile, expectile)
+    return jnp.mean(weight * diff**2)
+
+
+class ValueNet(nn.Module):
+    """V(s): (batch, obs_dim) -> (batch,)."""
+
+    hidden: tuple[int, ...] = (256, 256, 256)
+    activation: str = "mish"
+
+    @nn.compact
+    def __call__(self, obs):
+        return MLP(self.hidden, 1, self.activation)(obs)[..., 0]
+
+
+class TwinQ(nn.Module):
+    """Two Q networks: (obs, action) -> (2, batch). Two plain MLPs (measured as fast as an nn.vmap
+    ensemble on CPU, and simpler to read)."""
+
+    hidden: tuple[int, ...] = (256, 256, 256)
+    activation: str = "mish"
+
+    @nn.compact
+    def __call__(self, obs, action):
+        activation(self.activation)  # validate the name early
+        x = jnp.concatenate([obs, action], axis=-1)
+        return jnp.stack([MLP(self.hidden, 1, self.activation, name=f"q{k}")(x)[..., 0] for k in range(2)])
+
+
+class CriticParams(NamedTuple):
+    q: dict
+    target_q: dict
+    v: dict
+
+
+def value_loss(v_params, q_net: TwinQ, v_net: ValueNet, target_q_params, obs, actions, expectile: float):
+    q = q_net.apply({"params": target_q_params}, obs, actions).min(axis=0)
+    v = v_net.apply({"params": v_params}, obs)
+    return expectile_loss(jax.lax.stop_gradient(q) - v, expectile), v
+
+
+def q_loss(q_params, q_net: TwinQ, obs, actions, target: jax.Array):
+    q = q_net.apply({"params": q_params}, obs, actions)
+    return jnp.mean(jnp.sum((q - target[None]) ** 2, axis=0)), q
+
+
+def bellman_target(v_net: ValueNet, v_params, rewards, next_obs, terminations, discount: float) -> jax.Array:
+    """r + gamma (1 - terminated) V(s'), eq. 13's Q-bar (no gradient)."""
+    v_next = v_net.apply({"params": v_params}, next_obs)
+    return jax.lax.stop_gradient(rewards + discount * (1.0 - terminations) * v_next)
+
+
+def soft_update(target, online, rate: float):
+    """target <- rate * online + (1 - rate) * target."""
+    return optax.incremental_update(online, target, rate)

@@ -1,0 +1,187 @@
+"""The offline training loop shared by GPDP and Diffusion-QL.
+
+- the dataset lives on the device; batches are sampled inside the jitted update from
+  `fold_in(root_key, step)`, so a run is a pure function of (dataset, config, seed) and a resumed run
+  draws exactly the batches an uninterrupted one would;
+- `updates_per_dispatch` updates run per call through `lax.scan`;
+- every `checkpoint_every` updates (and on Ctrl-C / SIGTERM, at the last finished dispatch) the whole
+  train state goes to `state.msgpack` + `loop.json` atomically; `--resume` continues from there;
+- a non-finite loss stops training with a message naming the loss and the step, and the last good
+  checkpoint is kept.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, params_hash, read_json, tree_from_bytes, tree_to_bytes
+from gpdp.data import OfflineDataset
+from gpdp.errors import CheckpointError, GPDPError
+
+
+class DeviceData(NamedTuple):
+    observations: jax.Array  # (n, obs_dim)
+    actions: jax.Array  # (n, action_dim), normalised to [-1, 1]
+    rewards: jax.Array  # (n,)
+    next_observations: jax.Array  # (n, obs_dim)
+    terminations: jax.Array  # (n,) float 0/1
+
+
+class Batch(NamedTuple):
+    observations: jax.Array
+    actions: jax.Array
+    rewards: jax.Array
+    next_observations: jax.Array
+    terminations: jax.Array
+
+
+def normalise_actions(actions: np.ndarray, low, high) -> np.ndarray:
+    low = np.asarray(low, np.float32)
+    high = np.asarray(high, np.float32)
+    return np.clip(2.0 * (actions - low) / (high - low) - 1.0, -1.0, 1.0).astype(np.float32)
+
+
+def device_data(ds: OfflineDataset) -> DeviceData:
+    low = ds.metadata.get("action_low", -1.0)
+    high = ds.metadata.get("action_high", 1.0)
+    return DeviceData(jnp.asarray(ds.observations, jnp.float32),
+                      jnp.asarray(normalise_actions(ds.actions, low, high)),
+                      jnp.asarray(ds.rewards, jnp.float32), jnp.asarray(ds.next_observations, jnp.float32),
+                      jnp.asarray(ds.terminations, jnp.float32))
+
+
+def sample_batch(data: DeviceData, key, batch_size: int) -> Batch:
+    idx = jax.random.randint(key, (batch_size,), 0, data.rewards.shape[0])
+    return Batch(*(x[idx] for x in data))
+
+
+def make_chunk_fn(update: Callable, batch_size: int, num_updates: int):
+    """jit(state, data, root_key, start_step) -> (state, stacked metrics (num_updates, ...))."""
+
+    def chunk(state, data, root_key, start):
+        def body(st, step):
+            key = jax.random.fold_in(root_key, step)
+            k_batch, k_update = jax.random.split(key)
+            st, metrics = update(st, sample_batch(data, k_batch, batch_size), k_update)
+            return st, metrics
+
+        return jax.lax.scan(body, state, start + jnp.arange(num_updates, dtype=jnp.uint32))
+
+    return jax.jit(chunk, donate_argnums=(0,))
+
+
+def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_state, update: Callable,
+                 total_steps: int, batch_size: int, updates_per_dispatch: int, checkpoint_every: int,
+                 log_every: int, seed: int, resume: bool, force: bool, progress: bool | None,
+                 stop_after: int | None = None, extra_config: dict | None = None) -> dict[str, Any]:
+    """Train `init_state` with `update(state, batch, key) -> (state, metrics)` for `total_steps` updates."""
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    if checkpoint_every % updates_per_dispatch or log_every % updates_per_dispatch:
+        raise GPDPError("checkpoint_every and log_every must be multiples of updates_per_dispatch")
+    config_dict = {**asdict(config), **(extra_config or {})}
+    config_dict = json.loads(json.dumps(config_dict))
+    loop_file = out / "loop.json"
+    if out.exists() and any(out.iterdir()) and not resume and not force:
+        raise GPDPError(f"{out} already holds a run; pass --resume to continue it or --force to start over")
+    out.mkdir(parents=True, exist_ok=True)
+
+    state = init_state
+    step = 0
+    if resume and loop_file.exists():
+        saved = read_json(out / "config.json", "run config")
+        diff = {k: (saved.get(k), v) for k, v in config_dict.items()
+                if k not in ("total_steps", "steps") and saved.get(k) != v}
+        if diff:
+            raise CheckpointError(f"cannot resume {out}: configuration differs (saved, requested): {diff}")
+        meta = read_json(loop_file, "loop state")
+        restored = tree_from_bytes((out / "state.msgpack").read_bytes(), out / "state.msgpack")
+        try:
+            state = serialization.from_state_dict(state, jax.tree_util.tree_map(jnp.asarray, restored))
+        except (ValueError, KeyError) as exc:
+            raise CheckpointError(f"cannot restore {out}/state.msgpack into a {name} agent: {exc}") from None
+        if params_hash(serialization.to_state_dict(state)) != meta["state_hash"]:
+            raise CheckpointError(f"{out}/state.msgpack does not match its loop.json (corrupt checkpoint?)")
+        step = int(meta["step"])
+    else:
+        atomic_write_json(out / "config.json", config_dict)
+        with open(out / "progress.csv", "w", newline="") as f:
+            f.write("")
+
+    def checkpoint(state, step):
+        sd = serialization.to_state_dict(jax.device_get(state))
+        atomic_write_bytes(out / "state.msgpack", tree_to_bytes(sd))
+        atomic_write_json(loop_file, {"step": step, "state_hash": params_hash(sd)})
+
+    data = device_data(dataset)
+    root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+    chunk = make_chunk_fn(update, batch_size, updates_per_dispatch)
+    interrupted = {"flag": False}
+
+    def _sigterm(signum, frame):
+        interrupted["flag"] = True
+
+    old = signal.signal(signal.SIGTERM, _sigterm)
+    progress_path = out / "progress.csv"
+    header_needed = progress_path.stat().st_size == 0 if progress_path.exists() else True
+    acc: dict[str, list] = {}
+    t0 = time.perf_counter()
+    t_mark, step_mark = t0, step
+    done_this_call = 0
+    bar = tqdm(total=total_steps, initial=step, desc=f"train {name}", unit="upd", smoothing=0.1,
+               disable=(None if progress is None else not progress))
+    try:
+        while step < total_steps:
+            if interrupted["flag"] or (stop_after is not None and done_this_call >= stop_after):
+                break
+            new_state, metrics = chunk(state, data, root_key, jnp.uint32(step))
+            metrics = jax.device_get(metrics)
+            for k, v in metrics.items():
+                bad = ~np.isfinite(v)
+                if bad.any():
+                    first = step + int(np.argmax(bad)) + 1
+                    raise GPDPError(f"{name}: loss {k} became non-finite at update {first}; training stopped, "
+                                    f"the last good checkpoint is kept in {out}")
+                acc.setdefault(k, []).append(float(np.mean(v)))
+            state = new_state
+            step += updates_per_dispatch
+            done_this_call += updates_per_dispatch
+            bar.update(updates_per_dispatch)
+            if step % log_every == 0 or step >= total_steps:
+                now = time.perf_counter()
+                row = {"step": step, **{k: float(np.mean(v)) for k, v in acc.items()},
+                       "updates_per_s": round((step - step_mark) / max(now - t_mark, 1e-9), 1),
+                       "elapsed_s": round(now - t0, 1)}
+                t_mark, step_mark = now, step
+                acc = {}
+                with open(progress_path, "a", newline="") as f:
+                    w = csv.DictWriter(f, fieldnames=list(row))
+                    if header_needed:
+                        w.writeheader()
+                        header_needed = False
+                    w.writerow(row)
+                bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k.endswith("loss")})
+            if step % checkpoint_every == 0 or step >= total_steps:
+                checkpoint(state, step)
+    except KeyboardInterrupt:
+        interrupted["flag"] = True
+    finally:
+        bar.close()
+        signal.signal(signal.SIGTERM, old)
+    if interrupted["flag"] and step < total_steps:
+        checkpoint(state, step)  # `state` is the result of the last finished dispatch: a clean point
+    return {"state": state, "step": step, "done": step >= total_steps, "interrupted": interrupted["flag"],
+            "elapsed_s": time.perf_counter() - t0, "steps_this_call": done_this_call}
