@@ -51,6 +51,20 @@ def _shift_from_args(args):
                                  num_steps=args.shift_steps, ignore_termination=not args.shift_keep_termination)
 
 
+def _add_train_options(q: argparse.ArgumentParser, default_out: str) -> None:
+    q.add_argument("--dataset", required=True, help="dataset .npz file or minari:DATASET_ID")
+    q.add_argument("--steps", type=_positive_int, default=2_000_000, help="gradient steps")
+    q.add_argument("--seed", type=int, default=0, help="training seed (networks, batches, guidance samples)")
+    q.add_argument("--out", type=Path, default=Path(default_out), help="run folder")
+    q.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    q.add_argument("--force", action="store_true", help="start over even if --out holds a run")
+    q.add_argument("--updates-per-dispatch", type=_positive_int, default=500,
+                   help="updates per jitted call (lax.scan)")
+    q.add_argument("--checkpoint-every", type=_positive_int, default=50_000, help="checkpoint every N updates")
+    q.add_argument("--log-every", type=_positive_int, default=5_000, help="write a progress.csv row every N updates")
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gpdp", description="Gaussian Process Diffusion Policy: offline RL robust to distribution shift.",
@@ -124,6 +138,36 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--format", choices=("npz", "minari"), default="npz", help="output format")
     q.add_argument("--force", action="store_true", help="overwrite the output if it exists")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    # train --------------------------------------------------------------------------------------------
+    from gpdp.agents.gpdp import GPDPConfig
+    from gpdp.config import add_config_options
+
+    p = sub.add_parser("train", help="train an offline agent (gpdp or dql) on a dataset")
+    tsub = p.add_subparsers(dest="agent", required=True, metavar="AGENT")
+    q = tsub.add_parser("gpdp", help="train GPDP: diffusion policy + IQL critic, then fit the GP guidance",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    _add_train_options(q, default_out="runs/gpdp")
+    q.add_argument("--refit-guidance", action="store_true",
+                   help="only refit the GP guidance of a finished run in --out (e.g. with other --gp-* options)")
+    add_config_options(q, GPDPConfig, title="GPDP hyper-parameters (paper defaults)")
+    try:
+        from gpdp.agents.diffusion_ql import DQLConfig
+    except ImportError:
+        DQLConfig = None
+    if DQLConfig is not None:
+        q = tsub.add_parser("dql", help="train the Diffusion-QL baseline (Wang et al. 2023)",
+                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        _add_train_options(q, default_out="runs/dql")
+        add_config_options(q, DQLConfig, title="Diffusion-QL hyper-parameters (Walker2d defaults)")
+
+    # bench --------------------------------------------------------------------------------------------
+    p = sub.add_parser("bench", help="measure update throughput, action latency and GP fit time",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="fewer repeats, skip the 5000-point GP fit (under a minute)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--only", type=lambda t: tuple(t.split(",")), default=(), metavar="KEY,KEY",
+                   help="measure only these keys")
 
     # info ---------------------------------------------------------------------------------------------
     p = sub.add_parser("info", help="summarise a checkpoint folder, with a hash of all its parameters")
@@ -217,6 +261,46 @@ def cmd_collect(args) -> int:
     raise GPDPError(f"unknown collect target {args.collect_command}")
 
 
+def cmd_train(args) -> int:
+    from gpdp.config import config_from_args
+
+    ds = _load_any_dataset(args.dataset)
+    env_id = ds.metadata.get("env_id")
+    if env_id:
+        from gpdp.envs import env_spec
+
+        es = env_spec(env_id)
+        ds.check_env(es.obs_dim, es.action_dim, env_id)
+    common = dict(steps=args.steps, seed=args.seed, resume=args.resume, force=args.force,
+                  progress=False if args.quiet else None, updates_per_dispatch=args.updates_per_dispatch,
+                  checkpoint_every=args.checkpoint_every, log_every=args.log_every, dataset_path=args.dataset)
+    if args.agent == "gpdp":
+        from gpdp.agents.gpdp import GPDPConfig, refit_guidance, train_gpdp
+
+        cfg = config_from_args(GPDPConfig, args)
+        if args.refit_guidance:
+            res = refit_guidance(args.out, ds, cfg, seed=args.seed)
+        else:
+            res = train_gpdp(cfg, ds, args.out, **common)
+    else:
+        from gpdp.agents.diffusion_ql import DQLConfig, train_dql
+
+        res = train_dql(config_from_args(DQLConfig, args), ds, args.out, **common)
+    print(json.dumps(res, default=str))
+    if res.get("interrupted") and not res.get("done", True):
+        print(f"interrupted at update {res['step']}; resume with --resume", file=sys.stderr)
+        return 130
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from gpdp.bench import format_bench, run_bench
+
+    res = run_bench(quick=args.quick, only=args.only)
+    print(json.dumps(res) if args.json else format_bench(res))
+    return 0
+
+
 def cmd_info(args) -> int:
     from gpdp.checkpoint import describe_checkpoint
 
@@ -228,7 +312,8 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"evaluate": cmd_evaluate, "dataset": cmd_dataset, "collect": cmd_collect, "info": cmd_info}
+    handlers = {"evaluate": cmd_evaluate, "dataset": cmd_dataset, "collect": cmd_collect, "info": cmd_info,
+                "train": cmd_train, "bench": cmd_bench}
     try:
         return handlers[args.command](args)
     except GPDPError as exc:

@@ -26,7 +26,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, params_hash, read_json, tree_from_bytes, tree_to_bytes
+from gpdp.checkpoint import (
+    atomic_write_bytes,
+    atomic_write_json,
+    params_hash,
+    read_json,
+    tree_from_bytes,
+    tree_to_bytes,
+)
 from gpdp.data import OfflineDataset
 from gpdp.errors import CheckpointError, GPDPError
 

@@ -322,6 +322,29 @@ def train_gpdp(config: GPDPConfig, dataset: OfflineDataset, out: str | Path, ste
     return {k: v for k, v in res.items() if k != "state"} | {"guidance": guidance.summary()}
 
 
+def refit_guidance(out: str | Path, dataset: OfflineDataset, config: GPDPConfig, seed: int = 0) -> dict:
+    """Refit the GP guidance of a finished run with (possibly) other guidance options; networks unchanged."""
+    out = Path(out)
+    params, meta = load_params(out, "agent", kind=KIND)
+    trained = GPDPConfig.from_dict(meta["config"])
+    net_fields = ("num_diffusion_steps", "schedule", "beta_min", "beta_max", "hidden", "activation", "time_embed_dim")
+    diff = {f: (getattr(trained, f), getattr(config, f)) for f in net_fields if getattr(trained, f) != getattr(config, f)}
+    if diff:
+        raise CheckpointError(f"--refit-guidance cannot change the networks: {diff} (trained, requested)")
+    if meta.get("dataset_hash") and meta["dataset_hash"] != dataset.content_hash():
+        raise CheckpointError(f"{out} was trained on dataset {meta['dataset_hash'][:12]}, not "
+                              f"{dataset.content_hash()[:12]}")
+    agent = GPDP(config, meta["obs_dim"], meta["action_dim"])
+    guidance = fit_guidance(agent, params, dataset, jax.random.fold_in(jax.random.PRNGKey(seed), 2))
+    guidance.save(out / "guidance.npz")
+    meta = {k: v for k, v in meta.items() if k not in ("format", "params_hash")}
+    meta["config"] = asdict(config)
+    meta["guidance"] = guidance.summary()
+    meta["provenance"] = provenance()
+    save_params(out, "agent", params, meta)
+    return {"guidance": guidance.summary()}
+
+
 # ---------------------------------------------------------------------------------------------------
 # Acting
 
@@ -332,6 +355,12 @@ def guidance_weight(var: jax.Array, beta: jax.Array, signal_variance: float, mod
     if mode == "confidence":
         w = w * jnp.clip(1.0 - var / signal_variance, 0.0, 1.0)
     return w
+
+
+def guidance_term(mu_theta: jax.Array, mu_omega: jax.Array, var: jax.Array, beta, signal_variance: float,
+                  mode: str = "eq6") -> jax.Array:
+    """Eq. 6's shift of the reverse mean: -Sigma_theta Sigma_omega^-1 (mu_theta - mu_omega), (batch, d)."""
+    return -guidance_weight(var, beta, signal_variance, mode)[:, None] * (mu_theta - mu_omega)
 
 
 class GPDPPolicy:
@@ -382,9 +411,8 @@ class GPDPPolicy:
                 return sample(eps_fn, schedule, obs, key, agent.action_dim)
             mu_w, var = gp_predict(g, obs)
 
-            def guide(mu, step):  # eq. 6: -Sigma_theta Sigma_omega^-1 (mu_theta - mu_omega)
-                w = guidance_weight(var, schedule.betas[step], sp2, mode)
-                return -w[:, None] * (mu - mu_w)
+            def guide(mu, step):
+                return guidance_term(mu, mu_w, var, schedule.betas[step], sp2, mode)
 
             return sample(eps_fn, schedule, obs, key, agent.action_dim, guidance=guide)
 

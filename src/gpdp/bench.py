@@ -1,0 +1,130 @@
+"""`gpdp bench`: throughput and latency of the hot paths, medians over repeats after compilation.
+
+Keys: gpdp_update_steps_per_s (batch 256, the paper's networks), gpdp_action_ms_1 / _10 (one guided
+action for 1 / 10 environments, numpy in and out, GP with 1000 points), gp_fit_s_1000 / gp_fit_s_5000
+(hyper-parameter fit + factorisation, 17-d states, 6 outputs), dql_update_steps_per_s.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _random_data(n: int, obs_dim: int = 17, act_dim: int = 6, seed: int = 0):
+    from gpdp.training import DeviceData
+
+    rng = np.random.default_rng(seed)
+    return DeviceData(jnp.asarray(rng.normal(size=(n, obs_dim)), jnp.float32),
+                      jnp.asarray(rng.uniform(-1, 1, (n, act_dim)), jnp.float32),
+                      jnp.asarray(rng.normal(size=n), jnp.float32), jnp.asarray(rng.normal(size=(n, obs_dim)), jnp.float32),
+                      jnp.zeros(n, jnp.float32))
+
+
+def update_steps_per_s(agent, batch_size: int, updates: int, repeats: int) -> float:
+    from gpdp.training import make_chunk_fn
+
+    data = _random_data(100_000)
+    chunk = make_chunk_fn(agent.update, batch_size, updates)
+    state = agent.init(jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(1)
+    state, m = chunk(state, data, key, jnp.uint32(0))  # compile
+    jax.block_until_ready(state)
+    box = {"state": state, "step": updates}
+
+    def run():
+        s, _ = chunk(box["state"], data, key, jnp.uint32(box["step"]))
+        jax.block_until_ready(s)
+        box["state"] = s
+        box["step"] += updates
+
+    return updates / _median_time(run, repeats)
+
+
+def gpdp_action_ms(num_envs: int, gp_points: int = 1000, calls: int = 200) -> float:
+    from gpdp.agents.gpdp import GPDP, GPDPConfig, GPDPPolicy, Guidance
+    from gpdp.gp import ExactGP, GPHyperparameters
+
+    rng = np.random.default_rng(0)
+    agent = GPDP(GPDPConfig(), 17, 6)
+    state = agent.init(jax.random.PRNGKey(0))
+    x = rng.normal(size=(gp_points, 17))
+    gp = ExactGP.from_hyperparameters(x, rng.uniform(-1, 1, (gp_points, 6)), GPHyperparameters(0.05, 1.0, 3.0))
+    g = Guidance(gp, np.zeros(17), np.ones(17), "altered", 0, 0.0, 0.0)
+    pol = GPDPPolicy(agent, {"noise": state.noise, "q": state.q, "v": state.v}, g, -np.ones(6), np.ones(6))
+    obs = rng.normal(size=(num_envs, 17))
+    pol.act(obs)
+    times = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        pol.act(obs)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def gp_fit_s(n: int, repeats: int) -> float:
+    from gpdp.gp import ExactGP
+
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=(n, 17))
+    w = rng.normal(size=(17, 6)) / 4
+    y = np.tanh(x @ w) + 0.05 * rng.normal(size=(n, 6))
+    return _median_time(lambda: ExactGP.fit(x, y), repeats)
+
+
+def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
+    from gpdp.agents.gpdp import GPDP, GPDPConfig
+
+    want = (lambda k: not only or k in only)
+    res: dict = {"quick": quick, "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+                                             "jax_backend": jax.default_backend(), "jax": jax.__version__}}
+    reps = 3 if quick else 7
+    if want("gpdp_update_steps_per_s"):
+        res["gpdp_update_steps_per_s"] = round(update_steps_per_s(GPDP(GPDPConfig(), 17, 6), 256,
+                                                                  100 if quick else 500, reps), 1)
+    if want("dql_update_steps_per_s"):
+        try:
+            from gpdp.agents.diffusion_ql import DQL, DQLConfig
+
+            res["dql_update_steps_per_s"] = round(update_steps_per_s(DQL(DQLConfig(), 17, 6), 256,
+                                                                     20 if quick else 100, reps), 1)
+        except ImportError:
+            pass
+    if want("gpdp_action_ms_1"):
+        res["gpdp_action_ms_1"] = round(gpdp_action_ms(1, calls=100 if quick else 500), 3)
+    if want("gpdp_action_ms_10"):
+        res["gpdp_action_ms_10"] = round(gpdp_action_ms(10, calls=100 if quick else 500), 3)
+    if want("gp_fit_s_1000"):
+        res["gp_fit_s_1000"] = round(gp_fit_s(1000, 1 if quick else 3), 2)
+    if want("gp_fit_s_5000"):
+        res["gp_fit_s_5000"] = None if quick else round(gp_fit_s(5000, 1), 1)
+    if "gpdp_update_steps_per_s" in res and "dql_update_steps_per_s" in res:
+        res["dql_to_gpdp_update_ratio"] = round(res["dql_update_steps_per_s"] / res["gpdp_update_steps_per_s"], 3)
+    return res
+
+
+def format_bench(res: dict) -> str:
+    lines = ["| metric | value |", "|---|---:|"]
+    for k, v in res.items():
+        if k in ("machine", "quick"):
+            continue
+        lines.append(f"| {k} | {'skipped (--quick)' if v is None else v} |")
+    m = res["machine"]
+    lines.append(f"\n{m['cpus']} CPUs, {m['processor']}, JAX {m['jax']} on {m['jax_backend']}"
+                 + (" (quick)" if res["quick"] else ""))
+    return "\n".join(lines)

@@ -1,0 +1,76 @@
+"""Build CLI options from frozen config dataclasses, with each field's docstring as its help."""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import textwrap
+import typing
+
+
+def field_docs(cls) -> dict[str, str]:
+    """The string literal after each field of a dataclass body (its attribute docstring)."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):
+        return {}
+    body = tree.body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:], strict=False):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str):
+                docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def _bool(text: str) -> bool:
+    t = text.lower()
+    if t in ("1", "true", "yes", "on"):
+        return True
+    if t in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
+
+
+def _tuple_of_int(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def add_config_options(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = (), title: str | None = None):
+    """Add --field-name for every field of `cls` (defaults from the dataclass, help from its docstrings)."""
+    group = parser.add_argument_group(title or f"{cls.__name__} options")
+    docs = field_docs(cls)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        hint = hints[f.name]
+        kwargs: dict = {"default": f.default, "help": docs.get(f.name, ""), "metavar": f.name.upper()}
+        if hint is bool:
+            kwargs["type"] = _bool
+            kwargs["metavar"] = "BOOL"
+        elif hint is int:
+            kwargs["type"] = int
+        elif hint is float:
+            kwargs["type"] = float
+        elif hint is str:
+            kwargs["type"] = str
+        elif typing.get_origin(hint) is tuple:
+            kwargs["type"] = _tuple_of_int
+            kwargs["metavar"] = "N,N,..."
+            kwargs["default"] = f.default
+        else:
+            continue
+        group.add_argument("--" + f.name.replace("_", "-"), dest=f"cfg_{f.name}", **kwargs)
+
+
+def config_from_args(cls, args: argparse.Namespace, **overrides):
+    values = {f.name: getattr(args, f"cfg_{f.name}") for f in dataclasses.fields(cls)
+              if hasattr(args, f"cfg_{f.name}")}
+    values.update(overrides)
+    return cls(**values)

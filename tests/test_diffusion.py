@@ -1,0 +1,59 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gpdp.diffusion import make_schedule, q_sample, reverse_mean, sample
+from gpdp.nets import mish
+
+
+def test_vp_schedule_matches_closed_form():
+    n, bmin, bmax = 5, 0.1, 10.0
+    s = make_schedule("vp", n, bmin, bmax)
+    alphas = [np.exp(-bmin / n - 0.5 * (bmax - bmin) * (2 * i - 1) / n**2) for i in range(1, n + 1)]
+    np.testing.assert_allclose(np.asarray(s.alphas), alphas, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(s.betas), 1 - np.array(alphas), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(s.alpha_bars), np.cumprod(alphas), rtol=1e-6)
+    assert 0.19 < float(s.betas[0]) < 0.2 and 0.83 < float(s.betas[-1]) < 0.84  # PROTOCOL.md: 0.2 .. 0.84
+
+
+def test_other_schedules_and_bad_name():
+    for name in ("linear", "cosine"):
+        s = make_schedule(name, 10)
+        assert np.all(np.diff(np.asarray(s.alpha_bars)) < 0) and np.all(np.asarray(s.betas) > 0)
+    with pytest.raises(ValueError, match="unknown schedule 'foo'; choose one of vp, linear, cosine"):
+        make_schedule("foo", 5)
+
+
+def test_mish_single_exponential_matches_definition():
+    x = jnp.linspace(-30, 30, 2001)
+    ref = np.asarray(x, np.float64) * np.tanh(np.log1p(np.exp(np.asarray(x, np.float64))))
+    np.testing.assert_allclose(np.asarray(mish(x)), ref, rtol=1e-5, atol=1e-6)
+    g = jax.grad(lambda v: mish(v).sum())(x)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_reverse_mean_inverts_noising_with_the_true_noise():
+    # with eps_theta = the true eps, mu_theta at step 1 (index 0) recovers a0 exactly: alpha_bar_1 = alpha_1
+    s = make_schedule("vp", 5)
+    a0 = jnp.array([[0.3, -0.5]])
+    eps = jnp.array([[0.7, 0.1]])
+    a1 = q_sample(s, a0, jnp.array([0]), eps)
+    np.testing.assert_allclose(np.asarray(reverse_mean(s, a1, 0, eps)), np.asarray(a0), rtol=1e-5)
+
+
+def test_sampler_shapes_clip_noise_and_guidance_hook():
+    s = make_schedule("vp", 5)
+    obs = jnp.zeros((4, 3))
+    zero = lambda o, a, t: jnp.zeros_like(a)
+    a = sample(zero, s, obs, jax.random.PRNGKey(0), 2)
+    assert a.shape == (4, 2) and np.all(np.abs(np.asarray(a)) <= 1.0)
+    steps_seen = []
+
+    def guide(mu, step):
+        steps_seen.append(step)
+        return 5.0 - mu  # pull hard toward 5 at every step
+
+    g = sample(zero, s, obs, jax.random.PRNGKey(0), 2, guidance=guide, clip=False)
+    assert steps_seen == [4, 3, 2, 1, 0]
+    np.testing.assert_allclose(np.asarray(g), 5.0, atol=1e-5)  # last step has no noise

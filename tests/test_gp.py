@@ -1,0 +1,95 @@
+import numpy as np
+import pytest
+
+from gpdp.gp import (
+    ExactGP,
+    GPError,
+    GPHyperparameters,
+    cholesky_with_jitter,
+    negative_log_marginal_likelihood,
+    se_kernel,
+)
+
+
+def _reference_posterior(x, y, xs, hp):
+    k = se_kernel(x, x, hp.signal_variance, hp.lengthscale) + hp.noise_variance * np.eye(len(x))
+    ks = se_kernel(xs, x, hp.signal_variance, hp.lengthscale)
+    mean = ks @ np.linalg.solve(k, y)
+    cov = se_kernel(xs, xs, hp.signal_variance, hp.lengthscale) - ks @ np.linalg.solve(k, ks.T)
+    return mean, np.diag(cov)
+
+
+def test_kernel_by_hand():
+    x1 = np.array([[0.0, 0.0]])
+    x2 = np.array([[1.0, 2.0]])
+    assert se_kernel(x1, x2, 2.0, 1.5)[0, 0] == pytest.approx(2.0 * np.exp(-5.0 / (2 * 1.5**2)))
+
+
+def test_posterior_matches_numpy_solve():
+    rng = np.random.default_rng(0)
+    x, y, xs = rng.normal(size=(20, 3)), rng.normal(size=(20, 2)), rng.normal(size=(7, 3))
+    hp = GPHyperparameters(0.05, 1.3, 0.8)
+    gp = ExactGP.from_hyperparameters(x, y, hp)
+    mean, var = gp.predict(xs)
+    ref_mean, ref_var = _reference_posterior(x, y, xs, hp)
+    np.testing.assert_allclose(mean, ref_mean, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(var, ref_var, rtol=1e-8, atol=1e-10)
+    # the NLL at these hyper-parameters equals eq. 10 computed directly, per output column
+    k = se_kernel(x, x, 1.3, 0.8) + 0.05 * np.eye(20)
+    ref_nll = sum(0.5 * y[:, j] @ np.linalg.solve(k, y[:, j]) + 0.5 * np.linalg.slogdet(k)[1]
+                  + 10 * np.log(2 * np.pi) for j in range(2))
+    assert gp.nll == pytest.approx(ref_nll, rel=1e-10)
+
+
+@pytest.mark.parametrize("ard", [False, True])
+def test_nll_gradient_matches_finite_differences(ard):
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=(15, 3)), rng.normal(size=(15, 2))
+    theta = np.log([0.1, 0.9] + ([0.7, 1.2, 2.0] if ard else [1.1]))
+    _, grad = negative_log_marginal_likelihood(theta, x, y, ard)
+    eps = 1e-6
+    fd = np.array([(negative_log_marginal_likelihood(theta + eps * e, x, y, ard, with_grad=False)
+                    - negative_log_marginal_likelihood(theta - eps * e, x, y, ard, with_grad=False)) / (2 * eps)
+                   for e in np.eye(len(theta))])
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6)
+
+
+def test_fit_recovers_known_hyperparameters_and_predicts_held_out():
+    rng = np.random.default_rng(2)
+    true = GPHyperparameters(noise_variance=0.01, signal_variance=1.0, lengthscale=1.5)
+    x = rng.uniform(-5, 5, size=(500, 2))
+    k = se_kernel(x, x, true.signal_variance, true.lengthscale) + 1e-9 * np.eye(500)
+    f = np.linalg.cholesky(k) @ rng.normal(size=(500, 3))
+    y = f + rng.normal(scale=0.1, size=f.shape)
+    train, test = slice(0, 400), slice(400, 500)
+    gp = ExactGP.fit(x[train], y[train])
+    hp = gp.hyper
+    # stated tolerances: lengthscale within 20 %, signal variance within a factor 2, noise within 40 %
+    assert hp.lengthscale == pytest.approx(1.5, rel=0.2)
+    assert 0.5 < hp.signal_variance < 2.0
+    assert hp.noise_variance == pytest.approx(0.01, rel=0.4)
+    mean, _ = gp.predict(x[test])
+    rmse = float(np.sqrt(np.mean((mean - f[test]) ** 2)))
+    assert rmse < 0.1  # held-out error against the noiseless function, below the noise level
+    # a fit beats the initial guess's likelihood
+    assert gp.nll < ExactGP.from_hyperparameters(x[train], y[train], GPHyperparameters(0.5, 0.2, 5.0)).nll
+
+
+def test_ard_finds_irrelevant_dimension():
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-3, 3, size=(200, 2))
+    y = np.sin(x[:, :1]) + 0.05 * rng.normal(size=(200, 1))
+    gp = ExactGP.fit(x, y, ard=True)
+    assert gp.hyper.lengthscale[1] > 5 * gp.hyper.lengthscale[0]
+
+
+def test_jitter_escalation_and_clear_failure():
+    x = np.zeros((5, 2))  # five identical inputs: singular without noise
+    k = se_kernel(x, x, 1.0, 1.0)
+    chol, jitter = cholesky_with_jitter(k)
+    assert jitter > 0 and np.all(np.isfinite(chol))
+    bad = -np.eye(3)
+    with pytest.raises(GPError, match="not positive definite even with jitter"):
+        cholesky_with_jitter(bad)
+    with pytest.raises(GPError, match="NaN or infinite"):
+        ExactGP.fit(np.array([[np.nan, 0.0]]), np.zeros((1, 1)))

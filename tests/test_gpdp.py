@@ -1,0 +1,185 @@
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import make_dataset
+
+from gpdp.agents.gpdp import (
+    GPDP,
+    GPDPConfig,
+    GPDPPolicy,
+    Guidance,
+    guidance_term,
+    train_gpdp,
+)
+from gpdp.errors import CheckpointError, GPDPError
+from gpdp.gp import ExactGP, GPHyperparameters
+from gpdp.iql import expectile_loss
+from gpdp.training import Batch
+
+TINY = GPDPConfig(hidden=(32, 32, 32), gp_points=50, num_action_samples=4, gp_max_iter=50)
+
+
+def test_expectile_is_half_mse_at_one_half_and_asymmetric():
+    u = jnp.array([-2.0, -0.5, 0.3, 1.5])
+    assert float(expectile_loss(u, 0.5)) == pytest.approx(0.5 * float(jnp.mean(u**2)))
+    ref = np.mean([0.3 * 4.0, 0.3 * 0.25, 0.7 * 0.09, 0.7 * 2.25])
+    assert float(expectile_loss(u, 0.7)) == pytest.approx(ref)
+
+
+def _batch(n=64, obs_dim=5, act_dim=3, seed=0):
+    rng = np.random.default_rng(seed)
+    return Batch(jnp.asarray(rng.normal(size=(n, obs_dim)), jnp.float32),
+                 jnp.asarray(rng.uniform(-1, 1, (n, act_dim)), jnp.float32), jnp.asarray(rng.normal(size=n), jnp.float32),
+                 jnp.asarray(rng.normal(size=(n, obs_dim)), jnp.float32),
+                 jnp.asarray(rng.random(n) < 0.2, jnp.float32))
+
+
+def test_one_update_moves_every_parameter_and_target_by_eta():
+    agent = GPDP(TINY, 5, 3)
+    s0 = agent.init(jax.random.PRNGKey(0))
+    snap = jax.device_get(s0)
+    s1, metrics = jax.jit(agent.update)(s0, _batch(), jax.random.PRNGKey(1))
+    for name in ("noise", "q", "v"):
+        for path, old in jax.tree_util.tree_flatten_with_path(getattr(snap, name))[0]:
+            new = dict(jax.tree_util.tree_flatten_with_path(getattr(s1, name))[0])[path]
+            assert not np.allclose(old, new), f"{name}{jax.tree_util.keystr(path)} did not move"
+    for old_t, new_q, new_t in zip(jax.tree_util.tree_leaves(snap.target_q), jax.tree_util.tree_leaves(s1.q),
+                                   jax.tree_util.tree_leaves(s1.target_q), strict=True):
+        np.testing.assert_allclose(new_t, old_t + 0.005 * (np.asarray(new_q) - old_t), rtol=1e-6, atol=1e-8)
+    assert set(metrics) >= {"eps_loss", "q_loss", "v_loss"}
+
+
+def test_bellman_target_masks_terminals():
+    from gpdp.iql import ValueNet, bellman_target
+
+    v = ValueNet((8,), "mish")
+    p = v.init(jax.random.PRNGKey(0), jnp.zeros((1, 2)))["params"]
+    nxt = jnp.ones((2, 2))
+    t = bellman_target(v, p, jnp.array([1.0, 1.0]), nxt, jnp.array([0.0, 1.0]), 0.99)
+    vn = v.apply({"params": p}, nxt)
+    assert float(t[1]) == pytest.approx(1.0)
+    assert float(t[0]) == pytest.approx(1.0 + 0.99 * float(vn[0]))
+
+
+def test_far_field_guidance_is_the_prior_limit_and_shrinks_with_signal_variance():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(30, 4))
+    y = rng.uniform(-1, 1, size=(30, 2))
+    far = np.full((1, 4), 1e3)
+    mu_theta = jnp.array([[0.4, -0.7]])
+    terms = []
+    for sp2 in (1.0, 4.0, 16.0):
+        gp = ExactGP.from_hyperparameters(x, y, GPHyperparameters(0.01, sp2, 1.0))
+        mu_w, var = gp.predict(far)
+        assert np.allclose(mu_w, 0.0, atol=1e-12) and var[0] == pytest.approx(sp2)
+        for beta in (0.2, 0.84):
+            term = guidance_term(mu_theta, jnp.asarray(mu_w, jnp.float32), jnp.asarray(var, jnp.float32), beta, sp2)
+            np.testing.assert_allclose(np.asarray(term), -beta / sp2 * np.asarray(mu_theta), atol=1e-6)
+        terms.append(float(jnp.linalg.norm(term)))
+    assert terms[0] > terms[1] > terms[2]
+    # the confidence mode makes the fall-back exact
+    conf = guidance_term(mu_theta, jnp.zeros((1, 2)), jnp.array([16.0]), 0.5, 16.0, "confidence")
+    np.testing.assert_allclose(np.asarray(conf), 0.0, atol=1e-7)
+
+
+def test_near_data_guidance_moves_mean_toward_gp_mean():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(30, 4))
+    y = rng.uniform(-1, 1, size=(30, 2))
+    gp = ExactGP.from_hyperparameters(x, y, GPHyperparameters(1e-4, 1.0, 1.0))
+    mu_w, var = gp.predict(x[:1])
+    assert var[0] < 0.01
+    mu_theta = jnp.array([[0.9, 0.9]])
+    term = guidance_term(mu_theta, jnp.asarray(mu_w, jnp.float32), jnp.asarray(var, jnp.float32), 0.3, 1.0)
+    guided = mu_theta + term
+    # with var clamped to beta the weight is 1: the guided mean lands on mu_omega, never beyond it
+    np.testing.assert_allclose(np.asarray(guided), mu_w, atol=1e-6)
+    term_half = guidance_term(mu_theta, jnp.asarray(mu_w, jnp.float32), jnp.array([0.6]), 0.3, 1.0)
+    d_before = np.linalg.norm(np.asarray(mu_theta) - mu_w)
+    d_after = np.linalg.norm(np.asarray(mu_theta + term_half) - mu_w)
+    assert d_after == pytest.approx(0.5 * d_before, rel=1e-5)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    ds = make_dataset(n_episodes=6, ep_len=40, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    out = tmp_path_factory.mktemp("gpdp") / "run"
+    t0 = time.perf_counter()
+    res = train_gpdp(TINY, ds, out, steps=400, updates_per_dispatch=100, log_every=200, checkpoint_every=200,
+                     progress=False)
+    return ds, out, res, time.perf_counter() - t0
+
+
+def test_tiny_end_to_end_under_a_minute(trained):
+    from gpdp.evaluate import evaluate
+
+    ds, out, res, elapsed = trained
+    assert res["done"] and res["guidance"]["points"] == 40
+    t0 = time.perf_counter()
+    pol = GPDPPolicy.load(out)
+    rec = evaluate(pol, "Walker2d-v5", "normal", episodes=2, seed=0, progress=False)
+    assert rec["episodes"][0]["length"] >= 1
+    assert elapsed + time.perf_counter() - t0 < 60
+    rows = (out / "progress.csv").read_text().splitlines()
+    assert rows[0].startswith("step,") and len(rows) == 3
+
+
+def test_same_seed_same_actions_save_load_and_bounds(trained):
+    _, out, _, _ = trained
+    obs = np.random.default_rng(0).normal(size=(10, 17)).astype(np.float32)
+    a = GPDPPolicy.load(out, seed=3)
+    b = GPDPPolicy.load(out, seed=3)
+    xa = a.act(obs)
+    np.testing.assert_array_equal(xa, b.act(obs))
+    assert np.all(np.abs(xa) <= 1.0)
+    assert not np.array_equal(xa, a.act(obs))  # a fresh draw at the next step
+    plain = GPDPPolicy.load(out, guidance=False, seed=3)
+    assert not np.array_equal(plain.act(obs), xa)
+    with pytest.raises(GPDPError, match="expects observations of shape"):
+        a.act(np.zeros((1, 3)))
+
+
+def test_gp_posterior_in_policy_matches_float64_gp(trained):
+    _, out, _, _ = trained
+    pol = GPDPPolicy.load(out)
+    g = Guidance.load(out / "guidance.npz")
+    states = g.gp.x[:5] * g.state_std + g.state_mean
+    mu, var = pol.gp_posterior(states)
+    ref_mu, ref_var = g.gp.predict(g.gp.x[:5])
+    np.testing.assert_allclose(mu, ref_mu, atol=2e-3)
+    np.testing.assert_allclose(var, ref_var, atol=2e-3)
+
+
+def test_checkpoint_config_mismatch_is_named(trained, tmp_path):
+    import json
+    import shutil
+
+    _, out, _, _ = trained
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    meta = json.loads((bad / "agent.json").read_text())
+    meta["config"]["hidden"] = [64, 64, 64]
+    (bad / "agent.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="does not match its configuration"):
+        GPDPPolicy.load(bad)
+    meta["format"] = 99
+    (bad / "agent.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="format 99"):
+        GPDPPolicy.load(bad)
+
+
+def test_resume_gives_identical_parameters(tmp_path):
+    from gpdp.checkpoint import describe_checkpoint
+
+    ds = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    kw = dict(steps=300, updates_per_dispatch=50, log_every=100, checkpoint_every=100, progress=False)
+    train_gpdp(TINY, ds, tmp_path / "a", **kw)
+    part = train_gpdp(TINY, ds, tmp_path / "b", stop_after=250, **kw)
+    assert not part["done"]
+    train_gpdp(TINY, ds, tmp_path / "b", resume=True, **kw)
+    ha = [x for x in describe_checkpoint(tmp_path / "a").splitlines() if x.startswith("params-hash:")]
+    hb = [x for x in describe_checkpoint(tmp_path / "b").splitlines() if x.startswith("params-hash:")]
+    assert ha == hb and ha
