@@ -1,0 +1,265 @@
+"""Diffusion-QL (Wang, Hunt, Zhou, ICLR 2023): the paper's D-QL baseline, on our diffusion code.
+
+Update order (one jitted function):
+  1. critic: twin Q toward r + gamma (1 - terminated) min(Q'_1, Q'_2)(s', a'), a' sampled from the EMA
+     actor through the whole reverse chain; gradient-norm clipping;
+  2. actor: L = L_eps (eq. 4 of the GPDP paper, behaviour cloning) - eta * Q_k(s, a_pi) / mean|Q_j(s, a_pi)|,
+     a_pi sampled through the whole N-step chain *with* gradients, (k, j) a random order of the twins
+     (as in the original), Q from the critic just updated; gradient-norm clipping;
+  3. EMA actor: every `ema_every` updates after `ema_start`, ema <- ema + (1 - ema_decay) (online - ema);
+  4. target critic: Polyak step with rate `target_update_rate`.
+
+Action selection (as in the original): `num_candidates` (50) samples from the EMA actor, scored by the
+target critic's min Q; picked by softmax(Q) sampling (the original) or argmax (`selection="argmax"`).
+Our reported numbers use softmax unless a results file says otherwise.
+
+Deviations from the original code, on purpose: the reverse process is the GPDP paper's eq. 3 sampler
+(shared with GPDP) rather than DDPM's posterior-mean form with x0 clipping; the schedule is the same VP
+discretisation. Gradient-norm clipping uses max-norm 5.0 for actor and critic, the original's setting for
+walker2d-medium-expert (`gn = 5.0`, its hyper-parameter table).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from gpdp.checkpoint import load_params, provenance, save_params
+from gpdp.data import OfflineDataset
+from gpdp.diffusion import SCHEDULES, NoiseNet, epsilon_loss, make_schedule, sample
+from gpdp.errors import CheckpointError, GPDPError
+from gpdp.iql import TwinQ, soft_update
+from gpdp.training import Batch, run_training
+
+KIND = "dql"
+SELECTIONS = ("softmax", "argmax")
+
+
+@dataclass(frozen=True)
+class DQLConfig:
+    """Diffusion-QL hyper-parameters (defaults: the original's walker2d-medium-expert settings)."""
+
+    num_diffusion_steps: int = 5
+    """N, reverse-process steps."""
+    schedule: str = "vp"
+    """Noise schedule: vp, linear or cosine."""
+    beta_min: float = 0.1
+    """VP schedule beta_min."""
+    beta_max: float = 10.0
+    """VP schedule beta_max."""
+    hidden: tuple[int, ...] = (256, 256, 256)
+    """Hidden widths of the noise network and both critics."""
+    activation: str = "mish"
+    """Activation of every network."""
+    time_embed_dim: int = 16
+    """Width of the diffusion-step embedding."""
+    learning_rate: float = 3e-4
+    """Adam learning rate (actor and critic)."""
+    batch_size: int = 256
+    """Mini-batch size."""
+    eta: float = 1.0
+    """Weight of the normalised Q term in the actor loss (1.0 for Walker2d)."""
+    discount: float = 0.99
+    """Discount gamma."""
+    target_update_rate: float = 0.005
+    """Polyak rate of the target critic."""
+    ema_decay: float = 0.995
+    """EMA decay of the target actor."""
+    ema_every: int = 5
+    """Update the EMA actor every this many updates."""
+    ema_start: int = 1000
+    """Copy the online actor into the EMA actor until this update."""
+    grad_norm: float = 5.0
+    """Max global gradient norm for actor and critic (original walker2d-medium-expert: 5.0); 0 disables."""
+    num_candidates: int = 50
+    """Candidate actions sampled per state when acting."""
+    selection: str = "softmax"
+    """How to pick among candidates: softmax (sample by softmax(Q), the original) or argmax."""
+
+    def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise GPDPError(f"unknown schedule {self.schedule!r}; choose one of {', '.join(SCHEDULES)}")
+        if self.selection not in SELECTIONS:
+            raise GPDPError(f"unknown selection {self.selection!r}; choose one of {', '.join(SELECTIONS)}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DQLConfig:
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise CheckpointError(f"checkpoint config has fields this gpdp does not know: {sorted(unknown)}")
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**d)
+
+
+@struct.dataclass
+class DQLState:
+    actor: Any
+    ema_actor: Any
+    q: Any
+    target_q: Any
+    actor_opt: Any
+    q_opt: Any
+    step: jax.Array
+
+
+class DQL:
+    def __init__(self, config: DQLConfig, obs_dim: int, action_dim: int):
+        self.config = config
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.noise_net = NoiseNet(action_dim, tuple(config.hidden), config.activation, config.time_embed_dim)
+        self.q_net = TwinQ(tuple(config.hidden), config.activation)
+        self.schedule = make_schedule(config.schedule, config.num_diffusion_steps, config.beta_min, config.beta_max)
+        clip = [optax.clip_by_global_norm(config.grad_norm)] if config.grad_norm > 0 else []
+        self.opt = optax.chain(*clip, optax.adam(config.learning_rate))
+
+    def init(self, key) -> DQLState:
+        k1, k2 = jax.random.split(key)
+        obs = jnp.zeros((1, self.obs_dim))
+        act = jnp.zeros((1, self.action_dim))
+        actor = self.noise_net.init(k1, obs, act, jnp.zeros((1,), jnp.int32))["params"]
+        q = self.q_net.init(k2, obs, act)["params"]
+        copy = lambda t: jax.tree_util.tree_map(jnp.copy, t)
+        return DQLState(actor=actor, ema_actor=copy(actor), q=q, target_q=copy(q), actor_opt=self.opt.init(actor),
+                        q_opt=self.opt.init(q), step=jnp.zeros((), jnp.int32))
+
+    def eps_fn(self, params):
+        return lambda obs, a, step: self.noise_net.apply({"params": params}, obs, a, step)
+
+    def sample_actions(self, params, obs, key):
+        return sample(self.eps_fn(params), self.schedule, obs, key, self.action_dim)
+
+    def update(self, state: DQLState, batch: Batch, key) -> tuple[DQLState, dict]:
+        cfg = self.config
+        k_next, k_bc, k_pi, k_coin = jax.random.split(key, 4)
+
+        # 1. critic
+        next_a = self.sample_actions(state.ema_actor, batch.next_observations, k_next)
+        target_q = self.q_net.apply({"params": state.target_q}, batch.next_observations, next_a).min(axis=0)
+        y = jax.lax.stop_gradient(batch.rewards + cfg.discount * (1.0 - batch.terminations) * target_q)
+
+        def critic_loss(p):
+            q = self.q_net.apply({"params": p}, batch.observations, batch.actions)
+            return jnp.mean(jnp.sum((q - y[None]) ** 2, axis=0)), q
+
+        (c_loss, q), g = jax.value_and_grad(critic_loss, has_aux=True)(state.q)
+        upd, q_opt = self.opt.update(g, state.q_opt, state.q)
+        q_params = optax.apply_updates(state.q, upd)
+
+        # 2. actor: BC + normalised Q through the whole sampling chain
+        coin = jax.random.bernoulli(k_coin)
+
+        def actor_loss(p):
+            bc = epsilon_loss(self.eps_fn(p), self.schedule, batch.observations, batch.actions, k_bc)
+            a_pi = self.sample_actions(p, batch.observations, k_pi)
+            q1, q2 = self.q_net.apply({"params": q_params}, batch.observations, a_pi)
+            qa, qb = jnp.where(coin, q1, q2), jnp.where(coin, q2, q1)
+            q_term = -qa.mean() / jax.lax.stop_gradient(jnp.abs(qb).mean())
+            return bc + cfg.eta * q_term, (bc, q_term)
+
+        (a_loss, (bc_loss, q_term)), g = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
+        upd, actor_opt = self.opt.update(g, state.actor_opt, state.actor)
+        actor = optax.apply_updates(state.actor, upd)
+
+        # 3. EMA actor: a copy until ema_start, then every ema_every updates
+        step = state.step + 1
+        ema_step = soft_update(state.ema_actor, actor, 1.0 - cfg.ema_decay)
+        do_ema = (step % cfg.ema_every) == 0
+        ema = jax.tree_util.tree_map(
+            lambda copy, e, old: jnp.where(step < cfg.ema_start, copy, jnp.where(do_ema, e, old)),
+            actor, ema_step, state.ema_actor)
+
+        # 4. target critic
+        target = soft_update(state.target_q, q_params, cfg.target_update_rate)
+        new = DQLState(actor=actor, ema_actor=ema, q=q_params, target_q=target, actor_opt=actor_opt, q_opt=q_opt,
+                       step=step)
+        return new, {"critic_loss": c_loss, "actor_loss": a_loss, "bc_loss": bc_loss, "q_loss": q_term,
+                     "q_mean": q.mean()}
+
+
+def train_dql(config: DQLConfig, dataset: OfflineDataset, out: str | Path, steps: int, seed: int = 0,
+              resume: bool = False, force: bool = False, progress: bool | None = None,
+              updates_per_dispatch: int = 100, checkpoint_every: int = 50_000, log_every: int = 5_000,
+              stop_after: int | None = None, dataset_path: str | None = None) -> dict:
+    obs_dim, action_dim = dataset.observations.shape[1], dataset.actions.shape[1]
+    agent = DQL(config, obs_dim, action_dim)
+    upd = min(updates_per_dispatch, steps)
+    log_every = max(upd, (log_every // upd) * upd)
+    checkpoint_every = max(upd, (checkpoint_every // upd) * upd)
+    res = run_training(name=KIND, config=config, out=Path(out), dataset=dataset,
+                       init_state=agent.init(jax.random.PRNGKey(seed)), update=agent.update, total_steps=steps,
+                       batch_size=config.batch_size, updates_per_dispatch=upd, checkpoint_every=checkpoint_every,
+                       log_every=log_every, seed=seed, resume=resume, force=force, progress=progress,
+                       stop_after=stop_after,
+                       extra_config={"seed": seed, "steps": steps, "dataset_hash": dataset.content_hash(),
+                                     "updates_per_dispatch": upd})
+    if not res["done"]:
+        return {k: v for k, v in res.items() if k != "state"}
+    state = res["state"]
+    header = {"kind": KIND, "env_id": dataset.metadata.get("env_id"), "obs_dim": obs_dim, "action_dim": action_dim,
+              "action_low": np.broadcast_to(dataset.metadata.get("action_low", -1.0), (action_dim,)).tolist(),
+              "action_high": np.broadcast_to(dataset.metadata.get("action_high", 1.0), (action_dim,)).tolist(),
+              "config": asdict(config), "trained_steps": res["step"], "seed": seed,
+              "dataset_hash": dataset.content_hash(), "dataset_path": dataset_path, "provenance": provenance()}
+    save_params(Path(out), "agent", jax.device_get({"ema_actor": state.ema_actor, "target_q": state.target_q}), header)
+    return {k: v for k, v in res.items() if k != "state"}
+
+
+class DQLPolicy:
+    """EMA actor + target critic: sample `num_candidates` actions per state, pick by softmax(Q) or argmax."""
+
+    def __init__(self, agent: DQL, params: dict, low, high, seed: int = 0, selection: str | None = None):
+        self.agent = agent
+        self.obs_dim, self.action_dim = agent.obs_dim, agent.action_dim
+        self.params = jax.tree_util.tree_map(jnp.asarray, params)
+        self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+        self.selection = selection or agent.config.selection
+        if self.selection not in SELECTIONS:
+            raise GPDPError(f"unknown selection {self.selection!r}; choose one of {', '.join(SELECTIONS)}")
+        m = agent.config.num_candidates
+        argmax = self.selection == "argmax"
+
+        def act(params, obs, key):
+            k_sample, k_pick = jax.random.split(key)
+            b = obs.shape[0]
+            rep = jnp.repeat(obs, m, axis=0)
+            acts = agent.sample_actions(params["ema_actor"], rep, k_sample)
+            q = agent.q_net.apply({"params": params["target_q"]}, rep, acts).min(axis=0).reshape(b, m)
+            idx = jnp.argmax(q, axis=1) if argmax else jax.random.categorical(k_pick, q, axis=1)
+            return acts.reshape(b, m, -1)[jnp.arange(b), idx]
+
+        self._act = jax.jit(act)
+        self.seed(seed)
+
+    def seed(self, seed: int) -> None:
+        self._key = jax.random.PRNGKey(seed)
+        self._t = 0
+
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        obs = jnp.asarray(observations, jnp.float32)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise GPDPError(f"D-QL policy expects observations of shape (batch, {self.obs_dim}), got {tuple(obs.shape)}")
+        a = np.asarray(self._act(self.params, obs, jax.random.fold_in(self._key, self._t)))
+        self._t += 1
+        return self.low + (a + 1.0) * 0.5 * (self.high - self.low)
+
+    @classmethod
+    def load(cls, path: str | Path, seed: int = 0, selection: str | None = None) -> DQLPolicy:
+        params, meta = load_params(path, "agent", kind=KIND)
+        agent = DQL(DQLConfig.from_dict(meta["config"]), meta["obs_dim"], meta["action_dim"])
+        template = jax.eval_shape(agent.init, jax.random.PRNGKey(0))
+        exp = jax.tree_util.tree_map(lambda x: tuple(x.shape), {"ema_actor": template.ema_actor,
+                                                                 "target_q": template.target_q})
+        got = jax.tree_util.tree_map(lambda x: tuple(np.shape(x)), params)
+        if exp != got:
+            raise CheckpointError(f"checkpoint {path} does not match its configuration (network shapes differ)")
+        return cls(agent, params, meta["action_low"], meta["action_high"], seed, selection)
