@@ -169,6 +169,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", type=lambda t: tuple(t.split(",")), default=(), metavar="KEY,KEY",
                    help="measure only these keys")
 
+    # reproduce ----------------------------------------------------------------------------------------
+    p = sub.add_parser("reproduce", help="the paper's comparison end to end: dataset, agents, Table 1, figures",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       description="From the shipped SAC agent: generate the dataset, train GPDP and Diffusion-QL "
+                       "for each seed, evaluate every algorithm under both conditions, and write table.md, "
+                       "results.json and figures. Finished steps are reused; an interrupted run resumes.")
+    p.add_argument("--preset", default="quick", choices=("quick", "hours", "paper"),
+                   help="quick: ~10 min smoke scale; hours: 1e6 dataset, 300k/100k updates; paper: full protocol")
+    p.add_argument("--seeds", type=_int_list, default=None, metavar="S,S",
+                   help="training seeds (default: the preset's)")
+    p.add_argument("--env", default="Walker2d-v5", help="Gymnasium environment id")
+    p.add_argument("--behaviour", default=None,
+                   help="SAC behaviour agent: checkpoint folder (default: the agent shipped for --env)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: results/<env>-<preset>)")
+    p.add_argument("--force", action="store_true", help="delete --out and redo every step")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    # render -------------------------------------------------------------------------------------------
+    p = sub.add_parser("render", help="render one episode to a GIF or MP4 with the failure window marked",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--policy", required=True, help="KIND:PATH as for evaluate")
+    p.add_argument("--env", default="Walker2d-v5", help="Gymnasium environment id")
+    p.add_argument("--condition", choices=("normal", "shifted"), default="shifted", help="condition")
+    p.add_argument("--seed", type=int, default=0, help="run seed (episode 0 of evaluate with this seed)")
+    p.add_argument("--out", type=Path, default=Path("walker.gif"), help="output .gif or .mp4")
+    p.add_argument("--force", action="store_true", help="overwrite --out")
+    p.add_argument("--no-guidance", action="store_true", help="gpdp policies: without GP guidance")
+    p.add_argument("--every", type=_positive_int, default=2, help="keep every N-th frame")
+    p.add_argument("--width", type=_positive_int, default=320, help="frame width")
+    p.add_argument("--height", type=_positive_int, default=240, help="frame height")
+    p.add_argument("--max-steps", type=_positive_int, default=None, help="stop after this many steps")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_shift_options(p)
+
     # info ---------------------------------------------------------------------------------------------
     p = sub.add_parser("info", help="summarise a checkpoint folder, with a hash of all its parameters")
     p.add_argument("checkpoint", type=Path, help="checkpoint folder (a run folder or a shipped agent)")
@@ -301,6 +335,31 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    from gpdp.reproduce import preset_from_args, reproduce
+
+    preset = preset_from_args(args.preset, args.seeds)
+    out = args.out or Path("results") / f"{args.env.lower()}-{preset.name}"
+    res = reproduce(preset, out, env_id=args.env, behaviour=args.behaviour, force=args.force,
+                    progress=False if args.quiet else None)
+    print(f"wrote {res['table']} and {res['results']}")
+    return 0
+
+
+def cmd_render(args) -> int:
+    from gpdp.checkpoint import check_output
+    from gpdp.policies import load_policy
+    from gpdp.render import render_episode
+
+    check_output(args.out, args.force)
+    policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance)
+    res = render_episode(policy, args.env, args.condition, args.seed, args.out, shift=_shift_from_args(args),
+                         width=args.width, height=args.height, every=args.every, max_steps=args.max_steps,
+                         progress=False if args.quiet else None)
+    print(json.dumps(res))
+    return 0
+
+
 def cmd_info(args) -> int:
     from gpdp.checkpoint import describe_checkpoint
 
@@ -313,7 +372,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"evaluate": cmd_evaluate, "dataset": cmd_dataset, "collect": cmd_collect, "info": cmd_info,
-                "train": cmd_train, "bench": cmd_bench}
+                "train": cmd_train, "bench": cmd_bench, "reproduce": cmd_reproduce, "render": cmd_render}
     try:
         return handlers[args.command](args)
     except GPDPError as exc:

@@ -1,0 +1,80 @@
+"""`gpdp render`: one evaluation episode rendered offscreen to a GIF (or MP4), with the step counter and
+the actuator-failure window marked, so that one can watch the walker fall and get up again."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from gpdp.errors import GPDPError
+
+
+def _ensure_headless_gl() -> None:
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"
+
+
+def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, shift=None, width: int = 320,
+                   height: int = 240, every: int = 2, fps: int = 30, max_steps: int | None = None,
+                   progress: bool | None = None) -> dict:
+    _ensure_headless_gl()
+    import gymnasium as gym
+    from PIL import Image, ImageDraw
+    from tqdm.auto import tqdm
+
+    from gpdp.envs import ActuatorFailure, ActuatorFailureConfig
+    from gpdp.evaluate import episode_seed
+
+    suffix = out.suffix.lower()
+    if suffix not in (".gif", ".mp4"):
+        raise GPDPError(f"render output must end in .gif or .mp4, got {out.name!r}")
+    try:
+        env = gym.make(env_id, render_mode="rgb_array", width=width, height=height)
+    except Exception as exc:  # rendering back-ends fail in many ways
+        raise GPDPError(f"cannot create a rendering {env_id}: {exc}") from None
+    shift_cfg = (shift or ActuatorFailureConfig()) if condition == "shifted" else None
+    if shift_cfg is not None:
+        env = ActuatorFailure(env, shift_cfg)
+    if hasattr(policy, "seed"):
+        policy.seed(seed)
+    obs, _ = env.reset(seed=episode_seed(0, seed))
+    frames, total, t = [], 0.0, 0
+    horizon = max_steps or (env.spec.max_episode_steps if env.spec else 1000)
+    bar = tqdm(total=horizon, desc="render", unit="step", disable=(None if progress is None else not progress))
+    try:
+        while True:
+            a = np.asarray(policy.act(np.asarray(obs, np.float32)[None]))[0]
+            failing = shift_cfg is not None and shift_cfg.failed(t)
+            obs, r, term, trunc, _ = env.step(a)
+            total += float(r)
+            if t % every == 0:
+                img = Image.fromarray(env.render())
+                draw = ImageDraw.Draw(img)
+                draw.rectangle([0, 0, width, 18], fill=(0, 0, 0))
+                draw.text((4, 3), f"step {t:4d}  return {total:7.1f}", fill=(255, 255, 255))
+                if failing:
+                    draw.rectangle([0, height - 20, width, height], fill=(200, 0, 0))
+                    draw.text((4, height - 16), "ACTUATOR FAILURE: left leg off", fill=(255, 255, 255))
+                frames.append(np.asarray(img))
+            t += 1
+            bar.update(1)
+            if term or trunc or t >= horizon:
+                break
+    finally:
+        bar.close()
+        env.close()
+    import imageio.v2 as imageio
+
+    from gpdp.checkpoint import atomic_write
+
+    if suffix == ".gif":
+        atomic_write(out, lambda f: imageio.mimwrite(f, frames, format="GIF", duration=1000 * every / fps / 1000,
+                                                     loop=0))
+    else:
+        try:
+            atomic_write(out, lambda f: imageio.mimwrite(f, frames, format="FFMPEG", fps=fps // every))
+        except (ValueError, RuntimeError, ImportError) as exc:
+            raise GPDPError(f"MP4 needs imageio-ffmpeg (pip install imageio-ffmpeg): {exc}") from None
+    return {"steps": t, "return": total, "frames": len(frames), "out": str(out)}

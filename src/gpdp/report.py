@@ -1,0 +1,179 @@
+"""Statistics, the Table-1 layout and figures from evaluation records.
+
+Statistics beyond the paper (which trained one agent per algorithm):
+- `bootstrap_ci(x)`: percentile bootstrap 95 % interval of the mean of x (Efron & Tibshirani 1993);
+- `probability_of_improvement(x, y)`: P(X > Y) = 1/(n m) sum_ij [x_i > y_j] + 1/2 [x_i = y_j], the
+  Mann-Whitney form used by rliable (Agarwal et al. 2021) for one task, over training runs.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from gpdp.envs import ActuatorFailureConfig
+
+PAPER_TABLE1 = {  # PROTOCOL.md section 4 (Walker2d, 10 episodes)
+    "SAC-S": {"normal": (4580.59, 5170.57), "shifted": (1899.57, 2518.87)},
+    "SAC-D": {"normal": (5367.99, 5367.99), "shifted": (1982.94, 1982.94)},
+    "D-QL": {"normal": (5325.85, 5362.50), "shifted": (1763.53, 1893.16)},
+    "GPDP": {"normal": (5301.57, 5367.99), "shifted": (2357.63, 4225.14)},
+}
+ALGORITHMS = ("SAC-S", "SAC-D", "D-QL", "GPDP", "Diffusion (no guidance)")
+BASELINES = ("SAC-S", "SAC-D", "D-QL")
+
+
+def bootstrap_ci(x, level: float = 0.95, num_resamples: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap CI of the mean; a single value gives a zero-width interval."""
+    x = np.asarray(x, np.float64)
+    if x.size == 0:
+        raise ValueError("bootstrap_ci needs at least one value")
+    if x.size == 1:
+        return float(x[0]), float(x[0])
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, size=(num_resamples, x.size))].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
+    return float(lo), float(hi)
+
+
+def probability_of_improvement(x, y) -> float:
+    """P(X > Y) with ties counting one half, over all pairs (x_i, y_j)."""
+    x = np.asarray(x, np.float64)[:, None]
+    y = np.asarray(y, np.float64)[None, :]
+    if x.size == 0 or y.size == 0:
+        raise ValueError("probability_of_improvement needs values on both sides")
+    return float(np.mean((x > y) + 0.5 * (x == y)))
+
+
+def aggregate(runs: list[dict]) -> dict[str, Any]:
+    """runs: one condition record per training seed -> mean/CI across seeds, and pooled episode stats."""
+    avgs = [r["average"] for r in runs]
+    maxs = [r["maximum"] for r in runs]
+    episodes = [e["return"] for r in runs for e in r["episodes"]]
+    out = {"runs": len(runs), "run_averages": avgs, "run_maxima": maxs, "average": float(np.mean(avgs)),
+           "maximum": float(np.mean(maxs)), "best_episode": float(np.max(episodes)),
+           "std_over_episodes": float(np.std(episodes))}
+    if len(runs) >= 2:
+        out["ci95"] = bootstrap_ci(avgs)
+        out["ci_over"] = "training seeds"
+    else:
+        out["ci95"] = bootstrap_ci(episodes)
+        out["ci_over"] = "evaluation episodes (one training run)"
+    return out
+
+
+def claims(agg: dict[str, dict[str, dict]]) -> list[dict]:
+    """The paper's three claims, checked on the across-seed averages."""
+    out = []
+    g = agg.get("GPDP")
+    if not g:
+        return out
+    base = [b for b in BASELINES if b in agg]
+    if base and "shifted" in g:
+        best = max(agg[b]["shifted"]["average"] for b in base)
+        out.append({"claim": "(1) GPDP above every baseline's average under the shift",
+                    "holds": g["shifted"]["average"] > best,
+                    "detail": f"GPDP {g['shifted']['average']:.1f} vs best baseline {best:.1f}"})
+    if base and "normal" in g:
+        best_b = max(base, key=lambda b: agg[b]["normal"]["average"])
+        best = agg[best_b]["normal"]["average"]
+        out.append({"claim": "(2) GPDP within 5 % of the best baseline under normal conditions",
+                    "holds": g["normal"]["average"] >= 0.95 * best,
+                    "detail": f"GPDP {g['normal']['average']:.1f} vs {best_b} {best:.1f} "
+                              f"({100 * (g['normal']['average'] / best - 1):+.1f} %)"})
+    if "SAC-S" in agg and "normal" in g:
+        s = agg["SAC-S"]["normal"]["average"]
+        out.append({"claim": "(3) GPDP above SAC-S under normal conditions",
+                    "holds": g["normal"]["average"] > s,
+                    "detail": f"GPDP {g['normal']['average']:.1f} vs SAC-S {s:.1f}"})
+    return out
+
+
+def table1_markdown(agg: dict[str, dict[str, dict]], with_paper: bool = True) -> str:
+    algos = [a for a in ALGORITHMS if a in agg]
+    head = "| condition | statistic | " + " | ".join(algos) + " |"
+    lines = [head, "|---|---|" + "---:|" * len(algos)]
+    for cond, label in (("normal", "Normal"), ("shifted", "Distribution shift")):
+        for stat, idx in (("average", 0), ("maximum", 1)):
+            cells = []
+            for a in algos:
+                rec = agg[a].get(cond)
+                if rec is None:
+                    cells.append("")
+                    continue
+                cell = f"{rec[stat]:.1f}"
+                if stat == "average":
+                    lo, hi = rec["ci95"]
+                    cell += f" [{lo:.0f}, {hi:.0f}]"
+                if with_paper and a in PAPER_TABLE1:
+                    cell += f" ({PAPER_TABLE1[a][cond][idx]:.1f})"
+                cells.append(cell)
+            lines.append(f"| {label} | {stat} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def poi_markdown(agg_runs: dict[str, dict[str, list[float]]]) -> str:
+    lines = ["| condition | P(GPDP > SAC-S) | P(GPDP > SAC-D) | P(GPDP > D-QL) | P(GPDP > Diffusion) |",
+             "|---|---:|---:|---:|---:|"]
+    if "GPDP" not in agg_runs:
+        return ""
+    for cond in ("normal", "shifted"):
+        cells = []
+        for b in ("SAC-S", "SAC-D", "D-QL", "Diffusion (no guidance)"):
+            if b in agg_runs and cond in agg_runs[b] and cond in agg_runs["GPDP"]:
+                cells.append(f"{probability_of_improvement(agg_runs['GPDP'][cond], agg_runs[b][cond]):.2f}")
+            else:
+                cells.append("")
+        lines.append(f"| {cond} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_shifted_rewards(records: dict[str, dict], path, shift: ActuatorFailureConfig | None = None,
+                         episode: int = 0) -> None:
+    """Paper Fig. 1 (right): per-step reward of one shifted episode per algorithm, failure window shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shift = shift or ActuatorFailureConfig()
+    fig, ax = plt.subplots(figsize=(8, 3.6), dpi=120)
+    ax.axvspan(shift.first_step, shift.first_step + shift.num_steps, color="tab:red", alpha=0.15,
+               label=f"actuator failure (steps {shift.first_step}-{shift.first_step + shift.num_steps - 1})")
+    for name, rec in records.items():
+        ep = rec["episodes"][episode]
+        r = np.asarray(ep["rewards"])
+        ax.plot(np.arange(len(r)), r, lw=1.0, label=f"{name} (return {ep['return']:.0f})")
+    ax.set_xlabel("environment step")
+    ax.set_ylabel("reward")
+    first = next(iter(records.values()))
+    ax.set_title(f"Shifted condition, evaluation episode {episode} (reset seed {first['episodes'][episode]['seed']})")
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_return_distributions(per_algo: dict[str, dict[str, list[float]]], path) -> None:
+    """Returns of every evaluation episode, per algorithm and condition."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    algos = list(per_algo)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120, sharey=False)
+    for ax, cond in zip(axes, ("normal", "shifted"), strict=True):
+        data = [per_algo[a].get(cond, []) for a in algos]
+        ax.boxplot(data, showfliers=False)
+        rng = np.random.default_rng(0)
+        for i, d in enumerate(data, start=1):
+            ax.scatter(i + rng.uniform(-0.15, 0.15, len(d)), d, s=8, alpha=0.6)
+        ax.set_xticks(range(1, len(algos) + 1), [a.replace(" (no guidance)", "\n(no guidance)") for a in algos],
+                      fontsize=7)
+        ax.set_title(cond)
+        ax.set_ylabel("episode return")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

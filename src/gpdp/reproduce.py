@@ -1,0 +1,185 @@
+"""`gpdp reproduce`: from the shipped SAC agent to the paper's Table 1, figures and statistics.
+
+Steps, each skipped when its output exists (so an interrupted reproduce resumes; `--force` redoes all):
+  1. dataset: the medium-expert recipe from the shipped agent;
+  2. for every seed: train GPDP (+ fit guidance) and Diffusion-QL, resuming partial runs;
+  3. evaluate SAC-S, SAC-D (once: one behaviour agent), and per seed GPDP, Diffusion (no guidance) and
+     D-QL, under the normal and the shifted condition, with the protocol's episode seeds;
+  4. results.json (every episode), table.md (Table 1 layout with the paper's numbers), figures.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, provenance
+from gpdp.errors import GPDPError
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    description: str
+    dataset_size: int
+    gpdp_steps: int
+    dql_steps: int
+    seeds: tuple[int, ...]
+    episodes: int = 10
+    gp_points: int = 1000
+    hidden: tuple[int, ...] = (256, 256, 256)
+
+
+PRESETS = {
+    "quick": Preset("quick", "smoke-scale demonstration (about 10 minutes on 2 CPU cores); its numbers say the "
+                    "pipeline works, not how the algorithms compare", dataset_size=100_000, gpdp_steps=10_000,
+                    dql_steps=2_000, seeds=(0, 1)),
+    "hours": Preset("hours", "a few hours on 2 CPU cores: the full 1e6 dataset, 300k GPDP and 100k D-QL updates, "
+                    "one seed", dataset_size=1_000_000, gpdp_steps=300_000, dql_steps=100_000, seeds=(0,)),
+    "paper": Preset("paper", "the paper's protocol: 1e6 transitions, 2e6 gradient steps per agent",
+                    dataset_size=1_000_000, gpdp_steps=2_000_000, dql_steps=2_000_000, seeds=(0,)),
+}
+
+
+def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour: str | None = None,
+              force: bool = False, progress: bool | None = None, log=print) -> dict:
+    from gpdp.agents.diffusion_ql import DQLConfig, DQLPolicy, train_dql
+    from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy, train_gpdp
+    from gpdp.collect import collect_dataset, load_behaviour_policy
+    from gpdp.data import OfflineDataset
+    from gpdp.evaluate import evaluate
+    from gpdp.policies import resolve_sac_path
+    from gpdp.sac import SACPolicy
+
+    out = Path(out)
+    if force and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    behaviour = behaviour or env_id
+    sac_dir = resolve_sac_path(behaviour)
+    plan_file = out / "plan.json"
+    plan = {"preset": asdict(preset), "env_id": env_id, "behaviour": str(behaviour)}
+    if plan_file.exists():
+        old = json.loads(plan_file.read_text())
+        if old != json.loads(json.dumps(plan)):
+            raise GPDPError(f"{out} holds a reproduce run with another plan ({old['preset']['name']}); "
+                            "use another --out or --force")
+    else:
+        atomic_write_json(plan_file, plan)
+
+    # 1. dataset
+    ds_path = out / "dataset.npz"
+    if not ds_path.exists():
+        log(f"[1/4] collecting the dataset ({preset.dataset_size} transitions) from {sac_dir}")
+        ds = collect_dataset(load_behaviour_policy(str(sac_dir)), preset.dataset_size, seed=0, env_id=env_id,
+                             progress=progress)
+        ds.save(ds_path)
+    else:
+        log(f"[1/4] reusing {ds_path}")
+    ds = OfflineDataset.load(ds_path)
+
+    # 2. training
+    runs = out / "runs"
+    gcfg = GPDPConfig(gp_points=preset.gp_points, hidden=tuple(preset.hidden))
+    dcfg = DQLConfig(hidden=tuple(preset.hidden))
+    for seed in preset.seeds:
+        for name, steps, train, cfg in (("gpdp", preset.gpdp_steps, train_gpdp, gcfg),
+                                        ("dql", preset.dql_steps, train_dql, dcfg)):
+            d = runs / f"{name}-seed{seed}"
+            if (d / "agent.json").exists():
+                log(f"[2/4] reusing {d}")
+                continue
+            log(f"[2/4] training {name} seed {seed} for {steps} updates -> {d}")
+            res = train(cfg, ds, d, steps=steps, seed=seed, resume=(d / "loop.json").exists(), progress=progress,
+                        updates_per_dispatch=min(500 if name == "gpdp" else 100, steps),
+                        checkpoint_every=min(50_000, steps), log_every=min(5_000, steps), dataset_path=str(ds_path))
+            if not res.get("done"):
+                raise KeyboardInterrupt
+
+    # 3. evaluation
+    evals = out / "evals"
+    evals.mkdir(exist_ok=True)
+    policies = {"SAC-S": [(None, lambda s: SACPolicy.load(sac_dir, deterministic=False, seed=s))],
+                "SAC-D": [(None, lambda s: SACPolicy.load(sac_dir, deterministic=True, seed=s))]}
+    for seed in preset.seeds:
+        g = runs / f"gpdp-seed{seed}"
+        q = runs / f"dql-seed{seed}"
+        policies.setdefault("GPDP", []).append((seed, lambda s, g=g: GPDPPolicy.load(g, seed=s)))
+        policies.setdefault("Diffusion (no guidance)", []).append(
+            (seed, lambda s, g=g: GPDPPolicy.load(g, guidance=False, seed=s)))
+        policies.setdefault("D-QL", []).append((seed, lambda s, q=q: DQLPolicy.load(q, seed=s)))
+    records: dict[str, list[dict]] = {}
+    for algo, items in policies.items():
+        for seed, make in items:
+            tag = algo.split(" ")[0].lower() + ("" if seed is None else f"-seed{seed}")
+            f = evals / f"{tag}.json"
+            if f.exists():
+                rec = json.loads(f.read_text())
+            else:
+                log(f"[3/4] evaluating {algo}" + ("" if seed is None else f" (training seed {seed})"))
+                pol = make(0)
+                rec = {"algorithm": algo, "training_seed": seed,
+                       "conditions": {c: evaluate(pol, env_id, c, preset.episodes, seed=0, progress=progress)
+                                      for c in ("normal", "shifted")}}
+                atomic_write_json(f, rec)
+            records.setdefault(algo, []).append(rec)
+
+    # 4. report
+    log("[4/4] writing the table, statistics and figures")
+    summary = write_report(records, out, preset, env_id, time.perf_counter() - t_start)
+    return summary
+
+
+def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_id: str, elapsed: float) -> dict:
+    from gpdp.report import (
+        aggregate,
+        claims,
+        plot_return_distributions,
+        plot_shifted_rewards,
+        poi_markdown,
+        table1_markdown,
+    )
+
+    agg = {a: {c: aggregate([r["conditions"][c] for r in recs]) for c in ("normal", "shifted")}
+           for a, recs in records.items()}
+    run_avgs = {a: {c: [r["conditions"][c]["average"] for r in recs] for c in ("normal", "shifted")}
+                for a, recs in records.items()}
+    checked = claims(agg)
+    prov = provenance()
+    scale = (f"preset `{preset.name}`: {preset.dataset_size} transitions, GPDP {preset.gpdp_steps} and D-QL "
+             f"{preset.dql_steps} updates, training seeds {', '.join(map(str, preset.seeds))}, "
+             f"{preset.episodes} evaluation episodes per condition")
+    md = [f"# Walker2d reproduction ({preset.name})", "",
+          f"{preset.description}.", "", f"Scale: {scale}.", "",
+          f"Machine: {prov['machine']['cpus']} CPUs ({prov['machine']['processor']}); commit {prov['git_commit']}; "
+          f"wall time {elapsed / 60:.1f} min (this call; reused steps not counted).", "",
+          "Cells: ours [95 % bootstrap CI of the average] (paper). Average = mean over training seeds of the "
+          "per-seed 10-episode average; maximum = mean over seeds of the per-seed maximum. The SAC rows are "
+          "one behaviour agent, so their interval is over evaluation episodes.", "",
+          table1_markdown(agg), "", "Probability of improvement over training seeds (rliable's P(X > Y)):", "",
+          poi_markdown(run_avgs), "", "Claims of the paper at this scale:", ""]
+    for c in checked:
+        md.append(f"- {'HOLDS' if c['holds'] else 'DOES NOT HOLD'}: {c['claim']} ({c['detail']})")
+    md.append("")
+    atomic_write_bytes(out / "table.md", "\n".join(md).encode())
+    result = {"kind": "gpdp-reproduce", "preset": asdict(preset), "env_id": env_id, **prov,
+              "aggregate": agg, "claims": checked, "records": records}
+    atomic_write_json(out / "results.json", result)
+    first = {a: recs[0]["conditions"]["shifted"] for a, recs in records.items()}
+    plot_shifted_rewards(first, out / "fig_shifted_rewards.png")
+    per_algo = {a: {c: [e["return"] for r in recs for e in r["conditions"][c]["episodes"]]
+                    for c in ("normal", "shifted")} for a, recs in records.items()}
+    plot_return_distributions(per_algo, out / "fig_returns.png")
+    print("\n".join(md))
+    return {"table": str(out / "table.md"), "results": str(out / "results.json"), "claims": checked}
+
+
+def preset_from_args(name: str, seeds: tuple[int, ...] | None) -> Preset:
+    if name not in PRESETS:
+        raise GPDPError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    p = PRESETS[name]
+    return replace(p, seeds=tuple(seeds)) if seeds else p

@@ -1,0 +1,61 @@
+import json
+
+import numpy as np
+import pytest
+
+from gpdp.report import aggregate, bootstrap_ci, claims, probability_of_improvement, table1_markdown
+
+
+def test_probability_of_improvement_by_hand():
+    # pairs (1,2) (1,2) (2,2) (2,2) (3,2) (3,2): 0 + 0 + .5 + .5 + 1 + 1 = 3 of 6
+    assert probability_of_improvement([1, 2, 3], [2, 2]) == pytest.approx(0.5)
+    assert probability_of_improvement([3, 4], [1, 2]) == 1.0
+    assert probability_of_improvement([0], [5]) == 0.0
+    # 4 pairs: (5>1) (5>6 no) (7>1) (7>6) -> 3/4
+    assert probability_of_improvement([5, 7], [1, 6]) == pytest.approx(0.75)
+
+
+def test_bootstrap_ci_by_hand():
+    assert bootstrap_ci([3.0]) == (3.0, 3.0)
+    assert bootstrap_ci([2.0, 2.0, 2.0]) == (2.0, 2.0)
+    # two values 0 and 10: resampled means are 0, 5, 10 with probabilities 1/4, 1/2, 1/4
+    lo, hi = bootstrap_ci([0.0, 10.0])
+    assert (lo, hi) == (0.0, 10.0)
+    lo, hi = bootstrap_ci(np.arange(100.0))
+    assert lo < 49.5 < hi and hi - lo == pytest.approx(2 * 1.96 * np.std(np.arange(100.0)) / 10, rel=0.1)
+
+
+def _run(avg, mx, rets):
+    return {"average": avg, "maximum": mx, "episodes": [{"return": r} for r in rets]}
+
+
+def test_aggregate_and_claims_on_a_fixed_example():
+    agg = {"SAC-S": {"normal": aggregate([_run(100.0, 120.0, [80, 120])]),
+                     "shifted": aggregate([_run(50.0, 60.0, [40, 60])])},
+           "GPDP": {"normal": aggregate([_run(90.0, 100.0, [80, 100]), _run(110.0, 130.0, [90, 130])]),
+                    "shifted": aggregate([_run(70.0, 80.0, [60, 80]), _run(30.0, 40.0, [20, 40])])}}
+    g = agg["GPDP"]["normal"]
+    assert g["average"] == 100.0 and g["maximum"] == 115.0 and g["best_episode"] == 130.0
+    assert g["ci_over"] == "training seeds" and agg["SAC-S"]["normal"]["ci_over"].startswith("evaluation")
+    c = {x["claim"][:3]: x["holds"] for x in claims(agg)}
+    assert c == {"(1)": False, "(2)": True, "(3)": False}  # 50 vs 50; 100 >= 95; 100 is not above 100
+    md = table1_markdown(agg)
+    assert "(4580.6)" in md and "| Distribution shift | maximum |" in md
+
+
+@pytest.mark.slow
+def test_reproduce_end_to_end_tiny(tiny_sac_dir, tmp_path):
+    from gpdp.reproduce import Preset, reproduce
+
+    p = Preset("test", "tiny", dataset_size=1500, gpdp_steps=100, dql_steps=20, seeds=(0, 1), episodes=2,
+               gp_points=30, hidden=(16, 16, 16))
+    out = tmp_path / "rep"
+    res = reproduce(p, out, behaviour=str(tiny_sac_dir), progress=False, log=lambda *_: None)
+    for f in ("table.md", "results.json", "fig_shifted_rewards.png", "fig_returns.png", "dataset.npz"):
+        assert (out / f).exists(), f
+    rec = json.loads((out / "results.json").read_text())
+    assert set(rec["aggregate"]) == {"SAC-S", "SAC-D", "GPDP", "Diffusion (no guidance)", "D-QL"}
+    assert len(rec["records"]["GPDP"]) == 2 and len(res["claims"]) == 3
+    mtime = (out / "evals" / "gpdp-seed0.json").stat().st_mtime
+    reproduce(p, out, behaviour=str(tiny_sac_dir), progress=False, log=lambda *_: None)  # everything reused
+    assert (out / "evals" / "gpdp-seed0.json").stat().st_mtime == mtime
