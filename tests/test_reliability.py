@@ -1,0 +1,201 @@
+import errno
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import make_dataset
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from gpdp.checkpoint import atomic_write_bytes, atomic_write_json
+from gpdp.data import FIELDS, OfflineDataset
+from gpdp.errors import DatasetError, GPDPError
+
+# --- hostile datasets --------------------------------------------------------------------------------
+
+_DTYPES = [np.float32, np.float64, np.int64, np.int8, np.bool_, np.complex64, "U3", object]
+
+
+@st.composite
+def hostile_arrays(draw):
+    n = draw(st.integers(0, 12))
+    obs_dim = draw(st.integers(1, 3))
+    act_dim = draw(st.integers(1, 2))
+    shapes = {"observations": (n, obs_dim), "actions": (n, act_dim), "rewards": (n,),
+              "next_observations": (n, obs_dim), "terminations": (n,), "truncations": (n,)}
+    arrays = {}
+    for name, shape in shapes.items():
+        if draw(st.booleans()) and draw(st.integers(0, 9)) == 0:
+            continue  # a missing field now and then
+        shape = list(shape)
+        if draw(st.integers(0, 5)) == 0:
+            shape[0] = max(0, shape[0] + draw(st.integers(-2, 2)))  # ragged lengths
+        if draw(st.integers(0, 7)) == 0:
+            shape = shape[:1]  # wrong rank
+        kind = draw(st.sampled_from(["normal", "nan", "inf", "huge", "dtype", "dup"]))
+        base = np.random.default_rng(draw(st.integers(0, 2**16))).normal(size=shape)
+        if name in ("terminations", "truncations"):
+            base = np.random.default_rng(len(arrays)).random(size=shape) < 0.2
+        if kind == "nan" and base.size:
+            base = base.astype(np.float64)
+            base.flat[0] = np.nan
+        elif kind == "inf" and base.size:
+            base = base.astype(np.float64)
+            base.flat[-1] = -np.inf
+        elif kind == "huge":
+            base = base * 1e300
+        elif kind == "dup" and base.size:
+            base = np.broadcast_to(base[:1], base.shape).copy()
+        elif kind == "dtype":
+            dt = draw(st.sampled_from(_DTYPES))
+            try:
+                base = base.astype(dt)
+            except (TypeError, ValueError):
+                pass
+        arrays[name] = base
+    meta = {}
+    if draw(st.booleans()):
+        meta = {"action_low": [-1.0] * act_dim, "action_high": [1.0] * act_dim}
+    if draw(st.integers(0, 9)) == 0:
+        meta["schema_version"] = draw(st.sampled_from([2, "x", None, -1]))
+    return arrays, meta
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(hostile_arrays())
+def test_hostile_datasets_load_or_fail_with_our_error(tmp_path, case):
+    arrays, meta = case
+    path = tmp_path / "h.npz"
+    payload = {k: v for k, v in arrays.items() if v.dtype != object}
+    payload["__metadata__"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    np.savez(path, **payload)
+    try:
+        ds = OfflineDataset.load(path)
+    except DatasetError as exc:
+        assert str(exc) and "\n" not in str(exc)
+        return
+    # loaded: the result must be consistent
+    n = len(ds)
+    assert n > 0 and all(len(getattr(ds, f)) == n for f in FIELDS)
+    assert np.isfinite(ds.observations).all() and np.isfinite(ds.rewards).all()
+    assert ds.episode_ends[-1] == n and np.all(np.diff(ds.episode_ends) > 0)
+    assert np.isfinite(ds.episode_returns()).all() or np.abs(ds.rewards).max() > 1e300
+
+
+def test_no_terminal_and_zero_length_episodes():
+    ds = make_dataset(n_episodes=2, ep_len=3)
+    arr = ds.arrays()
+    arr["terminations"][:] = False
+    arr["truncations"][:] = False
+    one = OfflineDataset.from_arrays(arr, ds.metadata)
+    assert one.num_episodes == 1 and one.best_episode().stop == 6
+    arr["terminations"][:] = True  # every transition ends an episode: six one-step episodes, none empty
+    many = OfflineDataset.from_arrays(arr, ds.metadata)
+    assert many.num_episodes == 6 and np.all(many.episode_lengths() == 1)
+
+
+# --- atomic outputs -------------------------------------------------------------------------------------
+
+
+def test_full_disk_keeps_previous_output(tmp_path, monkeypatch):
+    target = tmp_path / "r.json"
+    atomic_write_json(target, {"v": 1})
+    import gpdp.checkpoint as ck
+
+    real_fsync = ck.os.fsync
+
+    def no_space(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(ck.os, "fsync", no_space)
+    with pytest.raises(GPDPError, match="No space left on device; the previous file is untouched"):
+        atomic_write_json(target, {"v": 2})
+    monkeypatch.setattr(ck.os, "fsync", real_fsync)
+    assert json.loads(target.read_text()) == {"v": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]  # no temporary file left behind
+
+
+def test_unwritable_destination_is_a_clear_error(tmp_path, capsys):
+    from gpdp.cli import main
+
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(GPDPError, match="cannot"):
+        atomic_write_bytes(blocker / "sub" / "out.bin", b"1")
+    code = main(["evaluate", "--episodes", "1", "--condition", "normal", "--out", str(blocker / "r.json"), "--quiet"])
+    assert code == 2 and "gpdp: error: cannot create output folder" in capsys.readouterr().err
+
+
+def test_interrupted_write_leaves_nothing(tmp_path):
+    from gpdp.checkpoint import atomic_write
+
+    def boom(f):
+        f.write(b"partial")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write(tmp_path / "x.bin", boom)
+    assert list(tmp_path.iterdir()) == []
+
+
+# --- training stops on NaN, keeping the last good checkpoint -----------------------------------------------
+
+
+def test_nan_loss_stops_training_with_name_and_step(tmp_path):
+    from dataclasses import dataclass
+
+    from gpdp.training import run_training
+
+    @dataclass(frozen=True)
+    class Cfg:
+        lr: float = 0.1
+
+    ds = make_dataset(n_episodes=2, ep_len=10)
+
+    def update(state, batch, key):
+        new = {"w": state["w"] + 1.0, "n": state["n"] + 1}
+        bad = jnp.where(new["n"] >= 25, jnp.nan, 0.0)
+        return new, {"fake_loss": bad + batch.rewards.mean() * 0.0}
+
+    kw = dict(name="toy", config=Cfg(), out=tmp_path / "run", dataset=ds, update=update, total_steps=50,
+              batch_size=4, updates_per_dispatch=10, checkpoint_every=10, log_every=10, seed=0, resume=False,
+              force=False, progress=False)
+    init = {"w": jnp.zeros(()), "n": jnp.zeros((), jnp.int32)}
+    with pytest.raises(GPDPError, match="loss fake_loss became non-finite at update 25"):
+        run_training(init_state=init, **kw)
+    loop = json.loads((tmp_path / "run" / "loop.json").read_text())
+    assert loop["step"] == 20  # the last good checkpoint is kept
+
+
+# --- GP numerics ------------------------------------------------------------------------------------------
+
+
+def test_guided_policy_survives_degenerate_gp_inputs():
+    from gpdp.agents.gpdp import GPDP, GPDPConfig, GPDPPolicy, fit_guidance
+
+    rng = np.random.default_rng(0)
+    n = 60
+    obs = np.tile(rng.normal(size=(1, 17)), (n, 1)).astype(np.float32)  # one state repeated: duplicates
+    obs[:, 5] = 3.0  # and a dimension with zero variance
+    obs[n // 2:] += 1e-7 * rng.normal(size=(n - n // 2, 17)).astype(np.float32)  # nearly identical states
+    term = np.zeros(n, bool)
+    term[-1] = True
+    ds = OfflineDataset.from_arrays(
+        {"observations": obs, "actions": rng.uniform(-1, 1, (n, 6)).astype(np.float32),
+         "rewards": np.ones(n, np.float32), "next_observations": obs, "terminations": term,
+         "truncations": np.zeros(n, bool)}, {"action_low": [-1] * 6, "action_high": [1] * 6})
+    for targets in ("altered", "dataset"):
+        cfg = GPDPConfig(hidden=(16, 16, 16), gp_points=n, num_action_samples=3, gp_max_iter=30, gp_targets=targets)
+        agent = GPDP(cfg, 17, 6)
+        s = agent.init(jax.random.PRNGKey(0))
+        params = {"noise": s.noise, "q": s.q, "v": s.v}
+        g = fit_guidance(agent, params, ds, jax.random.PRNGKey(1))
+        assert g.gp.hyper.noise_variance >= 1e-6 * 0.999  # bounded below
+        assert np.isfinite(g.gp.alpha).all() and np.isfinite(g.gp.chol_inv).all()
+        assert g.state_std[5] == 1.0  # the constant dimension is left unscaled, not divided by ~0
+        pol = GPDPPolicy(agent, params, g, -np.ones(6), np.ones(6))
+        probe = np.concatenate([obs[:3], obs[:3] + 1e4, np.zeros((2, 17), np.float32)])
+        a = pol.act(probe)
+        assert np.isfinite(a).all() and np.all(np.abs(a) <= 1.0)
