@@ -443,6 +443,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     t0 = time.perf_counter()
     t_mark, step_mark = t0, loop.step
     steps_this_call = 0
+    t_speed, step_speed = None, None
     bar = tqdm(total=config.total_steps, initial=loop.step, desc="sac", unit="step", smoothing=0.05,
                disable=(None if progress is None else not progress))
     try:
@@ -496,6 +497,8 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
                 next_checkpoint = (loop.step // config.checkpoint_every + 1) * config.checkpoint_every
                 checkpoint()
             bar.update(1)
+            if loop.step == config.warmup_steps + 1000:  # throughput clock starts after warm-up + compilation
+                t_speed, step_speed = time.perf_counter(), loop.step
             if interrupted["flag"] or (stop_after is not None and steps_this_call >= stop_after):
                 break
     except KeyboardInterrupt:
@@ -507,8 +510,10 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     if loop.step >= config.total_steps:
         checkpoint()
     done = loop.step >= config.total_steps
+    t_end = time.perf_counter()
+    speed = (loop.step - step_speed) / (t_end - t_speed) if step_speed is not None and loop.step > step_speed else None
     return {"step": loop.step, "done": done, "interrupted": interrupted["flag"],
-            "elapsed_s": time.perf_counter() - t0, "steps_this_call": steps_this_call}
+            "elapsed_s": t_end - t0, "steps_this_call": steps_this_call, "steps_per_s_after_warmup": speed}
 
 
 def save_policy(directory: Path, actor_params, config: SACConfig, obs_dim: int, action_dim: int,

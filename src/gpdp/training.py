@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -36,6 +37,16 @@ from gpdp.checkpoint import (
 )
 from gpdp.data import OfflineDataset
 from gpdp.errors import CheckpointError, GPDPError
+
+
+def resident_memory_mb() -> float | None:
+    """Current resident set size of this process (Linux /proc), in MiB; None where unavailable."""
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 class DeviceData(NamedTuple):
@@ -171,7 +182,7 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
                 now = time.perf_counter()
                 row = {"step": step, **{k: float(np.mean(v)) for k, v in acc.items()},
                        "updates_per_s": round((step - step_mark) / max(now - t_mark, 1e-9), 1),
-                       "elapsed_s": round(now - t0, 1)}
+                       "elapsed_s": round(now - t0, 1), "rss_mb": round(resident_memory_mb() or -1.0, 1)}
                 t_mark, step_mark = now, step
                 acc = {}
                 with open(progress_path, "a", newline="") as f:
