@@ -30,7 +30,8 @@ def test_mish_single_exponential_matches_definition():
     ref = np.asarray(x, np.float64) * np.tanh(np.log1p(np.exp(np.asarray(x, np.float64))))
     np.testing.assert_allclose(np.asarray(mish(x)), ref, rtol=1e-5, atol=1e-6)
     g = jax.grad(lambda v: mish(v).sum())(x)
-    assert np.all(np.isfinite(np.asarray(g)))
+    ref_g = jax.grad(lambda v: (v * jnp.tanh(jax.nn.softplus(v))).sum())(x)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(ref_g), rtol=1e-4, atol=1e-5)
 
 
 def test_reverse_mean_inverts_noising_with_the_true_noise():

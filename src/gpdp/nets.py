@@ -9,15 +9,29 @@ import jax
 import jax.numpy as jnp
 
 
+@jax.custom_jvp
 def mish(x: jax.Array) -> jax.Array:
     """Mish (Misra 2019), x tanh(softplus(x)), with a single exponential.
 
     With e = exp(x): tanh(log(1 + e)) = ((1 + e)^2 - 1) / ((1 + e)^2 + 1) = n / (n + 2), n = e (e + 2).
     For x > 20 the ratio is 1 to float32 precision, so x is returned there (and exp cannot overflow).
+    The derivative (below) reuses the same exponential instead of differentiating through it.
     """
     e = jnp.exp(jnp.minimum(x, 20.0))
     n = e * (e + 2.0)
     return jnp.where(x > 20.0, x, x * n / (n + 2.0))
+
+
+@mish.defjvp
+def _mish_jvp(primals, tangents):
+    # d/dx x tanh(sp(x)) = t + x (1 - t^2) sigmoid(x), t = tanh(softplus(x)) = n / (n + 2)
+    (x,), (dx,) = primals, tangents
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    t = n / (n + 2.0)
+    y = jnp.where(x > 20.0, x, x * t)
+    grad = jnp.where(x > 20.0, 1.0, t + x * (1.0 - t * t) * (e / (1.0 + e)))
+    return y, grad * dx
 
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
