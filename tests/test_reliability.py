@@ -199,3 +199,43 @@ def test_guided_policy_survives_degenerate_gp_inputs():
         probe = np.concatenate([obs[:3], obs[:3] + 1e4, np.zeros((2, 17), np.float32)])
         a = pol.act(probe)
         assert np.isfinite(a).all() and np.all(np.abs(a) <= 1.0)
+
+
+@pytest.mark.slow
+def test_kill_9_then_resume_is_bit_identical(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ds = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    data = ds.save(tmp_path / "d.npz")
+    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"}
+
+    def cmd(out, *extra):
+        return [sys.executable, "-m", "gpdp.cli", "train", "gpdp", "--dataset", str(data), "--steps", "3000",
+                "--updates-per-dispatch", "50", "--checkpoint-every", "100", "--log-every", "100",
+                "--hidden", "16,16,16", "--gp-points", "30", "--num-action-samples", "3", "--gp-max-iter", "20",
+                "--out", str(out), "--quiet", *extra]
+
+    subprocess.run(cmd(tmp_path / "a"), check=True, env=env, capture_output=True)
+    proc = subprocess.Popen(cmd(tmp_path / "b"), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    loop = tmp_path / "b" / "loop.json"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if loop.exists() and json.loads(loop.read_text())["step"] >= 300:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = json.loads(loop.read_text())["step"]
+    assert 300 <= killed_at < 3000
+    subprocess.run(cmd(tmp_path / "b", "--resume"), check=True, env=env, capture_output=True)
+
+    def hash_line(d):
+        out = subprocess.run([sys.executable, "-m", "gpdp.cli", "info", str(d)], check=True, env=env,
+                             capture_output=True, text=True).stdout
+        return [ln for ln in out.splitlines() if ln.startswith("params-hash:")]
+
+    assert hash_line(tmp_path / "a") == hash_line(tmp_path / "b") != []

@@ -89,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="write the JSON results record here")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--no-guidance", action="store_true", help="gpdp policies: act without GP guidance (ablation)")
+    p.add_argument("--guidance-mode", choices=("eq6", "confidence"), default=None,
+                   help="gpdp policies: override the trained guidance mode (eq6: the paper; confidence: weight by "
+                   "1 - var/sigma_p^2 so the fall-back far from the data is exact)")
     p.add_argument("--dql-selection", choices=("softmax", "argmax"), default=None,
                    help="dql policies: pick among the sampled candidates by softmax(Q) or argmax Q")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -219,7 +222,13 @@ def cmd_evaluate(args) -> int:
         check_output(args.out, args.force)
     options = {}
     if args.dql_selection:
+        if not args.policy.startswith("dql:"):
+            raise GPDPError("--dql-selection applies to dql:PATH policies only")
         options["selection"] = args.dql_selection
+    if args.guidance_mode:
+        if not args.policy.startswith("gpdp:"):
+            raise GPDPError("--guidance-mode applies to gpdp:PATH policies only")
+        options["guidance_mode"] = args.guidance_mode
     policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance, **options)
     shift = _shift_from_args(args)
     conditions = ("normal", "shifted") if args.condition == "both" else (args.condition,)
@@ -235,8 +244,7 @@ def cmd_evaluate(args) -> int:
         print(f"{cond}: returns {returns}; lengths {min(lengths)}-{max(lengths)}")
     if args.out is not None:
         record = evaluation_record(args.policy, args.env, results, args.seed, args.episodes,
-                                   {"guidance": not args.no_guidance, "condition": args.condition,
-                                    **({"dql_selection": args.dql_selection} if args.dql_selection else {})})
+                                   {"guidance": not args.no_guidance, "condition": args.condition, **options})
         atomic_write_json(args.out, record)
         print(f"wrote {args.out}")
     return 0
