@@ -32,7 +32,8 @@ def test_expectile_is_half_mse_at_one_half_and_asymmetric():
 def _batch(n=64, obs_dim=5, act_dim=3, seed=0):
     rng = np.random.default_rng(seed)
     return Batch(jnp.asarray(rng.normal(size=(n, obs_dim)), jnp.float32),
-                 jnp.asarray(rng.uniform(-1, 1, (n, act_dim)), jnp.float32), jnp.asarray(rng.normal(size=n), jnp.float32),
+                 jnp.asarray(rng.uniform(-1, 1, (n, act_dim)), jnp.float32),
+                 jnp.asarray(rng.normal(size=n), jnp.float32),
                  jnp.asarray(rng.normal(size=(n, obs_dim)), jnp.float32),
                  jnp.asarray(rng.random(n) < 0.2, jnp.float32))
 

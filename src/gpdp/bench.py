@@ -32,7 +32,8 @@ def _random_data(n: int, obs_dim: int = 17, act_dim: int = 6, seed: int = 0):
     rng = np.random.default_rng(seed)
     return DeviceData(jnp.asarray(rng.normal(size=(n, obs_dim)), jnp.float32),
                       jnp.asarray(rng.uniform(-1, 1, (n, act_dim)), jnp.float32),
-                      jnp.asarray(rng.normal(size=n), jnp.float32), jnp.asarray(rng.normal(size=(n, obs_dim)), jnp.float32),
+                      jnp.asarray(rng.normal(size=n), jnp.float32),
+                      jnp.asarray(rng.normal(size=(n, obs_dim)), jnp.float32),
                       jnp.zeros(n, jnp.float32))
 
 
@@ -91,8 +92,9 @@ def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
     from gpdp.agents.gpdp import GPDP, GPDPConfig
 
     want = (lambda k: not only or k in only)
-    res: dict = {"quick": quick, "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-                                             "jax_backend": jax.default_backend(), "jax": jax.__version__}}
+    machine = {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+               "jax_backend": jax.default_backend(), "jax": jax.__version__}
+    res: dict = {"quick": quick, "machine": machine}
     reps = 3 if quick else 7
     if want("gpdp_update_steps_per_s"):
         res["gpdp_update_steps_per_s"] = round(update_steps_per_s(GPDP(GPDPConfig(), 17, 6), 256,

@@ -247,7 +247,8 @@ class DQLPolicy:
     def act(self, observations: np.ndarray) -> np.ndarray:
         obs = jnp.asarray(observations, jnp.float32)
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
-            raise GPDPError(f"D-QL policy expects observations of shape (batch, {self.obs_dim}), got {tuple(obs.shape)}")
+            raise GPDPError(f"D-QL policy expects observations of shape (batch, {self.obs_dim}), "
+                            f"got {tuple(obs.shape)}")
         a = np.asarray(self._act(self.params, obs, jax.random.fold_in(self._key, self._t)))
         self._t += 1
         return self.low + (a + 1.0) * 0.5 * (self.high - self.low)

@@ -328,7 +328,8 @@ def refit_guidance(out: str | Path, dataset: OfflineDataset, config: GPDPConfig,
     params, meta = load_params(out, "agent", kind=KIND)
     trained = GPDPConfig.from_dict(meta["config"])
     net_fields = ("num_diffusion_steps", "schedule", "beta_min", "beta_max", "hidden", "activation", "time_embed_dim")
-    diff = {f: (getattr(trained, f), getattr(config, f)) for f in net_fields if getattr(trained, f) != getattr(config, f)}
+    diff = {f: (getattr(trained, f), getattr(config, f)) for f in net_fields
+            if getattr(trained, f) != getattr(config, f)}
     if diff:
         raise CheckpointError(f"--refit-guidance cannot change the networks: {diff} (trained, requested)")
     if meta.get("dataset_hash") and meta["dataset_hash"] != dataset.content_hash():
