@@ -72,6 +72,22 @@ def cholesky_with_jitter(k: np.ndarray) -> tuple[np.ndarray, float]:
                   "check for duplicated inputs or extreme hyper-parameters")
 
 
+def _inverse_from_cholesky(chol: np.ndarray) -> np.ndarray:
+    """Ky^-1 from its lower Cholesky factor by LAPACK potri (2/3 n^3 flops instead of a solve against I)."""
+    inv, info = scipy.linalg.lapack.dpotri(chol, lower=1)
+    if info != 0:
+        raise GPError(f"inverting the kernel matrix failed (LAPACK potri info {info})")
+    return np.tril(inv) + np.tril(inv, -1).T
+
+
+def _triangular_inverse(chol: np.ndarray) -> np.ndarray:
+    """L^-1 for lower-triangular L by LAPACK trtri (n^3 / 3 flops)."""
+    inv, info = scipy.linalg.lapack.dtrtri(chol, lower=1)
+    if info != 0:
+        raise GPError(f"inverting the Cholesky factor failed (LAPACK trtri info {info})")
+    return np.tril(inv)
+
+
 def _unpack(theta: np.ndarray, ard_dims: int | None) -> GPHyperparameters:
     ls = np.exp(theta[2:]) if ard_dims else np.exp(theta[2])
     return GPHyperparameters(float(np.exp(theta[0])), float(np.exp(theta[1])), ls)
@@ -94,7 +110,7 @@ def negative_log_marginal_likelihood(theta: np.ndarray, x: np.ndarray, y: np.nda
     nll = 0.5 * np.sum(y * alpha) + m * np.sum(np.log(np.diag(chol))) + 0.5 * n * m * np.log(2 * np.pi)
     if not with_grad:
         return nll
-    ky_inv = scipy.linalg.cho_solve((chol, True), np.eye(n))
+    ky_inv = _inverse_from_cholesky(chol)
     w = m * ky_inv - alpha @ alpha.T  # dL/dtheta = 1/2 sum(w * dKy/dtheta)
     grad = np.empty_like(theta)
     grad[0] = 0.5 * hp.noise_variance * np.trace(w)
@@ -142,7 +158,7 @@ class ExactGP:
         ky = se_kernel(x, x, hyper.signal_variance, hyper.lengthscale) + hyper.noise_variance * np.eye(n)
         chol, jitter = cholesky_with_jitter(ky)
         alpha = scipy.linalg.cho_solve((chol, True), y)
-        chol_inv = scipy.linalg.solve_triangular(chol, np.eye(n), lower=True)
+        chol_inv = _triangular_inverse(chol)
         nll = 0.5 * np.sum(y * alpha) + y.shape[1] * np.sum(np.log(np.diag(chol))) + 0.5 * n * y.shape[1] * np.log(
             2 * np.pi)
         return cls(x, y, hyper, alpha, chol_inv, jitter, float(nll))

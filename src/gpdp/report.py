@@ -177,3 +177,32 @@ def plot_return_distributions(per_algo: dict[str, dict[str, list[float]]], path)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_learning_curve(progress_csv, path, title: str = "SAC on Walker2d-v5") -> None:
+    """Evaluation return (mean and max over the periodic evaluation episodes) against environment steps."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(progress_csv) as f:
+        rows = [r for r in csv.DictReader(f) if r.get("eval_return_mean")]
+    steps = np.array([int(r["step"]) for r in rows])
+    mean = np.array([float(r["eval_return_mean"]) for r in rows])
+    std = np.array([float(r["eval_return_std"]) for r in rows])
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    ax.plot(steps, mean, label="deterministic policy, mean of evaluation episodes")
+    ax.fill_between(steps, mean - std, mean + std, alpha=0.2, label="± std")
+    train = [(int(r["step"]), float(r["train_return_mean"])) for r in rows if r.get("train_return_mean")]
+    if train:
+        ax.plot(*zip(*train, strict=True), lw=0.8, alpha=0.7, label="training episodes (stochastic), mean")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("return")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
