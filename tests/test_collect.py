@@ -78,3 +78,9 @@ def test_cli_collect_and_info(tiny_sac_dir, tmp_path, capsys):
     assert f"hash: {ds.content_hash()}" in text and "source medium: 400 transitions" in text
     assert main(["collect", "dataset", "--policy", str(tiny_sac_dir), "--size", "800", "--out", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def test_dataset_does_not_depend_on_the_number_of_parallel_envs(small):
+    policy, ds = small
+    other = collect_dataset(policy, size=3000, seed=7, num_envs=3, progress=False)
+    assert other.content_hash() == ds.content_hash()
