@@ -255,9 +255,9 @@ class SACPolicy:
             mean, _ = self.net.apply({"params": p}, obs)
             return jnp.tanh(mean)
 
-        def _sto(p, obs, key):
+        def _sto(p, obs, key, t):
             mean, log_std = self.net.apply({"params": p}, obs)
-            return sample_action(mean, log_std, key)[0]
+            return sample_action(mean, log_std, jax.random.fold_in(key, t))[0]
 
         self._det, self._sto = jax.jit(_det), jax.jit(_sto)
         self.seed(seed)
@@ -267,14 +267,14 @@ class SACPolicy:
         self._t = 0
 
     def act(self, observations: np.ndarray) -> np.ndarray:
-        obs = jnp.asarray(observations, dtype=jnp.float32)
+        obs = np.asarray(observations, dtype=np.float32)
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise GPDPError(f"{self.name} policy expects observations of shape (batch, {self.obs_dim}), "
                             f"got {tuple(obs.shape)}")
         if self.deterministic:
             a = self._det(self.params, obs)
         else:
-            a = self._sto(self.params, obs, jax.random.fold_in(self._key, self._t))
+            a = self._sto(self.params, obs, self._key, np.uint32(self._t))
             self._t += 1
         return to_env(np.asarray(a), self.low, self.high)
 

@@ -228,8 +228,8 @@ class DQLPolicy:
         m = agent.config.num_candidates
         argmax = self.selection == "argmax"
 
-        def act(params, obs, key):
-            k_sample, k_pick = jax.random.split(key)
+        def act(params, obs, key, t):
+            k_sample, k_pick = jax.random.split(jax.random.fold_in(key, t))
             b = obs.shape[0]
             rep = jnp.repeat(obs, m, axis=0)
             acts = agent.sample_actions(params["ema_actor"], rep, k_sample)
@@ -245,11 +245,11 @@ class DQLPolicy:
         self._t = 0
 
     def act(self, observations: np.ndarray) -> np.ndarray:
-        obs = jnp.asarray(observations, jnp.float32)
+        obs = np.asarray(observations, np.float32)
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise GPDPError(f"D-QL policy expects observations of shape (batch, {self.obs_dim}), "
                             f"got {tuple(obs.shape)}")
-        a = np.asarray(self._act(self.params, obs, jax.random.fold_in(self._key, self._t)))
+        a = np.asarray(self._act(self.params, obs, self._key, np.uint32(self._t)))
         self._t += 1
         return self.low + (a + 1.0) * 0.5 * (self.high - self.low)
 

@@ -406,7 +406,8 @@ class GPDPPolicy:
             var = jnp.maximum(sp2 - jnp.sum(v * v, axis=1), 0.0)
             return mu, var
 
-        def act(params, g, obs, key):
+        def act(params, g, obs, key, t):
+            key = jax.random.fold_in(key, t)  # inside the jit: no extra dispatch per action
             eps_fn = agent.eps_fn(params["noise"])
             if g is None:
                 return sample(eps_fn, schedule, obs, key, agent.action_dim)
@@ -426,12 +427,11 @@ class GPDPPolicy:
         self._t = 0
 
     def act(self, observations: np.ndarray) -> np.ndarray:
-        obs = jnp.asarray(observations, jnp.float32)
+        obs = np.asarray(observations, np.float32)
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise GPDPError(f"GPDP policy expects observations of shape (batch, {self.obs_dim}), "
                             f"got {tuple(obs.shape)}")
-        a = self._act(self.params, self.gp_arrays if self.guided else None, obs,
-                      jax.random.fold_in(self._key, self._t))
+        a = self._act(self.params, self.gp_arrays if self.guided else None, obs, self._key, np.uint32(self._t))
         self._t += 1
         a = np.asarray(a)
         return self.low + (a + 1.0) * 0.5 * (self.high - self.low)
