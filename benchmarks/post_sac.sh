@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # After `gpdp collect sac` finished in runs/sac-walker2d: ship the agent, evaluate SAC-S/SAC-D, roll out the
-# 1e6 dataset, and take the throughput measurements while nothing else runs. Rerunnable (overwrites with --force).
+# 1e6 dataset. Rerunnable (overwrites with --force).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . .venv/bin/activate
@@ -18,7 +18,6 @@ mkdir -p data
 /usr/bin/time -v gpdp collect dataset --policy Walker2d-v5 --size 1000000 --seed 0 --num-envs 32 \
   --out data/walker2d-medium-expert.npz --force --quiet 2> results/dataset/collect_time.txt | tee results/dataset/collect.txt
 gpdp dataset info data/walker2d-medium-expert.npz | tee results/dataset/info.txt
-python benchmarks/sac_speed.py --ours | tee results/bench/sac_speed.txt
-/tmp/sb3venv/bin/python benchmarks/sac_speed.py --sb3 | tee -a results/bench/sac_speed.txt
-gpdp bench --json > results/bench/bench.json
-cat results/bench/bench.json
+# throughput (run separately, nothing else on the machine):
+#   python benchmarks/sac_speed.py --ours; <sb3 venv>/bin/python benchmarks/sac_speed.py --sb3
+#   gpdp bench --json > results/bench/bench.json
