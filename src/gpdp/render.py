@@ -21,7 +21,12 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
                    progress: bool | None = None) -> dict:
     _ensure_headless_gl()
     import gymnasium as gym
-    from PIL import Image, ImageDraw
+
+    try:
+        import imageio.v2  # noqa: F401
+        from PIL import Image, ImageDraw
+    except ImportError:
+        raise GPDPError("render needs the video extra: pip install 'gpdp[video]'") from None
     from tqdm.auto import tqdm
 
     from gpdp.envs import ActuatorFailure, ActuatorFailureConfig

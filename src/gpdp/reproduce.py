@@ -54,6 +54,10 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     from gpdp.policies import resolve_sac_path
     from gpdp.sac import SACPolicy
 
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise GPDPError("reproduce draws figures with matplotlib: pip install 'gpdp[plots]'") from None
     out = Path(out)
     if force and out.exists():
         shutil.rmtree(out)
