@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from gpdp.checkpoint import _json_default
 from gpdp.errors import DatasetError
 
 SCHEMA_VERSION = 1
@@ -433,16 +434,6 @@ def _stats(x: np.ndarray) -> dict[str, float]:
     x = np.asarray(x, dtype=np.float64)
     return {"min": float(x.min()), "median": float(np.median(x)), "mean": float(x.mean()),
             "max": float(x.max()), "std": float(x.std())}
-
-
-def _json_default(o: Any):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
 def _import_minari():
