@@ -37,8 +37,9 @@ PRESETS = {
     "quick": Preset("quick", "smoke-scale demonstration (about 10 minutes on 2 CPU cores); its numbers say the "
                     "pipeline works, not how the algorithms compare", dataset_size=100_000, gpdp_steps=10_000,
                     dql_steps=2_000, seeds=(0, 1)),
-    "hours": Preset("hours", "a few hours on 2 CPU cores: the full 1e6 dataset, 300k GPDP and 100k D-QL updates, "
-                    "one seed", dataset_size=1_000_000, gpdp_steps=300_000, dql_steps=100_000, seeds=(0,)),
+    "hours": Preset("hours", "about two hours on 2 CPU cores: the full 1e6 dataset, 300k GPDP and 150k D-QL updates "
+                    "(D-QL's update is 2.4x slower), one seed", dataset_size=1_000_000, gpdp_steps=300_000,
+                    dql_steps=150_000, seeds=(0,)),
     "paper": Preset("paper", "the paper's protocol: 1e6 transitions, 2e6 gradient steps per agent",
                     dataset_size=1_000_000, gpdp_steps=2_000_000, dql_steps=2_000_000, seeds=(0,)),
 }
