@@ -179,7 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "for each seed, evaluate every algorithm under both conditions, and write table.md, "
                        "results.json and figures. Finished steps are reused; an interrupted run resumes.")
     p.add_argument("--preset", default="quick", choices=("quick", "hours", "paper"),
-                   help="quick: ~10 min smoke scale; hours: 1e6 dataset, 300k GPDP/150k D-QL updates; paper: full protocol")
+                   help="quick: ~10 min smoke scale; hours: 1e6 dataset, 300k GPDP/150k D-QL updates; "
+                        "paper: full protocol")
     p.add_argument("--seeds", type=_int_list, default=None, metavar="S,S",
                    help="training seeds (default: the preset's)")
     p.add_argument("--env", default="Walker2d-v5", help="Gymnasium environment id")

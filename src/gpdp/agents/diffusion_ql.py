@@ -21,7 +21,7 @@ walker2d-medium-expert (`gn = 5.0`, its hyper-parameter table).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,9 +31,10 @@ import numpy as np
 import optax
 from flax import struct
 
+from gpdp.agents.base import DiffusionAgentConfig
 from gpdp.checkpoint import load_params, provenance, save_params
 from gpdp.data import OfflineDataset
-from gpdp.diffusion import SCHEDULES, NoiseNet, epsilon_loss, make_schedule, sample
+from gpdp.diffusion import NoiseNet, epsilon_loss, make_schedule, sample
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.iql import TwinQ, soft_update
 from gpdp.training import Batch, run_training
@@ -43,33 +44,11 @@ SELECTIONS = ("softmax", "argmax")
 
 
 @dataclass(frozen=True)
-class DQLConfig:
+class DQLConfig(DiffusionAgentConfig):
     """Diffusion-QL hyper-parameters (defaults: the original's walker2d-medium-expert settings)."""
 
-    num_diffusion_steps: int = 5
-    """N, reverse-process steps."""
-    schedule: str = "vp"
-    """Noise schedule: vp, linear or cosine."""
-    beta_min: float = 0.1
-    """VP schedule beta_min."""
-    beta_max: float = 10.0
-    """VP schedule beta_max."""
-    hidden: tuple[int, ...] = (256, 256, 256)
-    """Hidden widths of the noise network and both critics."""
-    activation: str = "mish"
-    """Activation of every network."""
-    time_embed_dim: int = 16
-    """Width of the diffusion-step embedding."""
-    learning_rate: float = 3e-4
-    """Adam learning rate (actor and critic)."""
-    batch_size: int = 256
-    """Mini-batch size."""
     eta: float = 1.0
     """Weight of the normalised Q term in the actor loss (1.0 for Walker2d)."""
-    discount: float = 0.99
-    """Discount gamma."""
-    target_update_rate: float = 0.005
-    """Polyak rate of the target critic."""
     ema_decay: float = 0.995
     """EMA decay of the target actor."""
     ema_every: int = 5
@@ -84,21 +63,9 @@ class DQLConfig:
     """How to pick among candidates: softmax (sample by softmax(Q), the original) or argmax."""
 
     def __post_init__(self):
-        if self.schedule not in SCHEDULES:
-            raise GPDPError(f"unknown schedule {self.schedule!r}; choose one of {', '.join(SCHEDULES)}")
+        super().__post_init__()
         if self.selection not in SELECTIONS:
             raise GPDPError(f"unknown selection {self.selection!r}; choose one of {', '.join(SELECTIONS)}")
-
-    @classmethod
-    def from_dict(cls, d: dict) -> DQLConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise CheckpointError(f"checkpoint config has fields this gpdp does not know: {sorted(unknown)}")
-        d = dict(d)
-        if "hidden" in d:
-            d["hidden"] = tuple(d["hidden"])
-        return cls(**d)
 
 
 @struct.dataclass

@@ -23,7 +23,7 @@ confidence 1 - var / sigma_p^2, which makes the far-field fall-back to the plain
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,9 +33,10 @@ import numpy as np
 import optax
 from flax import struct
 
+from gpdp.agents.base import DiffusionAgentConfig
 from gpdp.checkpoint import atomic_write, load_params, provenance, save_params
 from gpdp.data import OfflineDataset
-from gpdp.diffusion import SCHEDULES, NoiseNet, Schedule, epsilon_loss, make_schedule, sample
+from gpdp.diffusion import NoiseNet, Schedule, epsilon_loss, make_schedule, sample
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.gp import ExactGP, GPHyperparameters
 from gpdp.iql import TwinQ, ValueNet, bellman_target, expectile_loss, soft_update
@@ -47,33 +48,11 @@ GP_TARGETS = ("altered", "dataset")
 
 
 @dataclass(frozen=True)
-class GPDPConfig:
+class GPDPConfig(DiffusionAgentConfig):
     """GPDP hyper-parameters; defaults are the paper's (PROTOCOL.md section 3)."""
 
-    num_diffusion_steps: int = 5
-    """N, reverse-process steps."""
-    schedule: str = "vp"
-    """Noise schedule: vp (paper), linear or cosine."""
-    beta_min: float = 0.1
-    """VP schedule beta_min (paper 0.1; the public code used 1)."""
-    beta_max: float = 10.0
-    """VP schedule beta_max."""
-    hidden: tuple[int, ...] = (256, 256, 256)
-    """Hidden widths of every network (noise net, twin Q, V)."""
-    activation: str = "mish"
-    """Activation of every network."""
-    time_embed_dim: int = 16
-    """Width of the diffusion-step embedding."""
-    learning_rate: float = 3e-4
-    """Adam learning rate for all networks."""
-    batch_size: int = 256
-    """Mini-batch size."""
     expectile: float = 0.7
     """IQL expectile tau."""
-    discount: float = 0.99
-    """Discount gamma."""
-    target_update_rate: float = 0.005
-    """Polyak rate eta of the target critic."""
     gp_points: int = 1000
     """Maximum GP training states (the first ones of the best episode)."""
     num_action_samples: int = 10
@@ -90,27 +69,15 @@ class GPDPConfig:
     """eq6 (the paper) or confidence (weight by 1 - var / sigma_p^2: exact fall-back far from the data)."""
 
     def __post_init__(self):
-        if self.schedule not in SCHEDULES:
-            raise GPDPError(f"unknown schedule {self.schedule!r}; choose one of {', '.join(SCHEDULES)}")
+        super().__post_init__()
         if self.guidance_mode not in GUIDANCE_MODES:
             raise GPDPError(f"unknown guidance mode {self.guidance_mode!r}; choose one of {', '.join(GUIDANCE_MODES)}")
         if self.gp_targets not in GP_TARGETS:
             raise GPDPError(f"unknown gp targets {self.gp_targets!r}; choose one of {', '.join(GP_TARGETS)}")
         if not 0.0 < self.expectile < 1.0:
             raise GPDPError("expectile must be in (0, 1)")
-        if self.gp_points < 1 or self.num_action_samples < 1 or self.num_diffusion_steps < 1:
-            raise GPDPError("gp_points, num_action_samples and num_diffusion_steps must be >= 1")
-
-    @classmethod
-    def from_dict(cls, d: dict) -> GPDPConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise CheckpointError(f"checkpoint config has fields this gpdp does not know: {sorted(unknown)}")
-        d = dict(d)
-        if "hidden" in d:
-            d["hidden"] = tuple(d["hidden"])
-        return cls(**d)
+        if self.gp_points < 1 or self.num_action_samples < 1:
+            raise GPDPError("gp_points and num_action_samples must be >= 1")
 
 
 @struct.dataclass

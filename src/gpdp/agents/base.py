@@ -1,0 +1,56 @@
+"""What the two diffusion agents (GPDP and Diffusion-QL) share: the diffusion-network configuration."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from gpdp.diffusion import SCHEDULES
+from gpdp.errors import CheckpointError, GPDPError
+
+
+@dataclass(frozen=True)
+class DiffusionAgentConfig:
+    """Noise schedule, networks and optimisation common to every diffusion agent (PROTOCOL.md section 3)."""
+
+    num_diffusion_steps: int = 5
+    """N, reverse-process steps."""
+    schedule: str = "vp"
+    """Noise schedule: vp (paper), linear or cosine."""
+    beta_min: float = 0.1
+    """VP schedule beta_min (paper 0.1; the public GPDP code used 1)."""
+    beta_max: float = 10.0
+    """VP schedule beta_max."""
+    hidden: tuple[int, ...] = (256, 256, 256)
+    """Hidden widths of every network (the noise network and the critics)."""
+    activation: str = "mish"
+    """Activation of every network."""
+    time_embed_dim: int = 16
+    """Width of the diffusion-step embedding."""
+    learning_rate: float = 3e-4
+    """Adam learning rate for all networks."""
+    batch_size: int = 256
+    """Mini-batch size."""
+    discount: float = 0.99
+    """Discount gamma."""
+    target_update_rate: float = 0.005
+    """Polyak rate eta of the target critic."""
+
+    def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise GPDPError(f"unknown schedule {self.schedule!r}; choose one of {', '.join(SCHEDULES)}")
+        if self.num_diffusion_steps < 1:
+            raise GPDPError("num_diffusion_steps must be >= 1")
+        if self.batch_size < 1 or not self.hidden or min(self.hidden) < 1:
+            raise GPDPError("batch_size and every hidden width must be >= 1")
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        """The configuration stored in a checkpoint; unknown fields (a newer gpdp) are a CheckpointError."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise CheckpointError(f"checkpoint config has fields this gpdp does not know: {sorted(unknown)}")
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**d)
