@@ -1,3 +1,4 @@
+import json
 import time
 
 import jax
@@ -184,3 +185,8 @@ def test_resume_gives_identical_parameters(tmp_path):
     ha = [x for x in describe_checkpoint(tmp_path / "a").splitlines() if x.startswith("params-hash:")]
     hb = [x for x in describe_checkpoint(tmp_path / "b").splitlines() if x.startswith("params-hash:")]
     assert ha == hb and ha
+    # the agent says which code started its training and each resume, not only the code that saved it
+    history = json.loads((tmp_path / "b" / "agent.json").read_text())["run_history"]
+    assert set(history["started"]) >= {"created", "git_commit", "versions"}
+    assert len(history["resumed"]) == 1
+    assert json.loads((tmp_path / "a" / "agent.json").read_text())["run_history"]["resumed"] == []

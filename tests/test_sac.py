@@ -1,3 +1,5 @@
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -90,6 +92,8 @@ def test_resume_is_bit_identical(tmp_path):
     rb.load(tmp_path / "b" / "replay.npz")
     assert ra.size == rb.size == 900
     np.testing.assert_array_equal(ra.observations[:900], rb.observations[:900])
+    history = json.loads((tmp_path / "b" / "policy.json").read_text())["run_history"]
+    assert "git_commit" in history["started"] and len(history["resumed"]) == 1
 
 
 def test_resume_refuses_other_config(tmp_path):

@@ -149,6 +149,24 @@ def provenance() -> dict[str, Any]:
     }
 
 
+def record_run_start(out: Path | str, resumed: bool) -> dict[str, Any]:
+    """Append this call's provenance to `out/history.json` ({"started": ..., "resumed": [...]}) and return it.
+
+    A long run is saved hours (and often several commits) after it started, so the agent's own
+    `provenance` (taken at save time) does not say which code trained it; this history does.
+    """
+    path = Path(out) / "history.json"
+    history: dict[str, Any] = {}
+    if resumed and path.exists():
+        history = read_json(path, "run history")
+    if "started" not in history:
+        history = {"started": provenance(), "resumed": []}
+    else:
+        history.setdefault("resumed", []).append(provenance())
+    atomic_write_json(path, history)
+    return history
+
+
 # ---------------------------------------------------------------------------------------------------
 # Parameter checkpoints: a msgpack file of a pytree of arrays plus a JSON header.
 

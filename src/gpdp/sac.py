@@ -35,6 +35,7 @@ from gpdp.checkpoint import (
     params_hash,
     provenance,
     read_json,
+    record_run_start,
     save_params,
     tree_from_bytes,
     tree_to_bytes,
@@ -410,6 +411,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     else:
         atomic_write_json(out / "config.json", {**config_dict, "obs_dim": obs_dim, "action_dim": action_dim})
         atomic_write_bytes(out / "progress.csv", b"")
+    history = record_run_start(out, resumed=loop.step > 0)
 
     def checkpoint():
         sd = serialization.to_state_dict(state)
@@ -418,7 +420,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
         atomic_write_json(ckpt_file, {"step": loop.step, "episode": loop.episode, "state_hash": params_hash(sd),
                                       "rng_state": rng.bit_generator.state,
                                       "warm_rng_state": warm_rng.bit_generator.state})
-        save_policy(out, state.actor, config, obs_dim, action_dim, low, high, loop.step)
+        save_policy(out, state.actor, config, obs_dim, action_dim, low, high, loop.step, history)
 
     fields = ["step", "episode", "eval_return_mean", "eval_return_std", "eval_return_max", "train_return_mean",
               "critic_loss", "actor_loss", "alpha", "q_mean", "entropy", "steps_per_s", "elapsed_s"]
@@ -517,8 +519,11 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
 
 
 def save_policy(directory: Path, actor_params, config: SACConfig, obs_dim: int, action_dim: int,
-                low: np.ndarray, high: np.ndarray, step: int) -> Path:
+                low: np.ndarray, high: np.ndarray, step: int, history: dict | None = None) -> Path:
+    """The actor alone (what acting needs); `provenance` is the save-time code, `run_history` the training's."""
     header = {"kind": KIND, "env_id": config.env_id, "obs_dim": obs_dim, "action_dim": action_dim,
               "action_low": np.asarray(low).tolist(), "action_high": np.asarray(high).tolist(),
               "config": asdict(config), "trained_steps": step, "provenance": provenance()}
+    if history is not None:
+        header["run_history"] = history
     return save_params(directory, "policy", jax.tree_util.tree_map(np.asarray, actor_params), header)

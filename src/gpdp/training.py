@@ -32,6 +32,7 @@ from gpdp.checkpoint import (
     atomic_write_json,
     params_hash,
     read_json,
+    record_run_start,
     tree_from_bytes,
     tree_to_bytes,
 )
@@ -138,6 +139,7 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
         atomic_write_json(out / "config.json", config_dict)
         with open(out / "progress.csv", "w", newline="") as f:
             f.write("")
+    history = record_run_start(out, resumed=step > 0)
 
     def checkpoint(state, step):
         sd = serialization.to_state_dict(jax.device_get(state))
@@ -202,4 +204,4 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
     if interrupted["flag"] and step < total_steps:
         checkpoint(state, step)  # `state` is the result of the last finished dispatch: a clean point
     return {"state": state, "step": step, "done": step >= total_steps, "interrupted": interrupted["flag"],
-            "elapsed_s": time.perf_counter() - t0, "steps_this_call": done_this_call}
+            "elapsed_s": time.perf_counter() - t0, "steps_this_call": done_this_call, "history": history}

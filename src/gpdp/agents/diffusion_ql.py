@@ -176,7 +176,8 @@ def train_dql(config: DQLConfig, dataset: OfflineDataset, out: str | Path, steps
               "action_low": np.broadcast_to(dataset.metadata.get("action_low", -1.0), (action_dim,)).tolist(),
               "action_high": np.broadcast_to(dataset.metadata.get("action_high", 1.0), (action_dim,)).tolist(),
               "config": asdict(config), "trained_steps": res["step"], "seed": seed,
-              "dataset_hash": dataset.content_hash(), "dataset_path": dataset_path, "provenance": provenance()}
+              "dataset_hash": dataset.content_hash(), "dataset_path": dataset_path, "provenance": provenance(),
+              "run_history": res["history"]}
     save_params(Path(out), "agent", jax.device_get({"ema_actor": state.ema_actor, "target_q": state.target_q}), header)
     return {k: v for k, v in res.items() if k != "state"}
 

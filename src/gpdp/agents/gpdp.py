@@ -284,7 +284,7 @@ def train_gpdp(config: GPDPConfig, dataset: OfflineDataset, out: str | Path, ste
               "action_high": np.broadcast_to(dataset.metadata.get("action_high", 1.0), (action_dim,)).tolist(),
               "config": asdict(config), "trained_steps": res["step"], "seed": seed,
               "dataset_hash": dataset.content_hash(), "dataset_path": dataset_path,
-              "guidance": guidance.summary(), "provenance": provenance()}
+              "guidance": guidance.summary(), "provenance": provenance(), "run_history": res["history"]}
     save_params(out, "agent", jax.device_get(params), header)
     return {k: v for k, v in res.items() if k != "state"} | {"guidance": guidance.summary()}
 
