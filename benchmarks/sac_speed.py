@@ -4,7 +4,8 @@ after warm-up (our clock starts 1000 steps after warm-up, once the update is com
 
     python benchmarks/sac_speed.py --ours            # in the gpdp environment
     python benchmarks/sac_speed.py --sb3             # in an environment with stable-baselines3 + torch
-Run them one after the other with nothing else on the machine.
+Run them one after the other with nothing else on the machine. `--ours` uses the XLA setting that
+`gpdp collect sac` uses (gpdp/xla.py); `--ours --multi-thread-matmul` measures without it.
 """
 
 import argparse
@@ -49,7 +50,13 @@ if __name__ == "__main__":
     ap.add_argument("--ours", action="store_true")
     ap.add_argument("--sb3", action="store_true")
     ap.add_argument("--steps", type=int, default=20_000)
+    ap.add_argument("--multi-thread-matmul", action="store_true",
+                    help="ours: keep XLA's multi-threaded matmuls instead of what `gpdp collect sac` sets")
     a = ap.parse_args()
+    if a.ours and not a.multi_thread_matmul:
+        from gpdp.xla import prefer_single_threaded_matmuls
+
+        prefer_single_threaded_matmuls()
     if a.ours:
         print(f"gpdp SAC: {ours(a.steps):.1f} env steps/s over {a.steps} steps after warm-up")
     if a.sb3:

@@ -109,3 +109,19 @@ def test_params_hash_is_order_independent_and_sensitive():
     t = {"a": np.ones(3), "b": {"c": np.zeros(2)}}
     assert params_hash(t) == params_hash({"b": {"c": np.zeros(2)}, "a": np.ones(3)})
     assert params_hash(t) != params_hash({"a": np.ones(3) * 2, "b": {"c": np.zeros(2)}})
+
+
+def test_host_actor_matches_the_jitted_actor():
+    """Training acts with the numpy actor (it overlaps the update); it must be the same function."""
+    from gpdp.sac import host_actor
+
+    agent = SAC(SACConfig(hidden=(64, 32)), 17, 6)
+    params = agent.init(jax.random.PRNGKey(3)).actor
+    obs = np.random.default_rng(0).normal(size=(5, 17)).astype(np.float32) * 3
+    host = jax.tree_util.tree_map(np.asarray, params)
+    np.testing.assert_allclose(host_actor(host, obs), np.asarray(agent.act_deterministic(params, obs)),
+                               rtol=1e-5, atol=1e-6)
+    mean, log_std = agent.actor_net.apply({"params": params}, obs)
+    noise = np.random.default_rng(1).normal(size=(5, 6)).astype(np.float32)
+    expected = np.tanh(np.asarray(mean) + np.exp(np.asarray(log_std)) * noise)
+    np.testing.assert_allclose(host_actor(host, obs, noise), expected, rtol=1e-5, atol=1e-6)

@@ -285,6 +285,9 @@ def cmd_dataset(args) -> int:
 
 def cmd_collect(args) -> int:
     if args.collect_command == "sac":
+        from gpdp.xla import prefer_single_threaded_matmuls
+
+        prefer_single_threaded_matmuls()  # ~10 % faster SAC updates, same numbers (gpdp/xla.py)
         from gpdp.sac import SACConfig, train_sac
 
         cfg = SACConfig(env_id=args.env, total_steps=args.steps, seed=args.seed, warmup_steps=args.warmup_steps,

@@ -6,8 +6,14 @@ Update order (one jitted function, `update`): critic TD step on r + gamma (1 - t
 -log alpha (log pi + target entropy), Polyak update of the target critics.
 
 The agent works in the normalised action space [-1, 1]^d (the tanh's range) and `to_env` maps it to the
-environment's bounds. Randomness: every key is `fold_in(root, step)` of one root key per stream, so a
-resumed run draws exactly what an uninterrupted run would without saving key state.
+environment's bounds. Randomness: every update key is `fold_in(root, step)` of one root key, and the
+exploration noise, the warm-up actions and the replay sampling come from numpy generators whose states the
+checkpoint saves, so a resumed run draws exactly what an uninterrupted run would.
+
+Acting during training runs on the host (`host_actor`, numpy): XLA runs one executable at a time on the CPU,
+so a jitted action had to wait for the update in flight (measured: 0.10 ms alone, 4.2 ms right after an
+update was dispatched). On the host it overlaps the update, and so do the environment step and the
+replay sampling; the action of step t uses the actor from two updates before (see `train_sac`).
 """
 
 from __future__ import annotations
@@ -120,6 +126,25 @@ class Critic(nn.Module):
         return jnp.stack([MLP(self.hidden, 1, "relu")(x)[..., 0] for _ in range(2)])
 
 
+def host_actor(params, obs: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+    """`Actor` in numpy for one small batch: tanh(mean) if `noise` is None, else tanh(mean + std * noise).
+
+    `params` are the actor's parameters as numpy arrays (flax names: Dense_0 ... Dense_{k-1} hidden,
+    then the mean head and the log-std head). Equal to the jitted actor up to float32 rounding.
+    """
+    n = len(params)
+    x = obs
+    for i in range(n - 2):
+        layer = params[f"Dense_{i}"]
+        x = np.maximum(x @ layer["kernel"] + layer["bias"], 0.0)
+    mean = x @ params[f"Dense_{n - 2}"]["kernel"] + params[f"Dense_{n - 2}"]["bias"]
+    if noise is None:
+        return np.tanh(mean)
+    log_std = np.clip(x @ params[f"Dense_{n - 1}"]["kernel"] + params[f"Dense_{n - 1}"]["bias"],
+                      LOG_STD_MIN, LOG_STD_MAX)
+    return np.tanh(mean + np.exp(log_std) * noise)
+
+
 def sample_action(mean, log_std, key):
     """Reparameterised tanh-Gaussian sample and its log-density (batch,)."""
     std = jnp.exp(log_std)
@@ -155,6 +180,9 @@ class SAC:
         self.target_entropy = (-float(action_dim) if config.target_entropy is None
                                else float(config.target_entropy))
         self.update = jax.jit(self._update)
+        # the training loop's form: the key is folded inside the executable, one dispatch per step
+        self.update_at = jax.jit(lambda state, batch, root, step: self._update(state, batch,
+                                                                                 jax.random.fold_in(root, step)))
         self.act_stochastic = jax.jit(self._act_stochastic)
         self.act_deterministic = jax.jit(self._act_deterministic)
 
@@ -383,11 +411,12 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
 
     agent = SAC(config, obs_dim, action_dim)
     root = jax.random.PRNGKey(config.seed)
-    k_init, k_explore, k_update = jax.random.split(root, 3)
+    k_init, _, k_update = jax.random.split(root, 3)
     state = agent.init(k_init)
     buffer = ReplayBuffer(config.buffer_size, obs_dim, action_dim)
     rng = np.random.default_rng(np.random.SeedSequence([config.seed, 2]))
     warm_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 3]))
+    explore_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 4]))
     loop = _Loop()
 
     config_dict = asdict(config)
@@ -407,6 +436,10 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
         buffer.load(out / "replay.npz")
         rng.bit_generator.state = meta["rng_state"]
         warm_rng.bit_generator.state = meta["warm_rng_state"]
+        if "explore_rng_state" not in meta:
+            raise CheckpointError(f"{out} was checkpointed by an older gpdp (no exploration-noise state); "
+                                  "it cannot be resumed exactly: start over with --force")
+        explore_rng.bit_generator.state = meta["explore_rng_state"]
         loop = _Loop(step=meta["step"], episode=meta["episode"])
     else:
         atomic_write_json(out / "config.json", {**config_dict, "obs_dim": obs_dim, "action_dim": action_dim})
@@ -419,7 +452,8 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
         buffer.save(out / "replay.npz")
         atomic_write_json(ckpt_file, {"step": loop.step, "episode": loop.episode, "state_hash": params_hash(sd),
                                       "rng_state": rng.bit_generator.state,
-                                      "warm_rng_state": warm_rng.bit_generator.state})
+                                      "warm_rng_state": warm_rng.bit_generator.state,
+                                      "explore_rng_state": explore_rng.bit_generator.state})
         save_policy(out, state.actor, config, obs_dim, action_dim, low, high, loop.step, history)
 
     fields = ["step", "episode", "eval_return_mean", "eval_return_std", "eval_return_max", "train_return_mean",
@@ -453,10 +487,12 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
             if loop.step < config.warmup_steps:
                 a = warm_rng.uniform(-1.0, 1.0, size=action_dim).astype(np.float32)
             else:
-                # act with the actor from before the update dispatched last step: that update then runs
-                # (asynchronously) while this step's action and environment step are computed
-                a = np.asarray(agent.act_stochastic(act_params, obs[None].astype(np.float32),
-                                                    jax.random.fold_in(k_explore, loop.step))[0])
+                # act on the host with the actor from before the update dispatched last step: getting it
+                # waits for the update before that one only, and the last one runs while this step's action,
+                # environment step and batch are computed
+                host_params = jax.tree_util.tree_map(np.asarray, act_params)
+                noise = explore_rng.standard_normal(action_dim).astype(np.float32)
+                a = host_actor(host_params, obs[None].astype(np.float32), noise)[0].astype(np.float32)
             next_obs, reward, terminated, truncated, _ = env.step(to_env(a, low, high))
             buffer.add(obs, a, reward, next_obs, terminated)
             loop.episode_return += float(reward)
@@ -466,7 +502,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
             act_params = state.actor
             if loop.step > config.warmup_steps:
                 batch = buffer.sample(rng, config.batch_size)
-                state, metrics = agent.update(state, batch, jax.random.fold_in(k_update, loop.step))
+                state, metrics = agent.update_at(state, batch, k_update, np.uint32(loop.step))
             episode_end = terminated or truncated
             if episode_end:
                 recent_returns.append(loop.episode_return)
