@@ -58,3 +58,45 @@ def test_sampler_shapes_clip_noise_and_guidance_hook():
     g = sample(zero, s, obs, jax.random.PRNGKey(0), 2, guidance=guide, clip=False)
     assert steps_seen == [4, 3, 2, 1, 0]
     np.testing.assert_allclose(np.asarray(g), 5.0, atol=1e-5)  # last step has no noise
+
+
+def test_step_variances_closed_form():
+    from gpdp.diffusion import step_variances
+
+    s = make_schedule("vp", 5)
+    b, ab = np.asarray(s.betas, np.float64), np.asarray(s.alpha_bars, np.float64)
+    np.testing.assert_allclose(np.asarray(step_variances(s, "beta")), b, rtol=1e-6)
+    post = np.asarray(step_variances(s, "posterior"))
+    np.testing.assert_allclose(post[1:], b[1:] * (1 - ab[:-1]) / (1 - ab[1:]), rtol=1e-5)
+    assert post[0] == pytest.approx(0.0, abs=1e-7) and np.all(post[1:] < b[1:])
+    with pytest.raises(ValueError, match="unknown sampler variance"):
+        step_variances(s, "ddim")
+
+
+def test_sampler_spread_matches_the_linear_gaussian_recursion():
+    """Data a0 ~ N(0, sd^2) has the exact noise predictor E[eps | a_i] = sqrt(1 - ab) a_i / (ab sd^2 + 1 - ab),
+    so every reverse step is linear, a_{i-1} = c_i a_i + sigma_i z, and the output variance follows
+    Var_{i-1} = c_i^2 Var_i + sigma_i^2 from Var_N = 1. The sampler must match that reference for both noise
+    choices; the posterior variance gives the narrower (lower-temperature) policy."""
+    from gpdp.diffusion import step_variances
+
+    s = make_schedule("vp", 5)
+    sd = 0.3
+    b, al, ab = (np.asarray(x, np.float64) for x in (s.betas, s.alphas, s.alpha_bars))
+
+    def exact_eps(obs, a, step):
+        abar = s.alpha_bars[step][:, None]
+        return jnp.sqrt(1 - abar) * a / (abar * sd**2 + 1 - abar)
+
+    obs = jnp.zeros((40_000, 1))
+    got = {}
+    for v in ("beta", "posterior"):
+        sig2 = np.asarray(step_variances(s, v), np.float64)
+        var = 1.0
+        for i in range(4, -1, -1):
+            c = (1 - b[i] / (ab[i] * sd**2 + 1 - ab[i])) / np.sqrt(al[i])
+            var = c**2 * var + (sig2[i] if i > 0 else 0.0)
+        a = np.asarray(sample(exact_eps, s, obs, jax.random.PRNGKey(0), 1, clip=False, variance=v))
+        got[v] = float(np.std(a))
+        assert got[v] == pytest.approx(np.sqrt(var), rel=0.03), v
+    assert got["posterior"] < 0.8 * got["beta"]

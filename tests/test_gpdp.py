@@ -144,6 +144,24 @@ def test_same_seed_same_actions_save_load_and_bounds(trained):
         a.act(np.zeros((1, 3)))
 
 
+def test_sampler_variance_option_via_cli(trained, tmp_path, capsys):
+    from gpdp.cli import main
+
+    _, out, _, _ = trained
+    obs = np.random.default_rng(1).normal(size=(10, 17)).astype(np.float32)
+    post = GPDPPolicy.load(out, guidance=False, seed=3, sampler_variance="posterior").act(obs)
+    beta = GPDPPolicy.load(out, guidance=False, seed=3).act(obs)
+    assert np.all(np.abs(post) <= 1.0) and not np.array_equal(post, beta)
+    with pytest.raises(GPDPError, match="unknown sampler variance"):
+        GPDPPolicy.load(out, sampler_variance="ddim")
+    rec = tmp_path / "r.json"
+    assert main(["evaluate", "--policy", f"diffusion:{out}", "--sampler-variance", "posterior", "--episodes", "1",
+                 "--condition", "normal", "--quiet", "--out", str(rec)]) == 0
+    assert json.loads(rec.read_text())["config"]["sampler_variance"] == "posterior"
+    assert main(["evaluate", "--policy", "random", "--sampler-variance", "posterior", "--episodes", "1"]) == 2
+    assert "applies to gpdp:, diffusion: and dql:" in capsys.readouterr().err
+
+
 def test_gp_posterior_in_policy_matches_float64_gp(trained):
     _, out, _, _ = trained
     pol = GPDPPolicy.load(out)

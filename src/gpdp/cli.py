@@ -92,6 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--guidance-mode", choices=("eq6", "confidence"), default=None,
                    help="gpdp policies: override the trained guidance mode (eq6: the paper; confidence: weight by "
                    "1 - var/sigma_p^2 so the fall-back far from the data is exact)")
+    p.add_argument("--sampler-variance", choices=("beta", "posterior"), default=None,
+                   help="gpdp/diffusion/dql policies: noise added per reverse step: beta (Sigma_theta = beta_i, "
+                        "the paper and protocol) or posterior (DDPM's posterior variance, as the Diffusion-QL "
+                        "code samples); an evaluation-time ablation, the trained networks are the same")
     p.add_argument("--dql-selection", choices=("softmax", "argmax"), default=None,
                    help="dql policies: pick among the sampled candidates by softmax(Q) or argmax Q")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -230,6 +234,10 @@ def cmd_evaluate(args) -> int:
         if not args.policy.startswith("gpdp:"):
             raise GPDPError("--guidance-mode applies to gpdp:PATH policies only")
         options["guidance_mode"] = args.guidance_mode
+    if args.sampler_variance:
+        if args.policy.split(":")[0] not in ("gpdp", "diffusion", "dql"):
+            raise GPDPError("--sampler-variance applies to gpdp:, diffusion: and dql: policies only")
+        options["sampler_variance"] = args.sampler_variance
     policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance, **options)
     shift = _shift_from_args(args)
     conditions = ("normal", "shifted") if args.condition == "both" else (args.condition,)

@@ -122,13 +122,33 @@ def reverse_mean(schedule: Schedule, a_i: jax.Array, step: jax.Array | int, eps:
 GuidanceFn = Callable[[jax.Array, jax.Array], jax.Array]  # (mu_theta (batch, d), step) -> shift of the mean
 
 
+SAMPLER_VARIANCES = ("beta", "posterior")
+
+
+def step_variances(schedule: Schedule, variance: str = "beta") -> jax.Array:
+    """Variance of the noise added by reverse step i (index i - 1), (N,); index 0 adds none.
+
+    beta: Sigma_theta = beta_i I (paper eqs. 2-3, PROTOCOL.md). posterior: DDPM's posterior variance
+    beta_i (1 - alpha_bar_{i-1}) / (1 - alpha_bar_i) (Ho et al. 2020, what the Diffusion-QL code samples
+    with). The two agree as N grows; at N = 5 the posterior one is much smaller (0.16 vs 0.46 at i = 2).
+    """
+    if variance == "beta":
+        return schedule.betas
+    if variance == "posterior":
+        ab_prev = jnp.concatenate([jnp.ones((1,)), schedule.alpha_bars[:-1]])
+        return schedule.betas * (1.0 - ab_prev) / (1.0 - schedule.alpha_bars)
+    raise ValueError(f"unknown sampler variance {variance!r}; choose one of {', '.join(SAMPLER_VARIANCES)}")
+
+
 def sample(eps_fn: EpsFn, schedule: Schedule, obs: jax.Array, key, action_dim: int,
-           guidance: GuidanceFn | None = None, clip: bool = True) -> jax.Array:
+           guidance: GuidanceFn | None = None, clip: bool = True, variance: str = "beta") -> jax.Array:
     """Batched reverse process (paper eqs. 2-3, guided by eq. 5-6 when `guidance` is given).
 
     obs: (batch, obs_dim) -> actions (batch, action_dim). Differentiable (Diffusion-QL needs the gradient
     of Q(s, a) through the whole chain). `guidance(mu, step)` returns Sigma_theta g for that step.
+    `variance` picks the noise added per step (`step_variances`); the guidance keeps Sigma_theta = beta_i.
     """
+    sigmas = jnp.sqrt(step_variances(schedule, variance))
     n = schedule.num_steps
     k0, key = jax.random.split(key)
     a = jax.random.normal(k0, (obs.shape[0], action_dim))
@@ -139,5 +159,5 @@ def sample(eps_fn: EpsFn, schedule: Schedule, obs: jax.Array, key, action_dim: i
         mu = reverse_mean(schedule, a, step, eps_fn(obs, a, steps))
         if guidance is not None:
             mu = mu + guidance(mu, step)
-        a = mu + (jnp.sqrt(schedule.betas[step]) * noises[step] if step > 0 else 0.0)
+        a = mu + (sigmas[step] * noises[step] if step > 0 else 0.0)
     return jnp.clip(a, -1.0, 1.0) if clip else a

@@ -34,7 +34,7 @@ from flax import struct
 from gpdp.agents.base import DiffusionAgentConfig
 from gpdp.checkpoint import load_params, provenance, save_params
 from gpdp.data import OfflineDataset
-from gpdp.diffusion import NoiseNet, epsilon_loss, make_schedule, sample
+from gpdp.diffusion import SAMPLER_VARIANCES, NoiseNet, epsilon_loss, make_schedule, sample
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.iql import TwinQ, soft_update
 from gpdp.training import Batch, run_training
@@ -102,8 +102,8 @@ class DQL:
     def eps_fn(self, params):
         return lambda obs, a, step: self.noise_net.apply({"params": params}, obs, a, step)
 
-    def sample_actions(self, params, obs, key):
-        return sample(self.eps_fn(params), self.schedule, obs, key, self.action_dim)
+    def sample_actions(self, params, obs, key, variance: str = "beta"):
+        return sample(self.eps_fn(params), self.schedule, obs, key, self.action_dim, variance=variance)
 
     def update(self, state: DQLState, batch: Batch, key) -> tuple[DQLState, dict]:
         cfg = self.config
@@ -185,7 +185,8 @@ def train_dql(config: DQLConfig, dataset: OfflineDataset, out: str | Path, steps
 class DQLPolicy:
     """EMA actor + target critic: sample `num_candidates` actions per state, pick by softmax(Q) or argmax."""
 
-    def __init__(self, agent: DQL, params: dict, low, high, seed: int = 0, selection: str | None = None):
+    def __init__(self, agent: DQL, params: dict, low, high, seed: int = 0, selection: str | None = None,
+                 sampler_variance: str = "beta"):
         self.agent = agent
         self.obs_dim, self.action_dim = agent.obs_dim, agent.action_dim
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
@@ -193,6 +194,10 @@ class DQLPolicy:
         self.selection = selection or agent.config.selection
         if self.selection not in SELECTIONS:
             raise GPDPError(f"unknown selection {self.selection!r}; choose one of {', '.join(SELECTIONS)}")
+        if sampler_variance not in SAMPLER_VARIANCES:
+            raise GPDPError(f"unknown sampler variance {sampler_variance!r}; "
+                            f"choose one of {', '.join(SAMPLER_VARIANCES)}")
+        self.sampler_variance = sampler_variance
         m = agent.config.num_candidates
         argmax = self.selection == "argmax"
 
@@ -200,7 +205,7 @@ class DQLPolicy:
             k_sample, k_pick = jax.random.split(jax.random.fold_in(key, t))
             b = obs.shape[0]
             rep = jnp.repeat(obs, m, axis=0)
-            acts = agent.sample_actions(params["ema_actor"], rep, k_sample)
+            acts = agent.sample_actions(params["ema_actor"], rep, k_sample, sampler_variance)
             q = agent.q_net.apply({"params": params["target_q"]}, rep, acts).min(axis=0).reshape(b, m)
             idx = jnp.argmax(q, axis=1) if argmax else jax.random.categorical(k_pick, q, axis=1)
             return acts.reshape(b, m, -1)[jnp.arange(b), idx]
@@ -222,7 +227,8 @@ class DQLPolicy:
         return self.low + (a + 1.0) * 0.5 * (self.high - self.low)
 
     @classmethod
-    def load(cls, path: str | Path, seed: int = 0, selection: str | None = None) -> DQLPolicy:
+    def load(cls, path: str | Path, seed: int = 0, selection: str | None = None,
+             sampler_variance: str = "beta") -> DQLPolicy:
         params, meta = load_params(path, "agent", kind=KIND)
         agent = DQL(DQLConfig.from_dict(meta["config"]), meta["obs_dim"], meta["action_dim"])
         template = jax.eval_shape(agent.init, jax.random.PRNGKey(0))
@@ -231,4 +237,4 @@ class DQLPolicy:
         got = jax.tree_util.tree_map(lambda x: tuple(np.shape(x)), params)
         if exp != got:
             raise CheckpointError(f"checkpoint {path} does not match its configuration (network shapes differ)")
-        return cls(agent, params, meta["action_low"], meta["action_high"], seed, selection)
+        return cls(agent, params, meta["action_low"], meta["action_high"], seed, selection, sampler_variance)

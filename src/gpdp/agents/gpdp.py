@@ -36,7 +36,7 @@ from flax import struct
 from gpdp.agents.base import DiffusionAgentConfig
 from gpdp.checkpoint import atomic_write, load_params, provenance, save_params
 from gpdp.data import OfflineDataset
-from gpdp.diffusion import NoiseNet, Schedule, epsilon_loss, make_schedule, sample
+from gpdp.diffusion import SAMPLER_VARIANCES, NoiseNet, Schedule, epsilon_loss, make_schedule, sample
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.gp import ExactGP, GPHyperparameters
 from gpdp.iql import TwinQ, ValueNet, bellman_target, expectile_loss, soft_update
@@ -338,7 +338,7 @@ class GPDPPolicy:
     """
 
     def __init__(self, agent: GPDP, params: dict, guidance: Guidance | None, low, high, seed: int = 0,
-                 guidance_mode: str | None = None):
+                 guidance_mode: str | None = None, sampler_variance: str = "beta"):
         self.agent = agent
         self.obs_dim, self.action_dim = agent.obs_dim, agent.action_dim
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
@@ -348,6 +348,10 @@ class GPDPPolicy:
         if mode not in GUIDANCE_MODES:
             raise GPDPError(f"unknown guidance mode {mode!r}; choose one of {', '.join(GUIDANCE_MODES)}")
         self.guidance_mode = mode
+        if sampler_variance not in SAMPLER_VARIANCES:
+            raise GPDPError(f"unknown sampler variance {sampler_variance!r}; "
+                            f"choose one of {', '.join(SAMPLER_VARIANCES)}")
+        self.sampler_variance = sampler_variance
         schedule = agent.schedule
         if guidance is not None:
             gp = guidance.gp
@@ -377,13 +381,13 @@ class GPDPPolicy:
             key = jax.random.fold_in(key, t)  # inside the jit: no extra dispatch per action
             eps_fn = agent.eps_fn(params["noise"])
             if g is None:
-                return sample(eps_fn, schedule, obs, key, agent.action_dim)
+                return sample(eps_fn, schedule, obs, key, agent.action_dim, variance=sampler_variance)
             mu_w, var = gp_predict(g, obs)
 
             def guide(mu, step):
                 return guidance_term(mu, mu_w, var, schedule.betas[step], sp2, mode)
 
-            return sample(eps_fn, schedule, obs, key, agent.action_dim, guidance=guide)
+            return sample(eps_fn, schedule, obs, key, agent.action_dim, guidance=guide, variance=sampler_variance)
 
         self._act = jax.jit(act)
         self._gp_predict = jax.jit(gp_predict)
@@ -411,14 +415,15 @@ class GPDPPolicy:
         return np.asarray(mu), np.asarray(var)
 
     @classmethod
-    def load(cls, path: str | Path, guidance: bool = True, seed: int = 0, guidance_mode: str | None = None):
+    def load(cls, path: str | Path, guidance: bool = True, seed: int = 0, guidance_mode: str | None = None,
+             sampler_variance: str = "beta"):
         path = Path(path)
         params, meta = load_params(path, "agent", kind=KIND)
         config = GPDPConfig.from_dict(meta["config"])
         agent = GPDP(config, meta["obs_dim"], meta["action_dim"])
         _check_params(agent, params, path)
         g = Guidance.load(path / "guidance.npz") if guidance else None
-        return cls(agent, params, g, meta["action_low"], meta["action_high"], seed, guidance_mode)
+        return cls(agent, params, g, meta["action_low"], meta["action_high"], seed, guidance_mode, sampler_variance)
 
 
 def _check_params(agent: GPDP, params: dict, path: Path) -> None:
