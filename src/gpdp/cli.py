@@ -204,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("walker.gif"), help="output .gif or .mp4")
     p.add_argument("--force", action="store_true", help="overwrite --out")
     p.add_argument("--no-guidance", action="store_true", help="gpdp policies: without GP guidance")
+    p.add_argument("--sampler-variance", choices=("beta", "posterior"), default=None,
+                   help="gpdp/diffusion/dql policies: noise per reverse step (see gpdp evaluate --help)")
     p.add_argument("--every", type=_positive_int, default=2, help="keep every N-th frame")
     p.add_argument("--width", type=_positive_int, default=320, help="frame width")
     p.add_argument("--height", type=_positive_int, default=240, help="frame height")
@@ -369,10 +371,16 @@ def cmd_reproduce(args) -> int:
 def cmd_render(args) -> int:
     from gpdp.checkpoint import check_output
     from gpdp.policies import load_policy
-    from gpdp.render import render_episode
+    from gpdp.render import ensure_headless_gl, render_episode
 
+    ensure_headless_gl()  # before anything imports mujoco: it picks its GL back-end once, at import
     check_output(args.out, args.force)
-    policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance)
+    options = {}
+    if args.sampler_variance:
+        if args.policy.split(":")[0] not in ("gpdp", "diffusion", "dql"):
+            raise GPDPError("--sampler-variance applies to gpdp:, diffusion: and dql: policies only")
+        options["sampler_variance"] = args.sampler_variance
+    policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance, **options)
     res = render_episode(policy, args.env, args.condition, args.seed, args.out, shift=_shift_from_args(args),
                          width=args.width, height=args.height, every=args.every, max_steps=args.max_steps,
                          progress=False if args.quiet else None)

@@ -11,15 +11,46 @@ import numpy as np
 from gpdp.errors import GPDPError
 
 
-def _ensure_headless_gl() -> None:
+def ensure_headless_gl() -> None:
+    """Without a display, render with EGL (headless). Must run before mujoco is imported to take effect."""
     if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
         os.environ["MUJOCO_GL"] = "egl"
+
+
+def _frame_source(env, width: int, height: int):
+    """A function returning the current frame: a MuJoCo tracking camera where the environment defines one.
+
+    Gymnasium renders `rgb_array` frames with a free camera, which ignores the environment's `trackbodyid`,
+    so a walker leaves the picture after a few metres. We render the same default camera configuration with
+    the camera type set to tracking (public MuJoCo API); other environments use `env.render()`.
+    """
+    base = env.unwrapped
+    cfg = dict(getattr(getattr(base, "mujoco_renderer", None), "default_cam_config", None) or {})
+    if not (hasattr(base, "model") and hasattr(base, "data")) or cfg.get("trackbodyid", -1) < 0:
+        return env.render, lambda: None
+    import mujoco
+
+    renderer = mujoco.Renderer(base.model, height=height, width=width)
+    cam = mujoco.MjvCamera()
+    mujoco.mjv_defaultFreeCamera(base.model, cam)
+    for key, value in cfg.items():
+        if isinstance(value, np.ndarray):
+            getattr(cam, key)[:] = value
+        else:
+            setattr(cam, key, value)
+    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+
+    def frame():
+        renderer.update_scene(base.data, camera=cam)
+        return renderer.render()
+
+    return frame, renderer.close
 
 
 def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, shift=None, width: int = 320,
                    height: int = 240, every: int = 2, fps: int = 30, max_steps: int | None = None,
                    progress: bool | None = None) -> dict:
-    _ensure_headless_gl()
+    ensure_headless_gl()
     import gymnasium as gym
 
     try:
@@ -45,6 +76,11 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
     if hasattr(policy, "seed"):
         policy.seed(seed)
     obs, _ = env.reset(seed=episode_seed(0, seed))
+    try:
+        grab, close_renderer = _frame_source(env, width, height)
+    except Exception as exc:  # rendering back-ends fail in many ways
+        env.close()
+        raise GPDPError(f"cannot render {env_id} offscreen: {exc}") from None
     frames, total, t = [], 0.0, 0
     horizon = max_steps or (env.spec.max_episode_steps if env.spec else 1000)
     bar = tqdm(total=horizon, desc="render", unit="step", disable=(None if progress is None else not progress))
@@ -55,7 +91,7 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
             obs, r, term, trunc, _ = env.step(a)
             total += float(r)
             if t % every == 0:
-                img = Image.fromarray(env.render())
+                img = Image.fromarray(grab())
                 draw = ImageDraw.Draw(img)
                 draw.rectangle([0, 0, width, 18], fill=(0, 0, 0))
                 draw.text((4, 3), f"step {t:4d}  return {total:7.1f}", fill=(255, 255, 255))
@@ -69,6 +105,7 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
                 break
     finally:
         bar.close()
+        close_renderer()
         env.close()
     import imageio.v2 as imageio
 
