@@ -1,0 +1,31 @@
+"""Markdown table of `gpdp evaluate --out` records (one row per record), with the options that made each.
+
+    python benchmarks/ablation_table.py results/walker2d-v5-hours/extra/*.json
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def row(path: Path) -> str:
+    rec = json.loads(path.read_text())
+    cfg = rec["config"]
+    opts = [("guided" if cfg.get("guidance", True) and rec["policy"].startswith("gpdp:") else "unguided")
+            if rec["policy"].split(":")[0] in ("gpdp", "diffusion") else ""]
+    for key in ("guidance_mode", "sampler_variance", "selection"):
+        if cfg.get(key):
+            opts.append(f"{key.replace('_', ' ')} {cfg[key]}")
+    c = rec["conditions"]
+    cells = " | ".join(f"{c[k]['average']:.1f} / {c[k]['maximum']:.1f}" if k in c else "-"
+                       for k in ("normal", "shifted"))
+    return f"| `{path.name}` | {rec['policy'].split(':')[0]} | {', '.join(o for o in opts if o)} | {cells} |"
+
+
+if __name__ == "__main__":
+    print("| record | policy | options | normal avg / max | shifted avg / max |")
+    print("|---|---|---|---:|---:|")
+    for p in sorted(Path(a) for a in sys.argv[1:]):
+        print(row(p))
