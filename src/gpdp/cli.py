@@ -65,6 +65,22 @@ def _add_train_options(q: argparse.ArgumentParser, default_out: str) -> None:
     q.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _add_sampler_variance(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sampler-variance", choices=("beta", "posterior"), default=None,
+                   help="gpdp/diffusion/dql policies: noise added per reverse step: beta (Sigma_theta = beta_i, "
+                        "the paper and protocol) or posterior (DDPM's posterior variance, as the Diffusion-QL "
+                        "code samples); an evaluation-time ablation, the trained networks are the same")
+
+
+def _sampler_variance_option(args) -> dict:
+    """{"sampler_variance": ...} for load_policy, or {} when the option is not given."""
+    if not args.sampler_variance:
+        return {}
+    if args.policy.split(":")[0] not in ("gpdp", "diffusion", "dql"):
+        raise GPDPError("--sampler-variance applies to gpdp:, diffusion: and dql: policies only")
+    return {"sampler_variance": args.sampler_variance}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gpdp", description="Gaussian Process Diffusion Policy: offline RL robust to distribution shift.",
@@ -92,10 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--guidance-mode", choices=("eq6", "confidence"), default=None,
                    help="gpdp policies: override the trained guidance mode (eq6: the paper; confidence: weight by "
                    "1 - var/sigma_p^2 so the fall-back far from the data is exact)")
-    p.add_argument("--sampler-variance", choices=("beta", "posterior"), default=None,
-                   help="gpdp/diffusion/dql policies: noise added per reverse step: beta (Sigma_theta = beta_i, "
-                        "the paper and protocol) or posterior (DDPM's posterior variance, as the Diffusion-QL "
-                        "code samples); an evaluation-time ablation, the trained networks are the same")
+    _add_sampler_variance(p)
     p.add_argument("--dql-selection", choices=("softmax", "argmax"), default=None,
                    help="dql policies: pick among the sampled candidates by softmax(Q) or argmax Q")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -204,8 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("walker.gif"), help="output .gif or .mp4")
     p.add_argument("--force", action="store_true", help="overwrite --out")
     p.add_argument("--no-guidance", action="store_true", help="gpdp policies: without GP guidance")
-    p.add_argument("--sampler-variance", choices=("beta", "posterior"), default=None,
-                   help="gpdp/diffusion/dql policies: noise per reverse step (see gpdp evaluate --help)")
+    _add_sampler_variance(p)
     p.add_argument("--every", type=_positive_int, default=2, help="keep every N-th frame")
     p.add_argument("--width", type=_positive_int, default=320, help="frame width")
     p.add_argument("--height", type=_positive_int, default=240, help="frame height")
@@ -236,10 +248,7 @@ def cmd_evaluate(args) -> int:
         if not args.policy.startswith("gpdp:"):
             raise GPDPError("--guidance-mode applies to gpdp:PATH policies only")
         options["guidance_mode"] = args.guidance_mode
-    if args.sampler_variance:
-        if args.policy.split(":")[0] not in ("gpdp", "diffusion", "dql"):
-            raise GPDPError("--sampler-variance applies to gpdp:, diffusion: and dql: policies only")
-        options["sampler_variance"] = args.sampler_variance
+    options.update(_sampler_variance_option(args))
     policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance, **options)
     shift = _shift_from_args(args)
     conditions = ("normal", "shifted") if args.condition == "both" else (args.condition,)
@@ -375,12 +384,8 @@ def cmd_render(args) -> int:
 
     ensure_headless_gl()  # before anything imports mujoco: it picks its GL back-end once, at import
     check_output(args.out, args.force)
-    options = {}
-    if args.sampler_variance:
-        if args.policy.split(":")[0] not in ("gpdp", "diffusion", "dql"):
-            raise GPDPError("--sampler-variance applies to gpdp:, diffusion: and dql: policies only")
-        options["sampler_variance"] = args.sampler_variance
-    policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance, **options)
+    policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance,
+                         **_sampler_variance_option(args))
     res = render_episode(policy, args.env, args.condition, args.seed, args.out, shift=_shift_from_args(args),
                          width=args.width, height=args.height, every=args.every, max_steps=args.max_steps,
                          progress=False if args.quiet else None)

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gpdp.errors import GPDPError
 from gpdp.nets import activation, sinusoidal_embedding
 
 SCHEDULES = ("vp", "linear", "cosine")
@@ -123,6 +124,13 @@ GuidanceFn = Callable[[jax.Array, jax.Array], jax.Array]  # (mu_theta (batch, d)
 
 
 SAMPLER_VARIANCES = ("beta", "posterior")
+
+
+def check_sampler_variance(variance: str) -> str:
+    """`variance` if it names a SAMPLER_VARIANCES entry, else a GPDPError (for policies and the CLI)."""
+    if variance not in SAMPLER_VARIANCES:
+        raise GPDPError(f"unknown sampler variance {variance!r}; choose one of {', '.join(SAMPLER_VARIANCES)}")
+    return variance
 
 
 def step_variances(schedule: Schedule, variance: str = "beta") -> jax.Array:

@@ -183,7 +183,6 @@ class SAC:
         # the training loop's form: the key is folded inside the executable, one dispatch per step
         self.update_at = jax.jit(lambda state, batch, root, step: self._update(state, batch,
                                                                                  jax.random.fold_in(root, step)))
-        self.act_stochastic = jax.jit(self._act_stochastic)
         self.act_deterministic = jax.jit(self._act_deterministic)
 
     def init(self, key) -> SACState:
@@ -248,10 +247,6 @@ class SAC:
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "alpha": alpha, "q_mean": q_mean,
                    "entropy": -logp.mean()}
         return new, metrics
-
-    def _act_stochastic(self, actor_params, obs, key):
-        mean, log_std = self.actor_net.apply({"params": actor_params}, obs)
-        return sample_action(mean, log_std, key)[0]
 
     def _act_deterministic(self, actor_params, obs):
         mean, _ = self.actor_net.apply({"params": actor_params}, obs)

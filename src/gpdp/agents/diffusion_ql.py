@@ -34,7 +34,7 @@ from flax import struct
 from gpdp.agents.base import DiffusionAgentConfig
 from gpdp.checkpoint import load_params, provenance, save_params
 from gpdp.data import OfflineDataset
-from gpdp.diffusion import SAMPLER_VARIANCES, NoiseNet, epsilon_loss, make_schedule, sample
+from gpdp.diffusion import NoiseNet, check_sampler_variance, epsilon_loss, make_schedule, sample
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.iql import TwinQ, soft_update
 from gpdp.training import Batch, run_training
@@ -194,10 +194,7 @@ class DQLPolicy:
         self.selection = selection or agent.config.selection
         if self.selection not in SELECTIONS:
             raise GPDPError(f"unknown selection {self.selection!r}; choose one of {', '.join(SELECTIONS)}")
-        if sampler_variance not in SAMPLER_VARIANCES:
-            raise GPDPError(f"unknown sampler variance {sampler_variance!r}; "
-                            f"choose one of {', '.join(SAMPLER_VARIANCES)}")
-        self.sampler_variance = sampler_variance
+        self.sampler_variance = check_sampler_variance(sampler_variance)
         m = agent.config.num_candidates
         argmax = self.selection == "argmax"
 

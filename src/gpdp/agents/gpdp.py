@@ -36,7 +36,7 @@ from flax import struct
 from gpdp.agents.base import DiffusionAgentConfig
 from gpdp.checkpoint import atomic_write, load_params, provenance, save_params
 from gpdp.data import OfflineDataset
-from gpdp.diffusion import SAMPLER_VARIANCES, NoiseNet, Schedule, epsilon_loss, make_schedule, sample
+from gpdp.diffusion import NoiseNet, Schedule, check_sampler_variance, epsilon_loss, make_schedule, sample
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.gp import ExactGP, GPHyperparameters
 from gpdp.iql import TwinQ, ValueNet, bellman_target, expectile_loss, soft_update
@@ -348,10 +348,7 @@ class GPDPPolicy:
         if mode not in GUIDANCE_MODES:
             raise GPDPError(f"unknown guidance mode {mode!r}; choose one of {', '.join(GUIDANCE_MODES)}")
         self.guidance_mode = mode
-        if sampler_variance not in SAMPLER_VARIANCES:
-            raise GPDPError(f"unknown sampler variance {sampler_variance!r}; "
-                            f"choose one of {', '.join(SAMPLER_VARIANCES)}")
-        self.sampler_variance = sampler_variance
+        self.sampler_variance = check_sampler_variance(sampler_variance)
         schedule = agent.schedule
         if guidance is not None:
             gp = guidance.gp
