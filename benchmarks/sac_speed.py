@@ -3,7 +3,9 @@
 after warm-up (our clock starts 1000 steps after warm-up, once the update is compiled).
 
     python benchmarks/sac_speed.py --ours            # in the gpdp environment
-    python benchmarks/sac_speed.py --sb3             # in an environment with stable-baselines3 + torch
+    python benchmarks/sac_speed.py --sb3             # in an environment with stable-baselines3 + torch:
+        python3 -m venv /tmp/sb3venv && /tmp/sb3venv/bin/pip install torch==2.13.0 stable-baselines3==2.9.2 \
+            "gymnasium[mujoco]" && /tmp/sb3venv/bin/python benchmarks/sac_speed.py --sb3
 Run them one after the other with nothing else on the machine. `--ours` uses the XLA setting that
 `gpdp collect sac` uses (gpdp/xla.py); `--ours --multi-thread-matmul` measures without it.
 """
