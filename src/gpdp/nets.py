@@ -24,13 +24,17 @@ def mish(x: jax.Array) -> jax.Array:
 
 @mish.defjvp
 def _mish_jvp(primals, tangents):
-    # d/dx x tanh(sp(x)) = t + x (1 - t^2) sigmoid(x), t = tanh(softplus(x)) = n / (n + 2)
+    # d/dx x tanh(sp(x)) = t + x (1 - t^2) sigmoid(x), t = tanh(softplus(x)) = n / (n + 2). With r = 1 / (n + 2):
+    # 1 - t^2 = 4 (n + 1) r^2 = 4 (1 + e)^2 r^2 and sigmoid(x) = e / (1 + e), so the derivative is
+    # t + 4 x e (1 + e) r^2: one division for value and derivative together.
     (x,), (dx,) = primals, tangents
     e = jnp.exp(jnp.minimum(x, 20.0))
     n = e * (e + 2.0)
-    t = n / (n + 2.0)
-    y = jnp.where(x > 20.0, x, x * t)
-    grad = jnp.where(x > 20.0, 1.0, t + x * (1.0 - t * t) * (e / (1.0 + e)))
+    r = 1.0 / (n + 2.0)
+    t = n * r
+    big = x > 20.0
+    y = jnp.where(big, x, x * t)
+    grad = jnp.where(big, 1.0, t + 4.0 * x * e * (1.0 + e) * r * r)
     return y, grad * dx
 
 

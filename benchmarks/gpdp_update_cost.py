@@ -1,0 +1,85 @@
+"""Where the GPDP update's time goes: the same jitted update (batch 256, 3 x 256 networks) with its
+activation and optimizer swapped, timed interleaved in one process so that machine drift hits every
+variant alike. Medians over `--rounds` chunks of `--updates` updates each, after compilation.
+
+    python benchmarks/gpdp_update_cost.py                 # all variants, 25 rounds (about 5 minutes)
+    python benchmarks/gpdp_update_cost.py --variants mish,mish-2div --rounds 10
+
+Variants: `mish` (gpdp.nets.mish: one exponential and one division for value and derivative),
+`mish-2div` (the form before: the derivative's sigmoid as a second division), `relu` (no transcendental
+at all: a lower bound on the cost of any activation), and `+sgd` after any of them (plain SGD instead of
+Adam: a lower bound on the optimizer's cost). Only `mish` + Adam is the paper's update; the others are
+measuring sticks, not options. Run with nothing else on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from gpdp import nets
+from gpdp.agents.gpdp import GPDP, GPDPConfig
+from gpdp.bench import _random_data
+from gpdp.training import make_chunk_fn
+
+
+@jax.custom_jvp
+def mish_two_divisions(x):
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    return jnp.where(x > 20.0, x, x * n / (n + 2.0))
+
+
+@mish_two_divisions.defjvp
+def _mish_two_divisions_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    t = n / (n + 2.0)
+    y = jnp.where(x > 20.0, x, x * t)
+    grad = jnp.where(x > 20.0, 1.0, t + x * (1.0 - t * t) * (e / (1.0 + e)))
+    return y, grad * dx
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--variants", default="mish,mish-2div,mish+sgd,relu,relu+sgd")
+    p.add_argument("--rounds", type=int, default=25)
+    p.add_argument("--updates", type=int, default=100)
+    args = p.parse_args()
+
+    nets.ACTIVATIONS.setdefault("mish-2div", mish_two_divisions)
+    data = _random_data(100_000)
+    runs = {}
+    for v in args.variants.split(","):
+        act, _, opt = v.partition("+")
+        agent = GPDP(GPDPConfig(activation=act), 17, 6)
+        if opt == "sgd":
+            agent.opt = optax.sgd(agent.config.learning_rate)
+        elif opt:
+            raise SystemExit(f"unknown optimizer suffix {opt!r} in {v!r}")
+        chunk = make_chunk_fn(agent.update, 256, args.updates)
+        state = agent.init(jax.random.PRNGKey(0))
+        state, _ = chunk(state, data, jax.random.PRNGKey(1), jnp.uint32(0))
+        jax.block_until_ready(state)
+        runs[v] = {"chunk": chunk, "state": state, "times": []}
+    for r in range(args.rounds):
+        for run in runs.values():
+            t0 = time.perf_counter()
+            run["state"], _ = run["chunk"](run["state"], data, jax.random.PRNGKey(1),
+                                           jnp.uint32((r + 1) * args.updates))
+            jax.block_until_ready(run["state"])
+            run["times"].append(time.perf_counter() - t0)
+    for v, run in runs.items():
+        ts = run["times"]
+        print(f"{v:10s} median {args.updates / statistics.median(ts):6.1f}   best {args.updates / min(ts):6.1f}"
+              f"   worst {args.updates / max(ts):6.1f}  updates/s")
+
+
+if __name__ == "__main__":
+    main()
