@@ -38,3 +38,25 @@ def test_shared_checks_and_checkpoint_dicts(cls):
     assert cls.from_dict(dataclasses.asdict(cfg)) == cfg  # lists from JSON become tuples again
     with pytest.raises(CheckpointError, match="does not know"):
         cls.from_dict({**dataclasses.asdict(cfg), "from_the_future": 1})
+
+
+def _subparsers(parser):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield name, sub
+                for inner, subsub in _subparsers(sub):
+                    yield f"{name} {inner}", subsub
+
+
+def test_help_shows_each_default_once_and_none_empty():
+    from gpdp.cli import build_parser
+
+    pages = dict(_subparsers(build_parser()))
+    assert {"train gpdp", "evaluate", "reproduce", "collect sac"} <= set(pages)
+    for name, sub in pages.items():
+        text = sub.format_help()
+        assert "(default: None)" not in text and "(default: False)" not in text, name
+        formatter = sub._get_formatter()
+        for action in sub._actions:
+            assert formatter._get_help_string(action).count("(default:") <= 1, (name, action.dest)
