@@ -3,7 +3,8 @@
 - the dataset lives on the device; batches are sampled inside the jitted update from
   `fold_in(root_key, step)`, so a run is a pure function of (dataset, config, seed) and a resumed run
   draws exactly the batches an uninterrupted one would;
-- `updates_per_dispatch` updates run per call through `lax.scan`;
+- `updates_per_dispatch` updates run per call through `lax.scan`, two updates per loop iteration
+  (`SCAN_UNROLL`);
 - every `checkpoint_every` updates (and on Ctrl-C / SIGTERM, at the last finished dispatch) the whole
   train state goes to `state.msgpack` + `loop.json` atomically; `--resume` continues from there;
 - a non-finite loss stops training with a message naming the loss and the step, and the last good
@@ -86,6 +87,15 @@ def sample_batch(data: DeviceData, key, batch_size: int) -> Batch:
     return Batch(*(x[idx] for x in data))
 
 
+# Two updates per scan iteration let XLA start the next update's independent work (its batch, the diffusion
+# loss) while the current one's critic chain still holds a core: measured on the 2-core CPU, interleaved in
+# one process, 145.4 vs 139.5 GPDP updates/s (unroll 4: 141.9) and 52.5 vs 51.2 for Diffusion-QL. The
+# arithmetic of an update is unchanged but XLA fuses it differently, so parameters differ from unroll 1 by
+# float rounding (max 9e-8 after 200 updates); for a fixed unroll the run stays a pure function of its inputs,
+# and chunks always start at multiples of `updates_per_dispatch`, so resuming stays bit-identical.
+SCAN_UNROLL = 2
+
+
 def make_chunk_fn(update: Callable, batch_size: int, num_updates: int):
     """jit(state, data, root_key, start_step) -> (state, stacked metrics (num_updates, ...))."""
 
@@ -96,7 +106,8 @@ def make_chunk_fn(update: Callable, batch_size: int, num_updates: int):
             st, metrics = update(st, sample_batch(data, k_batch, batch_size), k_update)
             return st, metrics
 
-        return jax.lax.scan(body, state, start + jnp.arange(num_updates, dtype=jnp.uint32))
+        return jax.lax.scan(body, state, start + jnp.arange(num_updates, dtype=jnp.uint32),
+                            unroll=min(SCAN_UNROLL, num_updates))
 
     return jax.jit(chunk, donate_argnums=(0,))
 
