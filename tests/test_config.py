@@ -56,7 +56,8 @@ def test_help_shows_each_default_once_and_none_empty():
     assert {"train gpdp", "evaluate", "reproduce", "collect sac"} <= set(pages)
     for name, sub in pages.items():
         text = sub.format_help()
-        assert "(default: None)" not in text and "(default: False)" not in text, name
+        for empty in ("None", "False", "()", "[]", ""):
+            assert f"(default: {empty})" not in text, (name, empty)
         formatter = sub._get_formatter()
         for action in sub._actions:
             assert formatter._get_help_string(action).count("(default:") <= 1, (name, action.dest)

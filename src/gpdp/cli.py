@@ -82,12 +82,14 @@ def _sampler_variance_option(args) -> dict:
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows "(default: X)" only where it says something: not for None or False defaults, and not where the
-    help text already describes its default."""
+    """Shows "(default: X)" only where it says something: not for None, False or empty defaults, and not where
+    the help text already describes its default."""
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if action.default in (None, False, argparse.SUPPRESS) or "default" in text:
+        default = action.default
+        if default is None or default is False or default == argparse.SUPPRESS or "default" in text or (
+                isinstance(default, (tuple, list, str)) and len(default) == 0):
             return text
         return super()._get_help_string(action)
 
