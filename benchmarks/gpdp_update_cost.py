@@ -1,15 +1,18 @@
-"""Where the GPDP update's time goes: the same jitted update (batch 256, 3 x 256 networks) with its
+"""Where the GPDP (or Diffusion-QL) update's time goes: the same jitted update (batch 256, 3 x 256 networks) with its
 activation and optimizer swapped, timed interleaved in one process so that machine drift hits every
 variant alike. Medians over `--rounds` chunks of `--updates` updates each, after compilation.
 
-    python benchmarks/gpdp_update_cost.py                 # all variants, 25 rounds (about 5 minutes)
-    python benchmarks/gpdp_update_cost.py --variants mish,mish-2div --rounds 10
+    python benchmarks/gpdp_update_cost.py                 # all variants, 25 rounds (about 6 minutes)
+    python benchmarks/gpdp_update_cost.py --variants mish,mish-jvp,mish-2div --rounds 20
+    python benchmarks/gpdp_update_cost.py --agent dql --variants mish,mish-jvp,mish-2div --rounds 20
 
-Variants: `mish` (gpdp.nets.mish: one exponential and one division for value and derivative),
-`mish-2div` (the form before: the derivative's sigmoid as a second division), `relu` (no transcendental
-at all: a lower bound on the cost of any activation), and `+sgd` after any of them (plain SGD instead of
-Adam: a lower bound on the optimizer's cost). Only `mish` + Adam is the paper's update; the others are
-measuring sticks, not options. Run with nothing else on the machine.
+Variants: `mish` (gpdp.nets.mish, a custom_vjp that recomputes the derivative from x in the backward
+pass with one division), `mish-jvp` (the same formulas as a custom_jvp rule, which computes and stores
+the derivative in the forward pass), `mish-2div` (custom_jvp with the derivative's sigmoid as a second
+division, the form before session 3), `relu` (no transcendental at all: a lower bound on the cost of any
+activation), and `+sgd` after any of them (plain SGD instead of Adam: a lower bound on the optimizer's
+cost). Only `mish` + Adam is the paper's update; the others are measuring sticks, not options. Run with
+nothing else on the machine.
 """
 
 from __future__ import annotations
@@ -46,19 +49,46 @@ def _mish_two_divisions_jvp(primals, tangents):
     return y, grad * dx
 
 
+@jax.custom_jvp
+def mish_jvp(x):
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    return jnp.where(x > 20.0, x, x * n / (n + 2.0))
+
+
+@mish_jvp.defjvp
+def _mish_jvp_rule(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    r = 1.0 / (n + 2.0)
+    t = n * r
+    y = jnp.where(x > 20.0, x, x * t)
+    grad = jnp.where(x > 20.0, 1.0, t + 4.0 * x * e * (1.0 + e) * r * r)
+    return y, grad * dx
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--variants", default="mish,mish-2div,mish+sgd,relu,relu+sgd")
+    p.add_argument("--agent", choices=("gpdp", "dql"), default="gpdp")
+    p.add_argument("--variants", default="mish,mish-jvp,mish-2div,mish+sgd,relu,relu+sgd")
     p.add_argument("--rounds", type=int, default=25)
-    p.add_argument("--updates", type=int, default=100)
+    p.add_argument("--updates", type=int, default=None, help="updates per chunk (default: 100 gpdp, 20 dql)")
     args = p.parse_args()
+    if args.agent == "dql":
+        from gpdp.agents.diffusion_ql import DQL as agent_cls
+        from gpdp.agents.diffusion_ql import DQLConfig as config_cls
+    else:
+        agent_cls, config_cls = GPDP, GPDPConfig
+    args.updates = args.updates or (20 if args.agent == "dql" else 100)
 
     nets.ACTIVATIONS.setdefault("mish-2div", mish_two_divisions)
+    nets.ACTIVATIONS.setdefault("mish-jvp", mish_jvp)
     data = _random_data(100_000)
     runs = {}
     for v in args.variants.split(","):
         act, _, opt = v.partition("+")
-        agent = GPDP(GPDPConfig(activation=act), 17, 6)
+        agent = agent_cls(config_cls(activation=act), 17, 6)
         if opt == "sgd":
             agent.opt = optax.sgd(agent.config.learning_rate)
         elif opt:

@@ -9,33 +9,44 @@ import jax
 import jax.numpy as jnp
 
 
-@jax.custom_jvp
+def _mish_parts(x: jax.Array):
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    return e, n
+
+
+@jax.custom_vjp
 def mish(x: jax.Array) -> jax.Array:
     """Mish (Misra 2019), x tanh(softplus(x)), with a single exponential.
 
     With e = exp(x): tanh(log(1 + e)) = ((1 + e)^2 - 1) / ((1 + e)^2 + 1) = n / (n + 2), n = e (e + 2).
     For x > 20 the ratio is 1 to float32 precision, so x is returned there (and exp cannot overflow).
-    The derivative (below) reuses the same exponential instead of differentiating through it.
+
+    The derivative (below) is recomputed from x in the backward pass instead of being computed and stored
+    by the forward pass (a custom_jvp rule). Measured interleaved on the 2-core CPU with
+    `benchmarks/gpdp_update_cost.py` (medians, updates/s): Diffusion-QL, which differentiates through the
+    whole sampler, 52.3 against 48.2 (custom_jvp, one division) and 50.5 (custom_jvp, two divisions); GPDP
+    139.5 against 139.9 and 138.8, the same within noise. Being a custom_vjp, it supports reverse mode
+    (grad, vjp) but not forward mode (jvp, jacfwd).
     """
-    e = jnp.exp(jnp.minimum(x, 20.0))
-    n = e * (e + 2.0)
+    e, n = _mish_parts(x)
     return jnp.where(x > 20.0, x, x * n / (n + 2.0))
 
 
-@mish.defjvp
-def _mish_jvp(primals, tangents):
-    # d/dx x tanh(sp(x)) = t + x (1 - t^2) sigmoid(x), t = tanh(softplus(x)) = n / (n + 2). With r = 1 / (n + 2):
-    # 1 - t^2 = 4 (n + 1) r^2 = 4 (1 + e)^2 r^2 and sigmoid(x) = e / (1 + e), so the derivative is
-    # t + 4 x e (1 + e) r^2: one division for value and derivative together.
-    (x,), (dx,) = primals, tangents
-    e = jnp.exp(jnp.minimum(x, 20.0))
-    n = e * (e + 2.0)
+def _mish_fwd(x):
+    return mish(x), x
+
+
+def _mish_bwd(x, g):
+    # d/dx x tanh(sp(x)) = t + x (1 - t^2) sigmoid(x), t = n / (n + 2). With r = 1 / (n + 2):
+    # 1 - t^2 = 4 (n + 1) r^2 = 4 (1 + e)^2 r^2 and sigmoid(x) = e / (1 + e), so it is t + 4 x e (1 + e) r^2,
+    # one division.
+    e, n = _mish_parts(x)
     r = 1.0 / (n + 2.0)
-    t = n * r
-    big = x > 20.0
-    y = jnp.where(big, x, x * t)
-    grad = jnp.where(big, 1.0, t + 4.0 * x * e * (1.0 + e) * r * r)
-    return y, grad * dx
+    return (g * jnp.where(x > 20.0, 1.0, n * r + 4.0 * x * e * (1.0 + e) * r * r),)
+
+
+mish.defvjp(_mish_fwd, _mish_bwd)
 
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
