@@ -31,41 +31,30 @@ from gpdp.bench import _random_data
 from gpdp.training import make_chunk_fn
 
 
-@jax.custom_jvp
-def mish_two_divisions(x):
-    e = jnp.exp(jnp.minimum(x, 20.0))
-    n = e * (e + 2.0)
-    return jnp.where(x > 20.0, x, x * n / (n + 2.0))
+def custom_jvp_mish(derivative):
+    """nets.mish's forward as a custom_jvp whose rule computes derivative(x, e, n) in the forward pass."""
+
+    @jax.custom_jvp
+    def f(x):
+        return nets.mish(x)
+
+    @f.defjvp
+    def _rule(primals, tangents):
+        (x,), (dx,) = primals, tangents
+        e, n = nets._mish_parts(x)
+        return f(x), jnp.where(x > 20.0, 1.0, derivative(x, e, n)) * dx
+
+    return f
 
 
-@mish_two_divisions.defjvp
-def _mish_two_divisions_jvp(primals, tangents):
-    (x,), (dx,) = primals, tangents
-    e = jnp.exp(jnp.minimum(x, 20.0))
-    n = e * (e + 2.0)
-    t = n / (n + 2.0)
-    y = jnp.where(x > 20.0, x, x * t)
-    grad = jnp.where(x > 20.0, 1.0, t + x * (1.0 - t * t) * (e / (1.0 + e)))
-    return y, grad * dx
-
-
-@jax.custom_jvp
-def mish_jvp(x):
-    e = jnp.exp(jnp.minimum(x, 20.0))
-    n = e * (e + 2.0)
-    return jnp.where(x > 20.0, x, x * n / (n + 2.0))
-
-
-@mish_jvp.defjvp
-def _mish_jvp_rule(primals, tangents):
-    (x,), (dx,) = primals, tangents
-    e = jnp.exp(jnp.minimum(x, 20.0))
-    n = e * (e + 2.0)
+def _one_division(x, e, n):
     r = 1.0 / (n + 2.0)
-    t = n * r
-    y = jnp.where(x > 20.0, x, x * t)
-    grad = jnp.where(x > 20.0, 1.0, t + 4.0 * x * e * (1.0 + e) * r * r)
-    return y, grad * dx
+    return n * r + 4.0 * x * e * (1.0 + e) * r * r
+
+
+def _two_divisions(x, e, n):
+    t = n / (n + 2.0)
+    return t + x * (1.0 - t * t) * (e / (1.0 + e))
 
 
 def main() -> None:
@@ -82,8 +71,8 @@ def main() -> None:
         agent_cls, config_cls = GPDP, GPDPConfig
     args.updates = args.updates or (20 if args.agent == "dql" else 100)
 
-    nets.ACTIVATIONS.setdefault("mish-2div", mish_two_divisions)
-    nets.ACTIVATIONS.setdefault("mish-jvp", mish_jvp)
+    nets.ACTIVATIONS.setdefault("mish-2div", custom_jvp_mish(_two_divisions))
+    nets.ACTIVATIONS.setdefault("mish-jvp", custom_jvp_mish(_one_division))
     data = _random_data(100_000)
     runs = {}
     for v in args.variants.split(","):

@@ -94,17 +94,25 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
+class Parser(argparse.ArgumentParser):
+    """ArgumentParser with HelpFormatter; subcommand parsers are made with the parent's class, so every
+    `gpdp` command gets the same formatter."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="gpdp", description="Gaussian Process Diffusion Policy: offline RL robust to distribution shift.",
-        formatter_class=HelpFormatter)
+    parser = Parser(
+        prog="gpdp", description="Gaussian Process Diffusion Policy: offline RL robust to distribution shift.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     # evaluate -------------------------------------------------------------------------------------
     p = sub.add_parser("evaluate", help="evaluate a policy with the protocol (normal and/or shifted)",
                        description="Evaluate a policy with the paper's protocol: EPISODES episodes per condition, "
                        "stepped together with one batched policy call per time step; prints a table and "
-                       "writes a JSON record.", formatter_class=HelpFormatter)
+                       "writes a JSON record.")
     p.add_argument("--policy", default="random",
                    help="KIND or KIND:PATH: random, sac-s:PATH, sac-d:PATH (PATH may be an env id for the "
                    "shipped agent, e.g. sac-d:Walker2d-v5), gpdp:PATH, diffusion:PATH (GPDP without guidance), "
@@ -128,25 +136,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_shift_options(p)
 
     # dataset ------------------------------------------------------------------------------------------
-    p = sub.add_parser("dataset", help="inspect or convert offline datasets", formatter_class=HelpFormatter)
+    p = sub.add_parser("dataset", help="inspect or convert offline datasets")
     dsub = p.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
-    q = dsub.add_parser("info", help="print transitions, episodes, return statistics and the content hash",
-                        formatter_class=HelpFormatter)
+    q = dsub.add_parser("info", help="print transitions, episodes, return statistics and the content hash")
     q.add_argument("path", help="dataset .npz file, or minari:DATASET_ID for a local Minari dataset")
     q.add_argument("--env", default=None, help="also check the dimensions against this environment")
     q.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    q = dsub.add_parser("convert", help="convert between .npz and Minari's local format",
-                        formatter_class=HelpFormatter)
+    q = dsub.add_parser("convert", help="convert between .npz and Minari's local format")
     q.add_argument("source", help="dataset .npz file or minari:DATASET_ID")
     q.add_argument("dest", help="dataset .npz file or minari:DATASET_ID (e.g. minari:gpdp/walker2d/medium-expert-v0)")
     q.add_argument("--force", action="store_true", help="overwrite the destination if it exists")
 
     # collect ------------------------------------------------------------------------------------------
-    p = sub.add_parser("collect", help="train the behaviour policy or roll out the offline dataset",
-                       formatter_class=HelpFormatter)
+    p = sub.add_parser("collect", help="train the behaviour policy or roll out the offline dataset")
     csub = p.add_subparsers(dest="collect_command", required=True, metavar="WHAT")
-    q = csub.add_parser("sac", help="train SAC online (checkpointed, resumable)",
-                        formatter_class=HelpFormatter)
+    q = csub.add_parser("sac", help="train SAC online (checkpointed, resumable)")
     q.add_argument("--env", default="Walker2d-v5", help="Gymnasium environment id")
     q.add_argument("--steps", type=_positive_int, default=1_000_000, help="environment steps")
     q.add_argument("--seed", type=int, default=0, help="training seed")
@@ -159,8 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     q.add_argument("--force", action="store_true", help="start over even if --out holds a run")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
-    q = csub.add_parser("dataset", help="roll out the medium-expert dataset (PROTOCOL.md section 2)",
-                        formatter_class=HelpFormatter)
+    q = csub.add_parser("dataset", help="roll out the medium-expert dataset (PROTOCOL.md section 2)")
     q.add_argument("--policy", default="Walker2d-v5",
                    help="SAC behaviour policy: an env id (the shipped agent) or a SAC checkpoint folder")
     q.add_argument("--env", default=None, help="environment id (default: the policy's)")
@@ -177,10 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
     from gpdp.agents.gpdp import GPDPConfig
     from gpdp.config import add_config_options
 
-    p = sub.add_parser("train", help="train an offline agent (gpdp or dql) on a dataset", formatter_class=HelpFormatter)
+    p = sub.add_parser("train", help="train an offline agent (gpdp or dql) on a dataset")
     tsub = p.add_subparsers(dest="agent", required=True, metavar="AGENT")
-    q = tsub.add_parser("gpdp", help="train GPDP: diffusion policy + IQL critic, then fit the GP guidance",
-                        formatter_class=HelpFormatter)
+    q = tsub.add_parser("gpdp", help="train GPDP: diffusion policy + IQL critic, then fit the GP guidance")
     _add_train_options(q, default_out="runs/gpdp")
     q.add_argument("--refit-guidance", action="store_true",
                    help="only refit the GP guidance of a finished run in --out (e.g. with other --gp-* options)")
@@ -190,14 +192,12 @@ def build_parser() -> argparse.ArgumentParser:
     except ImportError:
         DQLConfig = None
     if DQLConfig is not None:
-        q = tsub.add_parser("dql", help="train the Diffusion-QL baseline (Wang et al. 2023)",
-                            formatter_class=HelpFormatter)
+        q = tsub.add_parser("dql", help="train the Diffusion-QL baseline (Wang et al. 2023)")
         _add_train_options(q, default_out="runs/dql")
         add_config_options(q, DQLConfig, title="Diffusion-QL hyper-parameters (Walker2d defaults)")
 
     # bench --------------------------------------------------------------------------------------------
-    p = sub.add_parser("bench", help="measure update throughput, action latency and GP fit time",
-                       formatter_class=HelpFormatter)
+    p = sub.add_parser("bench", help="measure update throughput, action latency and GP fit time")
     p.add_argument("--quick", action="store_true", help="fewer repeats, skip the 5000-point GP fit (under a minute)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--only", type=lambda t: tuple(t.split(",")), default=(), metavar="KEY,KEY",
@@ -205,7 +205,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     # reproduce ----------------------------------------------------------------------------------------
     p = sub.add_parser("reproduce", help="the paper's comparison end to end: dataset, agents, Table 1, figures",
-                       formatter_class=HelpFormatter,
                        description="From the shipped SAC agent: generate the dataset, train GPDP and Diffusion-QL "
                        "for each seed, evaluate every algorithm under both conditions, and write table.md, "
                        "results.json and figures. Finished steps are reused; an interrupted run resumes.")
@@ -222,8 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     # render -------------------------------------------------------------------------------------------
-    p = sub.add_parser("render", help="render one episode to a GIF or MP4 with the failure window marked",
-                       formatter_class=HelpFormatter)
+    p = sub.add_parser("render", help="render one episode to a GIF or MP4 with the failure window marked")
     p.add_argument("--policy", required=True, help="KIND:PATH as for evaluate")
     p.add_argument("--env", default="Walker2d-v5", help="Gymnasium environment id")
     p.add_argument("--condition", choices=("normal", "shifted"), default="shifted", help="condition")
@@ -240,8 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_shift_options(p)
 
     # info ---------------------------------------------------------------------------------------------
-    p = sub.add_parser("info", help="summarise a checkpoint folder, with a hash of all its parameters",
-                       formatter_class=HelpFormatter)
+    p = sub.add_parser("info", help="summarise a checkpoint folder, with a hash of all its parameters")
     p.add_argument("checkpoint", type=Path, help="checkpoint folder (a run folder or a shipped agent)")
 
     return parser
