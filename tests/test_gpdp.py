@@ -208,3 +208,29 @@ def test_resume_gives_identical_parameters(tmp_path):
     assert set(history["started"]) >= {"created", "git_commit", "versions"}
     assert len(history["resumed"]) == 1
     assert json.loads((tmp_path / "a" / "agent.json").read_text())["run_history"]["resumed"] == []
+
+
+def test_snapshots_survive_resume_and_load_as_agents(tmp_path):
+    """Learning-curve snapshots: one per snapshot_every updates, the same with or without an interruption,
+    the last one holding the final agent's parameters, each loadable once its guidance is refitted."""
+    from gpdp.agents.gpdp import refit_guidance
+    from gpdp.checkpoint import load_params
+
+    ds = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    kw = dict(steps=300, updates_per_dispatch=50, log_every=100, checkpoint_every=100, progress=False,
+              snapshot_every=100)
+    train_gpdp(TINY, ds, tmp_path / "a", **kw)
+    assert not train_gpdp(TINY, ds, tmp_path / "b", stop_after=250, **kw)["done"]
+    assert sorted(p.name for p in (tmp_path / "b" / "snapshots").iterdir()) == ["step-0000100", "step-0000200"]
+    train_gpdp(TINY, ds, tmp_path / "b", resume=True, **kw)
+    names = sorted(p.name for p in (tmp_path / "a" / "snapshots").iterdir())
+    assert names == ["step-0000100", "step-0000200", "step-0000300"]
+    for name in names:
+        _, ma = load_params(tmp_path / "a" / "snapshots" / name, "agent", kind="gpdp")
+        _, mb = load_params(tmp_path / "b" / "snapshots" / name, "agent", kind="gpdp")
+        assert ma["params_hash"] == mb["params_hash"] and ma["trained_steps"] == int(name[5:])
+    _, final = load_params(tmp_path / "a", "agent", kind="gpdp")
+    assert final["params_hash"] == ma["params_hash"]
+    snap = tmp_path / "a" / "snapshots" / "step-0000100"
+    refit_guidance(snap, ds, TINY)
+    GPDPPolicy.load(snap).act(np.zeros((2, 17), np.float32))

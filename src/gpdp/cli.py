@@ -62,6 +62,8 @@ def _add_train_options(q: argparse.ArgumentParser, default_out: str) -> None:
                    help="updates per jitted call (lax.scan)")
     q.add_argument("--checkpoint-every", type=_positive_int, default=50_000, help="checkpoint every N updates")
     q.add_argument("--log-every", type=_positive_int, default=5_000, help="write a progress.csv row every N updates")
+    q.add_argument("--snapshot-every", type=_positive_int, default=None,
+                   help="keep the acting parameters every N updates in --out/snapshots/step-N/ (learning curves)")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -350,7 +352,8 @@ def cmd_train(args) -> int:
         ds.check_env(es.obs_dim, es.action_dim, env_id)
     common = dict(steps=args.steps, seed=args.seed, resume=args.resume, force=args.force,
                   progress=False if args.quiet else None, updates_per_dispatch=args.updates_per_dispatch,
-                  checkpoint_every=args.checkpoint_every, log_every=args.log_every, dataset_path=args.dataset)
+                  checkpoint_every=args.checkpoint_every, log_every=args.log_every, dataset_path=args.dataset,
+                  snapshot_every=args.snapshot_every)
     if args.agent == "gpdp":
         from gpdp.agents.gpdp import GPDPConfig, refit_guidance, train_gpdp
 

@@ -115,13 +115,23 @@ def make_chunk_fn(update: Callable, batch_size: int, num_updates: int):
 def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_state, update: Callable,
                  total_steps: int, batch_size: int, updates_per_dispatch: int, checkpoint_every: int,
                  log_every: int, seed: int, resume: bool, force: bool, progress: bool | None,
-                 stop_after: int | None = None, extra_config: dict | None = None) -> dict[str, Any]:
-    """Train `init_state` with `update(state, batch, key) -> (state, metrics)` for `total_steps` updates."""
+                 stop_after: int | None = None, extra_config: dict | None = None,
+                 snapshot_every: int | None = None,
+                 on_snapshot: Callable[[Any, int], None] | None = None,
+                 resume_ignore: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Train `init_state` with `update(state, batch, key) -> (state, metrics)` for `total_steps` updates.
+
+    `on_snapshot(state, step)` is called every `snapshot_every` updates (a multiple of `updates_per_dispatch`),
+    for learning curves: the caller keeps the acting parameters of that point (`snapshots/step-N/`).
+    `resume_ignore` names config fields that do not affect the updates (GPDP's guidance options, applied after
+    training): a resume may change them, or meet them missing from a run started by an older gpdp.
+    """
     from tqdm.auto import tqdm
 
     out = Path(out)
-    if checkpoint_every % updates_per_dispatch or log_every % updates_per_dispatch:
-        raise GPDPError("checkpoint_every and log_every must be multiples of updates_per_dispatch")
+    if checkpoint_every % updates_per_dispatch or log_every % updates_per_dispatch or (
+            snapshot_every and snapshot_every % updates_per_dispatch):
+        raise GPDPError("checkpoint_every, log_every and snapshot_every must be multiples of updates_per_dispatch")
     config_dict = {**asdict(config), **(extra_config or {})}
     config_dict = json.loads(json.dumps(config_dict))
     loop_file = out / "loop.json"
@@ -134,7 +144,7 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
     if resume and loop_file.exists():
         saved = read_json(out / "config.json", "run config")
         diff = {k: (saved.get(k), v) for k, v in config_dict.items()
-                if k not in ("total_steps", "steps") and saved.get(k) != v}
+                if k not in ("total_steps", "steps", *resume_ignore) and saved.get(k) != v}
         if diff:
             raise CheckpointError(f"cannot resume {out}: configuration differs (saved, requested): {diff}")
         meta = read_json(loop_file, "loop state")
@@ -205,6 +215,8 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
                         header_needed = False
                     w.writerow(row)
                 bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k.endswith("loss")})
+            if snapshot_every and on_snapshot is not None and step % snapshot_every == 0:
+                on_snapshot(state, step)  # before the checkpoint: a resumed run never skips a snapshot
             if step % checkpoint_every == 0 or step >= total_steps:
                 checkpoint(state, step)
     except KeyboardInterrupt:

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from gpdp.diffusion import SCHEDULES
 from gpdp.errors import CheckpointError, GPDPError
+
+if TYPE_CHECKING:
+    from gpdp.data import OfflineDataset
 
 
 @dataclass(frozen=True)
@@ -54,3 +61,36 @@ class DiffusionAgentConfig:
         if "hidden" in d:
             d["hidden"] = tuple(d["hidden"])
         return cls(**d)
+
+
+def agent_header(kind: str, config, dataset: OfflineDataset, trained_steps: int, seed: int,
+                 dataset_path: str | None, run_history: Any = None, dataset_hash: str | None = None) -> dict:
+    """The checkpoint header every diffusion agent writes beside its parameters (final or snapshot)."""
+    from gpdp.checkpoint import provenance
+
+    action_dim = dataset.actions.shape[1]
+    return {"kind": kind, "env_id": dataset.metadata.get("env_id"), "obs_dim": dataset.observations.shape[1],
+            "action_dim": action_dim,
+            "action_low": np.broadcast_to(dataset.metadata.get("action_low", -1.0), (action_dim,)).tolist(),
+            "action_high": np.broadcast_to(dataset.metadata.get("action_high", 1.0), (action_dim,)).tolist(),
+            "config": asdict(config), "trained_steps": int(trained_steps), "seed": seed,
+            "dataset_hash": dataset_hash or dataset.content_hash(), "dataset_path": dataset_path,
+            "provenance": provenance(), "run_history": run_history}
+
+
+def snapshot_saver(kind: str, config, dataset: OfflineDataset, out: Path, seed: int, dataset_path: str | None,
+                   acting_params):
+    """on_snapshot callback for run_training: `out/snapshots/step-N/agent.*`, loadable like a finished agent
+    (without guidance: `gpdp train gpdp --refit-guidance --out out/snapshots/step-N` fits it)."""
+    import jax
+
+    from gpdp.checkpoint import save_params
+
+    dataset_hash = dataset.content_hash()
+
+    def save(state, step: int) -> None:
+        header = agent_header(kind, config, dataset, step, seed, dataset_path, dataset_hash=dataset_hash)
+        save_params(Path(out) / "snapshots" / f"step-{step:07d}", "agent", jax.device_get(acting_params(state)),
+                    header)
+
+    return save

@@ -21,7 +21,7 @@ walker2d-medium-expert (`gn = 5.0`, its hyper-parameter table).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +31,8 @@ import numpy as np
 import optax
 from flax import struct
 
-from gpdp.agents.base import DiffusionAgentConfig
-from gpdp.checkpoint import load_params, provenance, save_params
+from gpdp.agents.base import DiffusionAgentConfig, agent_header, snapshot_saver
+from gpdp.checkpoint import load_params, save_params
 from gpdp.data import OfflineDataset
 from gpdp.diffusion import NoiseNet, check_sampler_variance, epsilon_loss, make_schedule, sample
 from gpdp.errors import CheckpointError, GPDPError
@@ -153,10 +153,16 @@ class DQL:
                      "q_mean": q.mean()}
 
 
+def acting_params(state: DQLState) -> dict:
+    """What a saved Diffusion-QL agent keeps: the EMA actor and the target critic that scores its candidates."""
+    return {"ema_actor": state.ema_actor, "target_q": state.target_q}
+
+
 def train_dql(config: DQLConfig, dataset: OfflineDataset, out: str | Path, steps: int, seed: int = 0,
               resume: bool = False, force: bool = False, progress: bool | None = None,
               updates_per_dispatch: int = 100, checkpoint_every: int = 50_000, log_every: int = 5_000,
-              stop_after: int | None = None, dataset_path: str | None = None) -> dict:
+              stop_after: int | None = None, dataset_path: str | None = None,
+              snapshot_every: int | None = None) -> dict:
     obs_dim, action_dim = dataset.observations.shape[1], dataset.actions.shape[1]
     agent = DQL(config, obs_dim, action_dim)
     upd = min(updates_per_dispatch, steps)
@@ -168,17 +174,13 @@ def train_dql(config: DQLConfig, dataset: OfflineDataset, out: str | Path, steps
                        log_every=log_every, seed=seed, resume=resume, force=force, progress=progress,
                        stop_after=stop_after,
                        extra_config={"seed": seed, "steps": steps, "dataset_hash": dataset.content_hash(),
-                                     "updates_per_dispatch": upd})
+                                     "updates_per_dispatch": upd},
+                       snapshot_every=snapshot_every,
+                       on_snapshot=snapshot_saver(KIND, config, dataset, Path(out), seed, dataset_path, acting_params))
     if not res["done"]:
         return {k: v for k, v in res.items() if k != "state"}
-    state = res["state"]
-    header = {"kind": KIND, "env_id": dataset.metadata.get("env_id"), "obs_dim": obs_dim, "action_dim": action_dim,
-              "action_low": np.broadcast_to(dataset.metadata.get("action_low", -1.0), (action_dim,)).tolist(),
-              "action_high": np.broadcast_to(dataset.metadata.get("action_high", 1.0), (action_dim,)).tolist(),
-              "config": asdict(config), "trained_steps": res["step"], "seed": seed,
-              "dataset_hash": dataset.content_hash(), "dataset_path": dataset_path, "provenance": provenance(),
-              "run_history": res["history"]}
-    save_params(Path(out), "agent", jax.device_get({"ema_actor": state.ema_actor, "target_q": state.target_q}), header)
+    header = agent_header(KIND, config, dataset, res["step"], seed, dataset_path, res["history"])
+    save_params(Path(out), "agent", jax.device_get(acting_params(res["state"])), header)
     return {k: v for k, v in res.items() if k != "state"}
 
 

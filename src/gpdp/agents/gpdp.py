@@ -33,7 +33,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from gpdp.agents.base import DiffusionAgentConfig
+from gpdp.agents.base import DiffusionAgentConfig, agent_header, snapshot_saver
 from gpdp.checkpoint import atomic_write, load_params, provenance, save_params
 from gpdp.data import OfflineDataset
 from gpdp.diffusion import NoiseNet, Schedule, check_sampler_variance, epsilon_loss, make_schedule, sample
@@ -78,6 +78,11 @@ class GPDPConfig(DiffusionAgentConfig):
             raise GPDPError("expectile must be in (0, 1)")
         if self.gp_points < 1 or self.num_action_samples < 1:
             raise GPDPError("gp_points and num_action_samples must be >= 1")
+
+
+# Options that act only after training (the GP fit and the guided sampler): a run may be resumed with others.
+GUIDANCE_FIELDS = ("gp_points", "num_action_samples", "gp_targets", "gp_ard", "gp_standardize", "gp_max_iter",
+                   "guidance_mode")
 
 
 @struct.dataclass
@@ -255,11 +260,16 @@ def fit_guidance(agent: GPDP, params: dict, ds: OfflineDataset, key) -> Guidance
 # Training entry point
 
 
+def acting_params(state: GPDPState) -> dict:
+    """What a saved GPDP agent keeps: the noise network, the critic (for eq. 11's argmax) and V."""
+    return {"noise": state.noise, "q": state.q, "v": state.v}
+
+
 def train_gpdp(config: GPDPConfig, dataset: OfflineDataset, out: str | Path, steps: int, seed: int = 0,
                resume: bool = False, force: bool = False, progress: bool | None = None,
                updates_per_dispatch: int = 500, checkpoint_every: int = 50_000, log_every: int = 5_000,
-               stop_after: int | None = None, dataset_path: str | None = None) -> dict:
-    env_id = dataset.metadata.get("env_id")
+               stop_after: int | None = None, dataset_path: str | None = None,
+               snapshot_every: int | None = None) -> dict:
     obs_dim, action_dim = dataset.observations.shape[1], dataset.actions.shape[1]
     agent = GPDP(config, obs_dim, action_dim)
     upd = min(updates_per_dispatch, steps)
@@ -271,20 +281,18 @@ def train_gpdp(config: GPDPConfig, dataset: OfflineDataset, out: str | Path, ste
                        log_every=log_every, seed=seed, resume=resume, force=force, progress=progress,
                        stop_after=stop_after,
                        extra_config={"seed": seed, "steps": steps, "dataset_hash": dataset.content_hash(),
-                                     "updates_per_dispatch": upd})
+                                     "updates_per_dispatch": upd},
+                       snapshot_every=snapshot_every,
+                       on_snapshot=snapshot_saver(KIND, config, dataset, Path(out), seed, dataset_path, acting_params),
+                       resume_ignore=GUIDANCE_FIELDS)
     if not res["done"]:
         return {k: v for k, v in res.items() if k != "state"}
-    state = res["state"]
-    params = {"noise": state.noise, "q": state.q, "v": state.v}
+    params = acting_params(res["state"])
     guidance = fit_guidance(agent, params, dataset, jax.random.fold_in(jax.random.PRNGKey(seed), 2))
     out = Path(out)
     guidance.save(out / "guidance.npz")
-    header = {"kind": KIND, "env_id": env_id, "obs_dim": obs_dim, "action_dim": action_dim,
-              "action_low": np.broadcast_to(dataset.metadata.get("action_low", -1.0), (action_dim,)).tolist(),
-              "action_high": np.broadcast_to(dataset.metadata.get("action_high", 1.0), (action_dim,)).tolist(),
-              "config": asdict(config), "trained_steps": res["step"], "seed": seed,
-              "dataset_hash": dataset.content_hash(), "dataset_path": dataset_path,
-              "guidance": guidance.summary(), "provenance": provenance(), "run_history": res["history"]}
+    header = agent_header(KIND, config, dataset, res["step"], seed, dataset_path, res["history"])
+    header["guidance"] = guidance.summary()
     save_params(out, "agent", jax.device_get(params), header)
     return {k: v for k, v in res.items() if k != "state"} | {"guidance": guidance.summary()}
 

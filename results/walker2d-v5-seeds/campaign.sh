@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The multi-seed hours-scale campaign of the guidance-fidelity issue: GPDP seeds 1-2 (300k updates) and
+# Diffusion-QL seeds 1-2 (150k), beside the seed-0 agents of results/walker2d-v5-hours/runs, with the acting
+# parameters kept every 50k updates for the learning curves. Each run resumes from its last checkpoint, so
+# rerunning this script continues where it was stopped (`bash results/walker2d-v5-seeds/campaign.sh`).
+# Settings are those of `gpdp reproduce --preset hours` (same dataset path, dispatch, checkpoint and log sizes).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+DS=results/walker2d-v5-hours/dataset.npz
+RUNS=results/walker2d-v5-hours/runs
+train() {  # agent seed steps dispatch [extra options]
+  local agent=$1 seed=$2 steps=$3 upd=$4; shift 4
+  local out=$RUNS/$agent-seed$seed
+  if [ -f "$out/agent.json" ]; then echo "done: $out"; return; fi
+  local resume=(); [ -f "$out/loop.json" ] && resume=(--resume)
+  echo "$(date -u +%FT%TZ) training $out ${resume[*]}"
+  gpdp train "$agent" --dataset $DS --out "$out" --seed "$seed" --steps "$steps" --updates-per-dispatch "$upd" \
+    --checkpoint-every 50000 --log-every 5000 --snapshot-every 50000 --quiet "${resume[@]}" "$@"
+}
+train gpdp 1 300000 500
+train gpdp 2 300000 500
+train dql 1 150000 100
+train dql 2 150000 100
+echo "$(date -u +%FT%TZ) campaign finished"
