@@ -55,9 +55,50 @@ def test_sampler_shapes_clip_noise_and_guidance_hook():
         steps_seen.append(step)
         return 5.0 - mu  # pull hard toward 5 at every step
 
-    g = sample(zero, s, obs, jax.random.PRNGKey(0), 2, guidance=guide, clip=False)
+    g = sample(zero, s, obs, jax.random.PRNGKey(0), 2, guidance=guide, clip=False, guide_last_step=True)
     assert steps_seen == [4, 3, 2, 1, 0]
     np.testing.assert_allclose(np.asarray(g), 5.0, atol=1e-5)  # last step has no noise
+
+
+def test_noise_free_last_step_is_not_guided_by_default():
+    """Eq. 6 scales the shift by the step's covariance, zero on the last step: by default the final action is the
+    denoiser's mean of the guided a^1, not the guidance target; --guide-last-step puts it on the target."""
+    s = make_schedule("vp", 5)
+    obs = jnp.zeros((4, 3))
+    eps = lambda o, a, t: 0.3 * jnp.ones_like(a)  # a denoiser that moves every sample
+    steps_seen = []
+
+    def guide(mu, step):
+        steps_seen.append(step)
+        return 0.5 - mu  # weight 1 toward the constant c = 0.5
+
+    key = jax.random.PRNGKey(1)
+    default = np.asarray(sample(eps, s, obs, key, 2, guidance=guide, clip=False))
+    assert steps_seen == [4, 3, 2, 1]
+    # replay: a^1 = c + sqrt(beta_2) z_2 (step 2 landed on c, then its noise), then one unguided mean
+    k0, k = jax.random.split(key)
+    noises = jax.random.normal(k, (5, 4, 2))
+    a1 = 0.5 + np.sqrt(float(s.betas[1])) * np.asarray(noises[1])
+    expected = np.asarray(reverse_mean(s, jnp.asarray(a1), 0, 0.3 * jnp.ones((4, 2))))
+    np.testing.assert_allclose(default, expected, rtol=1e-5, atol=1e-6)
+    assert np.abs(default - 0.5).min() > 1e-3
+    guided_last = np.asarray(sample(eps, s, obs, key, 2, guidance=guide, clip=False, guide_last_step=True))
+    np.testing.assert_allclose(guided_last, 0.5, atol=1e-6)
+
+
+def test_clip_each_step_keeps_every_guided_mean_in_the_box():
+    s = make_schedule("vp", 5)
+    obs = jnp.zeros((3, 2))
+    zero = lambda o, a, t: jnp.zeros_like(a)
+
+    def guide(mu, step):
+        return 4.0 - mu  # target far outside [-1, 1]
+
+    a = np.asarray(sample(zero, s, obs, jax.random.PRNGKey(0), 2, guidance=guide, clip=False, clip_each_step=True,
+                          guide_last_step=True))
+    np.testing.assert_allclose(a, 1.0, atol=1e-6)  # clipped at the last guided mean, not 4
+    b = np.asarray(sample(zero, s, obs, jax.random.PRNGKey(0), 2, guidance=guide, clip=False, guide_last_step=True))
+    np.testing.assert_allclose(b, 4.0, atol=1e-5)
 
 
 def test_step_variances_closed_form():

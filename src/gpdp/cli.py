@@ -67,6 +67,33 @@ def _add_train_options(q: argparse.ArgumentParser, default_out: str) -> None:
     q.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _add_profile(p: argparse.ArgumentParser, default: str | None) -> None:
+    from gpdp.profiles import PROFILES
+
+    p.add_argument("--profile", choices=tuple(PROFILES), default=default,
+                   help="named bundle of settings (src/gpdp/profiles.py): paper (the paper's text), authors (the "
+                        "public code's choices), recommended (ours, by measurement); an option given beside it "
+                        "overrides that one setting" + ("" if default else
+                        " (default: a trained policy samples as it was configured, episodes reset as the protocol)"))
+
+
+def _add_sampling_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("gpdp sampling (override the checkpoint's or the --profile's)")
+    g.add_argument("--guide-last-step", type=_bool_arg, default=None, metavar="BOOL",
+                   help="guide the noise-free last reverse step too (true: eq. 6 with beta_1 there; false: its "
+                        "covariance is zero, so is its guidance)")
+    g.add_argument("--clip-guided-mean", type=_bool_arg, default=None, metavar="BOOL",
+                   help="clip the GP mean and every guided mean to [-1, 1] (the authors' sampler)")
+    g.add_argument("--guidance-variance", choices=("step", "beta"), default=None,
+                   help="Sigma_theta in eq. 6's weight: step (the noise the step adds) or beta (beta_i)")
+
+
+def _bool_arg(text: str) -> bool:
+    from gpdp.config import _bool
+
+    return _bool(text)
+
+
 def _add_sampler_variance(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sampler-variance", choices=("beta", "posterior"), default=None,
                    help="gpdp/diffusion/dql policies: noise added per reverse step: beta (Sigma_theta = beta_i, "
@@ -105,6 +132,12 @@ class Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
 
+def _profile_fields() -> tuple[str, ...]:
+    from gpdp.profiles import PROFILES
+
+    return tuple(PROFILES["paper"])
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(
         prog="gpdp", description="Gaussian Process Diffusion Policy: offline RL robust to distribution shift.")
@@ -125,6 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=_positive_int, default=10, help="evaluation episodes per condition")
     p.add_argument("--seed", type=int, default=0,
                    help="run seed: episode n resets with seed + 2203 + n*7**n (0 gives the paper's seeds)")
+    p.add_argument("--episode-seeds", choices=("protocol", "authors"), default=None,
+                   help="protocol: episode n resets with seed + 2203 + n*7**n; authors: every episode with seed + "
+                        "2203, as the authors' evaluation does (default: protocol, or the --profile's)")
+    _add_profile(p, None)
     p.add_argument("--out", type=Path, default=None, help="write the JSON results record here")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--no-guidance", action="store_true", help="gpdp policies: act without GP guidance (ablation)")
@@ -132,6 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gpdp policies: override the trained guidance mode (eq6: the paper; confidence: weight by "
                    "1 - var/sigma_p^2 so the fall-back far from the data is exact)")
     _add_sampler_variance(p)
+    _add_sampling_options(p)
     p.add_argument("--dql-selection", choices=("softmax", "argmax"), default=None,
                    help="dql policies: pick among the sampled candidates by softmax(Q) or argmax Q")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -187,8 +225,10 @@ def build_parser() -> argparse.ArgumentParser:
     q = tsub.add_parser("gpdp", help="train GPDP: diffusion policy + IQL critic, then fit the GP guidance")
     _add_train_options(q, default_out="runs/gpdp")
     q.add_argument("--refit-guidance", action="store_true",
-                   help="only refit the GP guidance of a finished run in --out (e.g. with other --gp-* options)")
-    add_config_options(q, GPDPConfig, title="GPDP hyper-parameters (paper defaults)")
+                   help="only refit the GP guidance of a finished run in --out (e.g. with other --gp-* options or "
+                        "--profile); the networks are kept")
+    _add_profile(q, "recommended")
+    add_config_options(q, GPDPConfig, title="GPDP hyper-parameters", profile_fields=_profile_fields())
     try:
         from gpdp.agents.diffusion_ql import DQLConfig
     except ImportError:
@@ -196,7 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
     if DQLConfig is not None:
         q = tsub.add_parser("dql", help="train the Diffusion-QL baseline (Wang et al. 2023)")
         _add_train_options(q, default_out="runs/dql")
-        add_config_options(q, DQLConfig, title="Diffusion-QL hyper-parameters (Walker2d defaults)")
+        _add_profile(q, "recommended")
+        add_config_options(q, DQLConfig, title="Diffusion-QL hyper-parameters (Walker2d defaults)",
+                           profile_fields=_profile_fields())
 
     # bench --------------------------------------------------------------------------------------------
     p = sub.add_parser("bench", help="measure update throughput, action latency and GP fit time")
@@ -215,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "paper: full protocol")
     p.add_argument("--seeds", type=_int_list, default=None, metavar="S,S",
                    help="training seeds (default: the preset's)")
+    _add_profile(p, "recommended")
     p.add_argument("--env", default="Walker2d-v5", help="Gymnasium environment id")
     p.add_argument("--behaviour", default=None,
                    help="SAC behaviour agent: checkpoint folder (default: the agent shipped for --env)")
@@ -246,6 +289,57 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+GPDP_ONLY_SAMPLING = ("guidance_mode", "guide_last_step", "clip_guided_mean", "guidance_variance")
+
+
+def evaluation_settings(args) -> tuple[dict, dict]:
+    """(policy load options, evaluation options) from --profile and the single options beside it."""
+    from gpdp.profiles import evaluation_options, sampler_options
+
+    kind = args.policy.split(":")[0]
+    explicit = {"guidance_mode": args.guidance_mode, "guide_last_step": args.guide_last_step,
+                "clip_guided_mean": args.clip_guided_mean, "guidance_variance": args.guidance_variance,
+                "sampler_variance": args.sampler_variance}
+    for name in GPDP_ONLY_SAMPLING:
+        if explicit[name] is not None and kind != "gpdp":
+            raise GPDPError(f"--{name.replace('_', '-')} applies to gpdp:PATH policies only")
+    if args.sampler_variance and kind not in ("gpdp", "diffusion", "dql"):
+        raise GPDPError("--sampler-variance applies to gpdp:, diffusion: and dql: policies only")
+    if args.dql_selection and kind != "dql":
+        raise GPDPError("--dql-selection applies to dql:PATH policies only")
+    if kind in ("gpdp", "diffusion", "dql"):
+        from gpdp.agents.diffusion_ql import DQLConfig
+        from gpdp.agents.gpdp import GPDPConfig
+
+        cls = DQLConfig if kind == "dql" else GPDPConfig
+        options = (sampler_options(args.profile, cls, explicit) if args.profile
+                   else {k: v for k, v in explicit.items() if v is not None})
+    else:
+        options = {}
+    if args.dql_selection:
+        options["selection"] = args.dql_selection
+    evaluation = (evaluation_options(args.profile, {"episode_seeds": args.episode_seeds}) if args.profile
+                  else {"episode_seeds": args.episode_seeds or "protocol"})
+    return options, evaluation
+
+
+def _warn_if_guidance_differs(policy, profile: str | None, spec: str) -> None:
+    """A profile's GP-fit settings act only when the guidance is refitted: say so when they differ."""
+    summary = getattr(policy, "guidance_summary", None)
+    if not profile or not summary:
+        return
+    from gpdp.profiles import profile_values
+
+    want = profile_values(profile)
+    have = {"gp_signal_variance": summary.get("signal_variance_source", "fit"), "gp_targets": summary.get("targets"),
+            "gp_standardize": summary.get("standardized_inputs", True)}
+    diff = {k: (have[k], want[k]) for k in have if str(have[k]) != str(want[k])}
+    if diff:
+        print(f"gpdp: note: the guidance of {spec} was fitted with {', '.join(f'{k}={v[0]}' for k, v in diff.items())}"
+              f"; profile {profile} fits {', '.join(f'{k}={v[1]}' for k, v in diff.items())} (refit with gpdp train "
+              f"gpdp --refit-guidance --profile {profile}); evaluating the guidance as fitted", file=sys.stderr)
+
+
 def cmd_evaluate(args) -> int:
     from gpdp.checkpoint import atomic_write_json, check_output
     from gpdp.evaluate import evaluate, evaluation_record, format_table
@@ -253,23 +347,15 @@ def cmd_evaluate(args) -> int:
 
     if args.out is not None:
         check_output(args.out, args.force)
-    options = {}
-    if args.dql_selection:
-        if not args.policy.startswith("dql:"):
-            raise GPDPError("--dql-selection applies to dql:PATH policies only")
-        options["selection"] = args.dql_selection
-    if args.guidance_mode:
-        if not args.policy.startswith("gpdp:"):
-            raise GPDPError("--guidance-mode applies to gpdp:PATH policies only")
-        options["guidance_mode"] = args.guidance_mode
-    options.update(_sampler_variance_option(args))
+    options, evaluation = evaluation_settings(args)
     policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance, **options)
+    _warn_if_guidance_differs(policy, args.profile, args.policy)
     shift = _shift_from_args(args)
     conditions = ("normal", "shifted") if args.condition == "both" else (args.condition,)
     results = {}
     for cond in conditions:
         results[cond] = evaluate(policy, args.env, cond, args.episodes, args.seed, shift=shift,
-                                 progress=False if args.quiet else None)
+                                 progress=False if args.quiet else None, **evaluation)
     name = args.policy + (" (no guidance)" if args.no_guidance else "")
     print(format_table({name: results}))
     for cond, rec in results.items():
@@ -277,8 +363,12 @@ def cmd_evaluate(args) -> int:
         returns = ", ".join(f"{e['return']:.1f}" for e in rec["episodes"])
         print(f"{cond}: returns {returns}; lengths {min(lengths)}-{max(lengths)}")
     if args.out is not None:
+        settings = policy.sampler_settings() if hasattr(policy, "sampler_settings") else {}
+        guidance = getattr(policy, "guidance_summary", None)
         record = evaluation_record(args.policy, args.env, results, args.seed, args.episodes,
-                                   {"guidance": not args.no_guidance, "condition": args.condition, **options})
+                                   {"guidance": not args.no_guidance, "condition": args.condition,
+                                    "profile": args.profile, **options, "sampler": settings,
+                                    "guidance_fit": guidance}, episode_seeds=evaluation["episode_seeds"])
         atomic_write_json(args.out, record)
         print(f"wrote {args.out}")
     return 0
@@ -341,7 +431,8 @@ def cmd_collect(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from gpdp.config import config_from_args
+    from gpdp.config import given_config_options
+    from gpdp.profiles import config_for, profile_values
 
     ds = _load_any_dataset(args.dataset)
     env_id = ds.metadata.get("env_id")
@@ -353,19 +444,22 @@ def cmd_train(args) -> int:
     common = dict(steps=args.steps, seed=args.seed, resume=args.resume, force=args.force,
                   progress=False if args.quiet else None, updates_per_dispatch=args.updates_per_dispatch,
                   checkpoint_every=args.checkpoint_every, log_every=args.log_every, dataset_path=args.dataset,
-                  snapshot_every=args.snapshot_every)
+                  snapshot_every=args.snapshot_every, profile=args.profile)
     if args.agent == "gpdp":
-        from gpdp.agents.gpdp import GPDPConfig, refit_guidance, train_gpdp
+        from gpdp.agents.gpdp import GUIDANCE_FIELDS, GPDPConfig, refit_guidance, train_gpdp
 
-        cfg = config_from_args(GPDPConfig, args)
+        explicit = given_config_options(GPDPConfig, args)
         if args.refit_guidance:
-            res = refit_guidance(args.out, ds, cfg, seed=args.seed)
+            # the trained networks stay; the profile's guidance settings, then the options given, replace the rest
+            overrides = {k: v for k, v in profile_values(args.profile).items() if k in GUIDANCE_FIELDS}
+            res = refit_guidance(args.out, ds, {**overrides, **explicit}, seed=args.seed, profile=args.profile)
         else:
-            res = train_gpdp(cfg, ds, args.out, **common)
+            res = train_gpdp(config_for(GPDPConfig, args.profile, explicit), ds, args.out, **common)
     else:
         from gpdp.agents.diffusion_ql import DQLConfig, train_dql
 
-        res = train_dql(config_from_args(DQLConfig, args), ds, args.out, **common)
+        res = train_dql(config_for(DQLConfig, args.profile, given_config_options(DQLConfig, args)), ds, args.out,
+                        **common)
     print(json.dumps(res, default=str))
     if res.get("interrupted") and not res.get("done", True):
         print(f"interrupted at update {res['step']}; resume with --resume", file=sys.stderr)
@@ -387,7 +481,7 @@ def cmd_reproduce(args) -> int:
     preset = preset_from_args(args.preset, args.seeds)
     out = args.out or Path("results") / f"{args.env.lower()}-{preset.name}"
     res = reproduce(preset, out, env_id=args.env, behaviour=args.behaviour, force=args.force,
-                    progress=False if args.quiet else None)
+                    progress=False if args.quiet else None, profile=args.profile)
     print(f"wrote {res['table']} and {res['results']}")
     return 0
 

@@ -48,8 +48,12 @@ def _tuple_of_int(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
-def add_config_options(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = (), title: str | None = None):
-    """Add --field-name for every field of `cls` (defaults from the dataclass, help from its docstrings)."""
+def add_config_options(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = (), title: str | None = None,
+                       profile_fields: tuple[str, ...] = ()):
+    """Add --field-name for every field of `cls` (defaults from the dataclass, help from its docstrings).
+
+    An option that is not given leaves no attribute (argparse.SUPPRESS), so `given_config_options` returns
+    exactly what the user typed and a profile can fill the rest; `profile_fields` are said to come from it."""
     group = parser.add_argument_group(title or f"{cls.__name__} options")
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
@@ -57,7 +61,13 @@ def add_config_options(parser: argparse.ArgumentParser, cls, skip: tuple[str, ..
         if f.name in skip:
             continue
         hint = hints[f.name]
-        kwargs: dict = {"default": f.default, "help": docs.get(f.name, ""), "metavar": f.name.upper()}
+        text = docs.get(f.name, "")
+        default = f.default if not isinstance(f.default, tuple) else ",".join(map(str, f.default))
+        if f.name in profile_fields:
+            text += f" (default: the --profile's; recommended: {default})"
+        elif f.default not in (None, False, "", ()):
+            text += f" (default: {default})"
+        kwargs: dict = {"default": argparse.SUPPRESS, "help": text, "metavar": f.name.upper()}
         if hint is bool:
             kwargs["type"] = _bool
             kwargs["metavar"] = "BOOL"
@@ -70,14 +80,15 @@ def add_config_options(parser: argparse.ArgumentParser, cls, skip: tuple[str, ..
         elif typing.get_origin(hint) is tuple:
             kwargs["type"] = _tuple_of_int
             kwargs["metavar"] = "N,N,..."
-            kwargs["default"] = f.default
         else:
             continue
         group.add_argument("--" + f.name.replace("_", "-"), dest=f"cfg_{f.name}", **kwargs)
 
 
+def given_config_options(cls, args: argparse.Namespace) -> dict:
+    """The fields of `cls` the user gave on the command line (added by add_config_options)."""
+    return {f.name: getattr(args, f"cfg_{f.name}") for f in dataclasses.fields(cls) if hasattr(args, f"cfg_{f.name}")}
+
+
 def config_from_args(cls, args: argparse.Namespace, **overrides):
-    values = {f.name: getattr(args, f"cfg_{f.name}") for f in dataclasses.fields(cls)
-              if hasattr(args, f"cfg_{f.name}")}
-    values.update(overrides)
-    return cls(**values)
+    return cls(**{**given_config_options(cls, args), **overrides})

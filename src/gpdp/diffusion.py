@@ -7,6 +7,13 @@ shape (N,). The reverse sampler starts at a^N ~ N(0, I) and applies, for i = N..
     a^{i-1}  = mu_theta + guidance_i(mu_theta) + sqrt(beta_i) z,   z ~ N(0, I), no noise at i = 1,
 
 with Sigma_theta = beta_i I, and clips the final action to [-1, 1].
+
+Guidance (eq. 6) shifts a step's mean by Sigma Sigma_omega^-1 (mu_omega - mu_theta), where Sigma is the
+covariance of the Gaussian that step samples from. The last step (i = 1) samples nothing: it returns its
+mean, so its covariance, and with it its guidance, is zero. By default it is therefore not guided (the GPDP
+authors' code does the same, Sigma_dp = 0 on that step); `guide_last_step=True` guides it with beta_1, the
+reading that pulls the final action onto the GP mean (weight 0.94-0.96 near the data) and cost our
+Walker2d agent three quarters of its return (results/walker2d-v5-hours/ablation.md).
 """
 
 from __future__ import annotations
@@ -149,12 +156,15 @@ def step_variances(schedule: Schedule, variance: str = "beta") -> jax.Array:
 
 
 def sample(eps_fn: EpsFn, schedule: Schedule, obs: jax.Array, key, action_dim: int,
-           guidance: GuidanceFn | None = None, clip: bool = True, variance: str = "beta") -> jax.Array:
+           guidance: GuidanceFn | None = None, clip: bool = True, variance: str = "beta",
+           guide_last_step: bool = False, clip_each_step: bool = False) -> jax.Array:
     """Batched reverse process (paper eqs. 2-3, guided by eq. 5-6 when `guidance` is given).
 
     obs: (batch, obs_dim) -> actions (batch, action_dim). Differentiable (Diffusion-QL needs the gradient
-    of Q(s, a) through the whole chain). `guidance(mu, step)` returns Sigma_theta g for that step.
-    `variance` picks the noise added per step (`step_variances`); the guidance keeps Sigma_theta = beta_i.
+    of Q(s, a) through the whole chain). `guidance(mu, step)` returns Sigma g for that step; it is called for
+    the noisy steps i = N..2 only, and for the noise-free last step too when `guide_last_step`.
+    `variance` picks the noise added per step (`step_variances`). `clip_each_step` clips every guided mean
+    to [-1, 1] before its noise is added (the GPDP authors' sampler).
     """
     sigmas = jnp.sqrt(step_variances(schedule, variance))
     n = schedule.num_steps
@@ -165,7 +175,9 @@ def sample(eps_fn: EpsFn, schedule: Schedule, obs: jax.Array, key, action_dim: i
     for step in range(n - 1, -1, -1):  # unrolled: N is small (5) and each step has its own constants
         steps = jnp.full((obs.shape[0],), step, jnp.int32)
         mu = reverse_mean(schedule, a, step, eps_fn(obs, a, steps))
-        if guidance is not None:
+        if guidance is not None and (step > 0 or guide_last_step):
             mu = mu + guidance(mu, step)
+            if clip_each_step:
+                mu = jnp.clip(mu, -1.0, 1.0)
         a = mu + (sigmas[step] * noises[step] if step > 0 else 0.0)
     return jnp.clip(a, -1.0, 1.0) if clip else a

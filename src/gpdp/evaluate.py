@@ -5,8 +5,12 @@ on the observations of every episode (finished episodes keep their last observat
 shape never changes and a jitted policy compiles once); only the still-running episodes are stepped.
 
 Episode n (0-based) of a run with seed `s` resets its environment with `s + 2203 + n * 7**n`: with
-`s = 0` these are the seeds of the authors' evaluation code. A policy with a `seed(int)` method is
-reseeded with `s` at the start of each condition, so a run is a pure function of (policy, seed).
+`s = 0` these are the seeds of the authors' evaluation code (`episode_seeds="protocol"`, ours). Their code
+uses those numbers only as global numpy/torch seeds and resets every episode's environment with its module
+constant 2203 (`episode_seeds="authors"`: `s + 2203` for every episode), so there only the policy's random
+stream differs between episodes, and a deterministic policy repeats one rollout ten times (the paper's SAC-D
+average equals its maximum). A policy with a `seed(int)` method is reseeded with `s` at the start of each
+condition, so a run is a pure function of (policy, seed, episode_seeds).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from gpdp.envs import ActuatorFailureConfig, make_env, normalized_score
 from gpdp.errors import GPDPError
 
 CONDITIONS = ("normal", "shifted")
+EPISODE_SEEDS = ("protocol", "authors")
 RECORD_SCHEMA = 1
 
 
@@ -30,9 +35,11 @@ class Policy(Protocol):
         ...
 
 
-def episode_seed(n: int, seed: int = 0) -> int:
-    """Reset seed of evaluation episode n: the authors' `2203 + n * 7**n`, offset by the run's seed."""
-    return int(seed + 2203 + n * 7**n)
+def episode_seed(n: int, seed: int = 0, episode_seeds: str = "protocol") -> int:
+    """Reset seed of evaluation episode n: `2203 + n * 7**n` (protocol) or `2203` (authors), plus the run's seed."""
+    if episode_seeds not in EPISODE_SEEDS:
+        raise GPDPError(f"unknown episode seeds {episode_seeds!r}; choose one of {', '.join(EPISODE_SEEDS)}")
+    return int(seed + 2203 + (n * 7**n if episode_seeds == "protocol" else 0))
 
 
 class RandomPolicy:
@@ -121,7 +128,8 @@ def summarize(episodes: list[EpisodeResult], env_id: str) -> dict[str, Any]:
 
 
 def evaluate(policy: Policy, env_id: str, condition: str = "normal", episodes: int = 10, seed: int = 0,
-             shift: ActuatorFailureConfig | None = None, progress: bool | None = None) -> dict[str, Any]:
+             shift: ActuatorFailureConfig | None = None, progress: bool | None = None,
+             episode_seeds: str = "protocol") -> dict[str, Any]:
     """Evaluate `policy` on `episodes` episodes of one condition; returns the condition's record."""
     if condition not in CONDITIONS:
         raise GPDPError(f"unknown condition {condition!r}; choose one of {', '.join(CONDITIONS)}")
@@ -133,16 +141,18 @@ def evaluate(policy: Policy, env_id: str, condition: str = "normal", episodes: i
         shift = None
     if hasattr(policy, "seed"):
         policy.seed(seed)
-    seeds = [episode_seed(n, seed) for n in range(episodes)]
+    seeds = [episode_seed(n, seed, episode_seeds) for n in range(episodes)]
     results = run_episodes(policy, env_id, seeds, shift=shift, progress=progress, desc=condition)
     rec = summarize(results, env_id)
     rec["episodes"] = [e.to_dict() for e in results]
     rec["shift"] = shift.to_dict() if shift else None
+    rec["episode_seeds"] = episode_seeds
     return rec
 
 
 def evaluation_record(policy_spec: str, env_id: str, conditions: dict[str, dict], seed: int,
-                      episodes: int, extra_config: dict | None = None) -> dict[str, Any]:
+                      episodes: int, extra_config: dict | None = None,
+                      episode_seeds: str = "protocol") -> dict[str, Any]:
     from gpdp.checkpoint import provenance
 
     return {
@@ -151,7 +161,8 @@ def evaluation_record(policy_spec: str, env_id: str, conditions: dict[str, dict]
         "policy": policy_spec,
         "env_id": env_id,
         "config": {"episodes": episodes, "seed": seed,
-                   "episode_seeds": [episode_seed(n, seed) for n in range(episodes)],
+                   "episode_seed_rule": episode_seeds,
+                   "episode_seeds": [episode_seed(n, seed, episode_seeds) for n in range(episodes)],
                    **(extra_config or {})},
         **provenance(),
         "conditions": conditions,

@@ -165,23 +165,45 @@ class ExactGP:
 
     @classmethod
     def fit(cls, x: np.ndarray, y: np.ndarray, ard: bool = False, max_iter: int = 200,
-            init: GPHyperparameters | None = None) -> ExactGP:
-        """Minimise eq. 10 over log hyper-parameters with L-BFGS-B (bounded), then factorise once."""
+            init: GPHyperparameters | None = None, signal_variance: float | None = None) -> ExactGP:
+        """Minimise eq. 10 over log hyper-parameters with L-BFGS-B (bounded), then factorise once.
+
+        `signal_variance` fixes sigma_p^2 (the authors' code fixes sigma_p = 2, i.e. 4) and fits only the noise
+        variance and the lengthscale(s); None fits all three (eq. 10 over omega = {sigma_n, sigma_p, l}).
+        """
         x = np.asarray(x, np.float64)
         y = np.asarray(y, np.float64)
         if y.ndim == 1:
             y = y[:, None]
         _check_inputs(x, y)
+        if signal_variance is not None and not (np.isfinite(signal_variance) and signal_variance > 0):
+            raise GPError(f"a fixed signal variance must be a positive number, got {signal_variance!r}")
         hp0 = init or initial_hyperparameters(x, y, ard)
+        if signal_variance is not None:
+            hp0 = GPHyperparameters(hp0.noise_variance, float(signal_variance), hp0.lengthscale)
         theta0 = _pack(hp0)
         bounds = [LOG_NOISE_VAR_BOUNDS, LOG_SIGNAL_VAR_BOUNDS] + [LOG_LENGTHSCALE_BOUNDS] * (len(theta0) - 2)
-        theta0 = np.clip(theta0, [b[0] for b in bounds], [b[1] for b in bounds])
-        res = scipy.optimize.minimize(negative_log_marginal_likelihood, theta0, args=(x, y, ard, True),
-                                      jac=True, method="L-BFGS-B", bounds=bounds,
+        free = np.ones(len(theta0), bool)
+        if signal_variance is not None:
+            free[1] = False  # held at log(signal_variance), outside the optimiser's bounds if need be
+            bounds[1] = (theta0[1], theta0[1])
+        lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
+        theta0 = np.clip(theta0, lo, hi)
+
+        def objective(t_free):
+            theta = theta0.copy()
+            theta[free] = t_free
+            nll, grad = negative_log_marginal_likelihood(theta, x, y, ard, True)
+            return nll, grad[free]
+
+        res = scipy.optimize.minimize(objective, theta0[free], jac=True, method="L-BFGS-B",
+                                      bounds=[b for b, f in zip(bounds, free, strict=True) if f],
                                       options={"maxiter": max_iter})
         if not np.all(np.isfinite(res.x)):
             raise GPError("GP hyper-parameter fit diverged (non-finite hyper-parameters)")
-        return cls.from_hyperparameters(x, y, _unpack(res.x, x.shape[1] if ard else None))
+        theta = theta0.copy()
+        theta[free] = res.x
+        return cls.from_hyperparameters(x, y, _unpack(theta, x.shape[1] if ard else None))
 
     def predict(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """xs (k, d) -> mean (k, m), latent variance (k,) (eqs. 7-8)."""

@@ -46,13 +46,14 @@ PRESETS = {
 
 
 def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour: str | None = None,
-              force: bool = False, progress: bool | None = None, log=print) -> dict:
+              force: bool = False, progress: bool | None = None, log=print, profile: str = "recommended") -> dict:
     from gpdp.agents.diffusion_ql import DQLConfig, DQLPolicy, train_dql
     from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy, train_gpdp
     from gpdp.collect import collect_dataset, load_behaviour_policy
     from gpdp.data import OfflineDataset
     from gpdp.evaluate import evaluate
     from gpdp.policies import resolve_sac_path
+    from gpdp.profiles import config_for, evaluation_options
     from gpdp.sac import SACPolicy
 
     try:
@@ -67,10 +68,14 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     behaviour = behaviour or env_id
     sac_dir = resolve_sac_path(behaviour)
     plan_file = out / "plan.json"
-    plan = {"preset": asdict(preset), "env_id": env_id, "behaviour": str(behaviour)}
+    plan = {"preset": asdict(preset), "env_id": env_id, "behaviour": str(behaviour), "profile": profile}
     if plan_file.exists():
         old = json.loads(plan_file.read_text())
-        if old != json.loads(json.dumps(plan)):
+        # more (or other) seeds add run folders beside the old ones: only the scale and the profile must agree;
+        # a plan written before profiles existed trained what the recommended profile trains
+        same = {**old, "profile": old.get("profile", "recommended"), "preset": {**old["preset"], "seeds": None}}
+        new = json.loads(json.dumps({**plan, "preset": {**plan["preset"], "seeds": None}}))
+        if same != new:
             raise GPDPError(f"{out} holds a reproduce run with another plan ({old['preset']['name']}); "
                             "use another --out or --force")
     else:
@@ -89,8 +94,9 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
 
     # 2. training
     runs = out / "runs"
-    gcfg = GPDPConfig(gp_points=preset.gp_points, hidden=tuple(preset.hidden))
-    dcfg = DQLConfig(hidden=tuple(preset.hidden))
+    gcfg = config_for(GPDPConfig, profile, gp_points=preset.gp_points, hidden=tuple(preset.hidden))
+    dcfg = config_for(DQLConfig, profile, hidden=tuple(preset.hidden))
+    episode_seeds = evaluation_options(profile)["episode_seeds"]
     for seed in preset.seeds:
         for name, steps, train, cfg in (("gpdp", preset.gpdp_steps, train_gpdp, gcfg),
                                         ("dql", preset.dql_steps, train_dql, dcfg)):
@@ -101,7 +107,8 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
             log(f"[2/4] training {name} seed {seed} for {steps} updates -> {d}")
             res = train(cfg, ds, d, steps=steps, seed=seed, resume=(d / "loop.json").exists(), progress=progress,
                         updates_per_dispatch=min(500 if name == "gpdp" else 100, steps),
-                        checkpoint_every=min(50_000, steps), log_every=min(5_000, steps), dataset_path=str(ds_path))
+                        checkpoint_every=min(50_000, steps), log_every=min(5_000, steps), dataset_path=str(ds_path),
+                        snapshot_every=50_000 if steps >= 100_000 else None, profile=profile)
             if not res.get("done"):
                 raise KeyboardInterrupt
 
@@ -128,18 +135,21 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
                 log(f"[3/4] evaluating {algo}" + ("" if seed is None else f" (training seed {seed})"))
                 pol = make(0)
                 rec = {"algorithm": algo, "training_seed": seed,
-                       "conditions": {c: evaluate(pol, env_id, c, preset.episodes, seed=0, progress=progress)
+                       "sampler": pol.sampler_settings() if hasattr(pol, "sampler_settings") else None,
+                       "conditions": {c: evaluate(pol, env_id, c, preset.episodes, seed=0, progress=progress,
+                                                  episode_seeds=episode_seeds)
                                       for c in ("normal", "shifted")}}
                 atomic_write_json(f, rec)
             records.setdefault(algo, []).append(rec)
 
     # 4. report
     log("[4/4] writing the table, statistics and figures")
-    summary = write_report(records, out, preset, env_id, time.perf_counter() - t_start)
+    summary = write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile)
     return summary
 
 
-def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_id: str, elapsed: float) -> dict:
+def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_id: str, elapsed: float,
+                 profile: str = "recommended") -> dict:
     from gpdp.report import (
         aggregate,
         claims,
@@ -157,7 +167,7 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
     prov = provenance()
     scale = (f"preset `{preset.name}`: {preset.dataset_size} transitions, GPDP {preset.gpdp_steps} and D-QL "
              f"{preset.dql_steps} updates, training seeds {', '.join(map(str, preset.seeds))}, "
-             f"{preset.episodes} evaluation episodes per condition")
+             f"{preset.episodes} evaluation episodes per condition, profile `{profile}`")
     md = [f"# Walker2d reproduction ({preset.name})", "",
           f"{preset.description}.", "", f"Scale: {scale}.", "",
           f"Machine: {prov['machine']['cpus']} CPUs ({prov['machine']['processor']}); commit {prov['git_commit']}; "
@@ -171,7 +181,7 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
         md.append(f"- {'HOLDS' if c['holds'] else 'DOES NOT HOLD'}: {c['claim']} ({c['detail']})")
     md.append("")
     atomic_write_bytes(out / "table.md", "\n".join(md).encode())
-    result = {"kind": "gpdp-reproduce", "preset": asdict(preset), "env_id": env_id, **prov,
+    result = {"kind": "gpdp-reproduce", "preset": asdict(preset), "profile": profile, "env_id": env_id, **prov,
               "aggregate": agg, "claims": checked, "records": records}
     atomic_write_json(out / "results.json", result)
     first = {a: recs[0]["conditions"]["shifted"] for a, recs in records.items()}

@@ -19,7 +19,7 @@ import os
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -143,8 +143,11 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
     step = 0
     if resume and loop_file.exists():
         saved = read_json(out / "config.json", "run config")
+        # a field the saved run lacks was added to gpdp later, with a default that keeps the old behaviour
+        defaults = {f.name: f.default for f in fields(config)}
+        defaults = json.loads(json.dumps(defaults, default=str))
         diff = {k: (saved.get(k), v) for k, v in config_dict.items()
-                if k not in ("total_steps", "steps", *resume_ignore) and saved.get(k) != v}
+                if k not in ("total_steps", "steps", *resume_ignore) and saved.get(k, defaults.get(k)) != v}
         if diff:
             raise CheckpointError(f"cannot resume {out}: configuration differs (saved, requested): {diff}")
         meta = read_json(loop_file, "loop state")

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from gpdp.diffusion import SCHEDULES
+from gpdp.diffusion import SAMPLER_VARIANCES, SCHEDULES
 from gpdp.errors import CheckpointError, GPDPError
 
 if TYPE_CHECKING:
@@ -41,8 +41,14 @@ class DiffusionAgentConfig:
     """Discount gamma."""
     target_update_rate: float = 0.005
     """Polyak rate eta of the target critic."""
+    sampler_variance: str = "beta"
+    """Noise of each reverse step when acting: beta (Sigma_theta = beta_i, paper eq. 3) or posterior (DDPM's
+    posterior variance, what the Diffusion-QL code samples with); training is unaffected."""
 
     def __post_init__(self):
+        if self.sampler_variance not in SAMPLER_VARIANCES:
+            raise GPDPError(f"unknown sampler variance {self.sampler_variance!r}; choose one of "
+                            f"{', '.join(SAMPLER_VARIANCES)}")
         if self.schedule not in SCHEDULES:
             raise GPDPError(f"unknown schedule {self.schedule!r}; choose one of {', '.join(SCHEDULES)}")
         if self.num_diffusion_steps < 1:

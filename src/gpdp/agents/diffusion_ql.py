@@ -21,7 +21,7 @@ walker2d-medium-expert (`gn = 5.0`, its hyper-parameter table).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,7 @@ from flax import struct
 from gpdp.agents.base import DiffusionAgentConfig, agent_header, snapshot_saver
 from gpdp.checkpoint import load_params, save_params
 from gpdp.data import OfflineDataset
-from gpdp.diffusion import NoiseNet, check_sampler_variance, epsilon_loss, make_schedule, sample
+from gpdp.diffusion import NoiseNet, epsilon_loss, make_schedule, sample
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.iql import TwinQ, soft_update
 from gpdp.training import Batch, run_training
@@ -162,7 +162,7 @@ def train_dql(config: DQLConfig, dataset: OfflineDataset, out: str | Path, steps
               resume: bool = False, force: bool = False, progress: bool | None = None,
               updates_per_dispatch: int = 100, checkpoint_every: int = 50_000, log_every: int = 5_000,
               stop_after: int | None = None, dataset_path: str | None = None,
-              snapshot_every: int | None = None) -> dict:
+              snapshot_every: int | None = None, profile: str | None = None) -> dict:
     obs_dim, action_dim = dataset.observations.shape[1], dataset.actions.shape[1]
     agent = DQL(config, obs_dim, action_dim)
     upd = min(updates_per_dispatch, steps)
@@ -180,6 +180,7 @@ def train_dql(config: DQLConfig, dataset: OfflineDataset, out: str | Path, steps
     if not res["done"]:
         return {k: v for k, v in res.items() if k != "state"}
     header = agent_header(KIND, config, dataset, res["step"], seed, dataset_path, res["history"])
+    header["profile"] = profile
     save_params(Path(out), "agent", jax.device_get(acting_params(res["state"])), header)
     return {k: v for k, v in res.items() if k != "state"}
 
@@ -187,16 +188,14 @@ def train_dql(config: DQLConfig, dataset: OfflineDataset, out: str | Path, steps
 class DQLPolicy:
     """EMA actor + target critic: sample `num_candidates` actions per state, pick by softmax(Q) or argmax."""
 
-    def __init__(self, agent: DQL, params: dict, low, high, seed: int = 0, selection: str | None = None,
-                 sampler_variance: str = "beta"):
+    def __init__(self, agent: DQL, params: dict, low, high, seed: int = 0):
         self.agent = agent
+        self.config = agent.config
         self.obs_dim, self.action_dim = agent.obs_dim, agent.action_dim
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
         self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
-        self.selection = selection or agent.config.selection
-        if self.selection not in SELECTIONS:
-            raise GPDPError(f"unknown selection {self.selection!r}; choose one of {', '.join(SELECTIONS)}")
-        self.sampler_variance = check_sampler_variance(sampler_variance)
+        self.selection = agent.config.selection
+        self.sampler_variance = sampler_variance = agent.config.sampler_variance
         m = agent.config.num_candidates
         argmax = self.selection == "argmax"
 
@@ -225,15 +224,23 @@ class DQLPolicy:
         self._t += 1
         return self.low + (a + 1.0) * 0.5 * (self.high - self.low)
 
+    def sampler_settings(self) -> dict:
+        """The sampling options in effect, for results records."""
+        return {"selection": self.selection, "sampler_variance": self.sampler_variance}
+
     @classmethod
     def load(cls, path: str | Path, seed: int = 0, selection: str | None = None,
-             sampler_variance: str = "beta") -> DQLPolicy:
+             sampler_variance: str | None = None) -> DQLPolicy:
+        """`selection` / `sampler_variance` override the checkpoint's (None keeps them)."""
         params, meta = load_params(path, "agent", kind=KIND)
-        agent = DQL(DQLConfig.from_dict(meta["config"]), meta["obs_dim"], meta["action_dim"])
+        config = DQLConfig.from_dict(meta["config"])
+        config = replace(config, **{k: v for k, v in (("selection", selection), ("sampler_variance", sampler_variance))
+                                    if v is not None})
+        agent = DQL(config, meta["obs_dim"], meta["action_dim"])
         template = jax.eval_shape(agent.init, jax.random.PRNGKey(0))
         exp = jax.tree_util.tree_map(lambda x: tuple(x.shape), {"ema_actor": template.ema_actor,
                                                                  "target_q": template.target_q})
         got = jax.tree_util.tree_map(lambda x: tuple(np.shape(x)), params)
         if exp != got:
             raise CheckpointError(f"checkpoint {path} does not match its configuration (network shapes differ)")
-        return cls(agent, params, meta["action_low"], meta["action_high"], seed, selection, sampler_variance)
+        return cls(agent, params, meta["action_low"], meta["action_high"], seed)

@@ -23,7 +23,7 @@ confidence 1 - var / sigma_p^2, which makes the far-field fall-back to the plain
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,7 @@ from flax import struct
 from gpdp.agents.base import DiffusionAgentConfig, agent_header, snapshot_saver
 from gpdp.checkpoint import atomic_write, load_params, provenance, save_params
 from gpdp.data import OfflineDataset
-from gpdp.diffusion import NoiseNet, Schedule, check_sampler_variance, epsilon_loss, make_schedule, sample
+from gpdp.diffusion import NoiseNet, Schedule, epsilon_loss, make_schedule, sample, step_variances
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.gp import ExactGP, GPHyperparameters
 from gpdp.iql import TwinQ, ValueNet, bellman_target, expectile_loss, soft_update
@@ -44,6 +44,7 @@ from gpdp.training import Batch, normalise_actions, run_training
 
 KIND = "gpdp"
 GUIDANCE_MODES = ("eq6", "confidence")
+GUIDANCE_VARIANCES = ("step", "beta")
 GP_TARGETS = ("altered", "dataset")
 
 
@@ -67,9 +68,26 @@ class GPDPConfig(DiffusionAgentConfig):
     """L-BFGS iterations for the GP hyper-parameters."""
     guidance_mode: str = "eq6"
     """eq6 (the paper) or confidence (weight by 1 - var / sigma_p^2: exact fall-back far from the data)."""
+    gp_signal_variance: str = "fit"
+    """GP signal variance sigma_p^2: fit (eq. 10) or a fixed positive number (the authors' code: 4, sigma_p = 2)."""
+    guide_last_step: bool = False
+    """Guide the noise-free last reverse step too, with beta_1 (eq. 6 read with Sigma_theta = beta_i there)."""
+    clip_guided_mean: bool = False
+    """Clip the GP mean and every guided mean to [-1, 1] before the step's noise (the authors' sampler)."""
+    guidance_variance: str = "step"
+    """Sigma_theta in eq. 6's weight: step (the variance of the noise the step adds, beta_i or the posterior
+    one, per sampler_variance) or beta (beta_i whatever the sampler adds)."""
+    terminal_mask: bool = True
+    """Mask terminal transitions in the IQL target (eq. 13); false reproduces a defect of the authors' code."""
+    target_network: bool = True
+    """Separate Polyak target critic; false uses the online critic (a defect of the authors' code)."""
 
     def __post_init__(self):
         super().__post_init__()
+        if self.guidance_variance not in GUIDANCE_VARIANCES:
+            raise GPDPError(f"unknown guidance variance {self.guidance_variance!r}; choose one of "
+                            f"{', '.join(GUIDANCE_VARIANCES)}")
+        _ = self.fixed_signal_variance  # raises on a value that is neither 'fit' nor positive
         if self.guidance_mode not in GUIDANCE_MODES:
             raise GPDPError(f"unknown guidance mode {self.guidance_mode!r}; choose one of {', '.join(GUIDANCE_MODES)}")
         if self.gp_targets not in GP_TARGETS:
@@ -79,10 +97,26 @@ class GPDPConfig(DiffusionAgentConfig):
         if self.gp_points < 1 or self.num_action_samples < 1:
             raise GPDPError("gp_points and num_action_samples must be >= 1")
 
+    @property
+    def fixed_signal_variance(self) -> float | None:
+        """sigma_p^2 to hold fixed while fitting the GP, or None to fit it."""
+        if self.gp_signal_variance == "fit":
+            return None
+        try:
+            value = float(self.gp_signal_variance)
+        except ValueError:
+            value = float("nan")
+        if not (np.isfinite(value) and value > 0):
+            raise GPDPError(f"gp signal variance must be 'fit' or a positive number, got {self.gp_signal_variance!r}")
+        return value
+
 
 # Options that act only after training (the GP fit and the guided sampler): a run may be resumed with others.
 GUIDANCE_FIELDS = ("gp_points", "num_action_samples", "gp_targets", "gp_ard", "gp_standardize", "gp_max_iter",
-                   "guidance_mode")
+                   "guidance_mode", "gp_signal_variance", "guide_last_step", "clip_guided_mean", "guidance_variance",
+                   "sampler_variance")
+# The options that only change how a trained agent samples (no refit needed): evaluation may override them.
+SAMPLER_FIELDS = ("guidance_mode", "guide_last_step", "clip_guided_mean", "guidance_variance", "sampler_variance")
 
 
 @struct.dataclass
@@ -134,7 +168,8 @@ class GPDP:
         noise = optax.apply_updates(state.noise, upd)
 
         # 2. value by expectile regression on the target critic, eq. 14
-        q_target_sa = self.q_net.apply({"params": state.target_q}, batch.observations, batch.actions).min(axis=0)
+        target_params = state.target_q if cfg.target_network else state.q
+        q_target_sa = self.q_net.apply({"params": target_params}, batch.observations, batch.actions).min(axis=0)
 
         def v_loss_fn(p):
             v = self.v_net.apply({"params": p}, batch.observations)
@@ -145,7 +180,8 @@ class GPDP:
         v_params = optax.apply_updates(state.v, upd)
 
         # 3. twin Q toward r + gamma (1 - terminated) V(s'), eq. 13
-        target = bellman_target(self.v_net, v_params, batch.rewards, batch.next_observations, batch.terminations,
+        terminations = batch.terminations if cfg.terminal_mask else jnp.zeros_like(batch.terminations)
+        target = bellman_target(self.v_net, v_params, batch.rewards, batch.next_observations, terminations,
                                 cfg.discount)
 
         def q_loss_fn(p):
@@ -185,6 +221,8 @@ class Guidance:
     episode_index: int
     episode_return: float
     fit_seconds: float
+    signal_variance_source: str = "fit"  # "fit" or the fixed value as given
+    standardized: bool = True
 
     def save(self, path: Path) -> None:
         hp = self.gp.hyper
@@ -193,7 +231,9 @@ class Guidance:
                   "state_mean": self.state_mean, "state_std": self.state_std,
                   "episode_index": np.asarray(self.episode_index), "episode_return": np.asarray(self.episode_return),
                   "targets": np.frombuffer(self.targets.encode(), np.uint8),
-                  "fit_seconds": np.asarray(self.fit_seconds)}
+                  "fit_seconds": np.asarray(self.fit_seconds),
+                  "signal_variance_source": np.frombuffer(self.signal_variance_source.encode(), np.uint8),
+                  "standardized": np.asarray(self.standardized)}
         atomic_write(path, lambda f: np.savez(f, **arrays))
 
     @classmethod
@@ -203,15 +243,20 @@ class Guidance:
                 hp = GPHyperparameters(float(z["noise_variance"]), float(z["signal_variance"]),
                                        np.asarray(z["lengthscale"]))
                 gp = ExactGP.from_hyperparameters(z["x"], z["y"], hp)
+                source = z["signal_variance_source"].tobytes().decode() if "signal_variance_source" in z else "fit"
+                standardized = bool(z["standardized"]) if "standardized" in z else bool(np.any(z["state_std"] != 1))
                 return cls(gp, z["state_mean"], z["state_std"], z["targets"].tobytes().decode(),
-                           int(z["episode_index"]), float(z["episode_return"]), float(z["fit_seconds"]))
+                           int(z["episode_index"]), float(z["episode_return"]), float(z["fit_seconds"]), source,
+                           standardized)
         except FileNotFoundError:
             raise CheckpointError(f"guidance file not found: {path} (was the run finished?)") from None
         except (KeyError, ValueError, OSError) as exc:
             raise CheckpointError(f"cannot read guidance {path}: {type(exc).__name__}: {exc}") from None
 
     def summary(self) -> dict:
-        return {"points": int(len(self.gp.x)), "targets": self.targets, "episode_index": self.episode_index,
+        return {"points": int(len(self.gp.x)), "targets": self.targets, "signal_variance_source":
+                self.signal_variance_source, "standardized_inputs": self.standardized,
+                "episode_index": self.episode_index,
                 "episode_return": self.episode_return, "nll": self.gp.nll, "jitter": self.gp.jitter,
                 "fit_seconds": round(self.fit_seconds, 2), **self.gp.hyper.to_dict()}
 
@@ -252,8 +297,10 @@ def fit_guidance(agent: GPDP, params: dict, ds: OfflineDataset, key) -> Guidance
         mean, std = state_statistics(ds)
     else:
         mean, std = np.zeros(ds.observations.shape[1]), np.ones(ds.observations.shape[1])
-    gp = ExactGP.fit((states - mean) / std, targets, ard=cfg.gp_ard, max_iter=cfg.gp_max_iter)
-    return Guidance(gp, mean, std, cfg.gp_targets, best.index, best.total_return, time.perf_counter() - t0)
+    gp = ExactGP.fit((states - mean) / std, targets, ard=cfg.gp_ard, max_iter=cfg.gp_max_iter,
+                     signal_variance=cfg.fixed_signal_variance)
+    return Guidance(gp, mean, std, cfg.gp_targets, best.index, best.total_return, time.perf_counter() - t0,
+                    cfg.gp_signal_variance, cfg.gp_standardize)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -269,7 +316,8 @@ def train_gpdp(config: GPDPConfig, dataset: OfflineDataset, out: str | Path, ste
                resume: bool = False, force: bool = False, progress: bool | None = None,
                updates_per_dispatch: int = 500, checkpoint_every: int = 50_000, log_every: int = 5_000,
                stop_after: int | None = None, dataset_path: str | None = None,
-               snapshot_every: int | None = None) -> dict:
+               snapshot_every: int | None = None, profile: str | None = None) -> dict:
+    """Train GPDP for `steps` updates into `out`, then fit its guidance; `profile` is recorded in the header."""
     obs_dim, action_dim = dataset.observations.shape[1], dataset.actions.shape[1]
     agent = GPDP(config, obs_dim, action_dim)
     upd = min(updates_per_dispatch, steps)
@@ -293,16 +341,22 @@ def train_gpdp(config: GPDPConfig, dataset: OfflineDataset, out: str | Path, ste
     guidance.save(out / "guidance.npz")
     header = agent_header(KIND, config, dataset, res["step"], seed, dataset_path, res["history"])
     header["guidance"] = guidance.summary()
+    header["profile"] = profile
     save_params(out, "agent", jax.device_get(params), header)
     return {k: v for k, v in res.items() if k != "state"} | {"guidance": guidance.summary()}
 
 
-def refit_guidance(out: str | Path, dataset: OfflineDataset, config: GPDPConfig, seed: int = 0) -> dict:
-    """Refit the GP guidance of a finished run with (possibly) other guidance options; networks unchanged."""
+def refit_guidance(out: str | Path, dataset: OfflineDataset, overrides: dict | GPDPConfig, seed: int = 0,
+                   profile: str | None = None) -> dict:
+    """Refit the GP guidance of a finished run with other guidance options; the networks are unchanged.
+
+    `overrides`: GPDPConfig fields to change (guidance and sampling ones), or a whole GPDPConfig."""
     out = Path(out)
     params, meta = load_params(out, "agent", kind=KIND)
     trained = GPDPConfig.from_dict(meta["config"])
-    net_fields = ("num_diffusion_steps", "schedule", "beta_min", "beta_max", "hidden", "activation", "time_embed_dim")
+    config = overrides if isinstance(overrides, GPDPConfig) else replace(trained, **overrides)
+    net_fields = ("num_diffusion_steps", "schedule", "beta_min", "beta_max", "hidden", "activation", "time_embed_dim",
+                  "terminal_mask", "target_network")
     diff = {f: (getattr(trained, f), getattr(config, f)) for f in net_fields
             if getattr(trained, f) != getattr(config, f)}
     if diff:
@@ -317,6 +371,7 @@ def refit_guidance(out: str | Path, dataset: OfflineDataset, config: GPDPConfig,
     meta["config"] = asdict(config)
     meta["guidance"] = guidance.summary()
     meta["provenance"] = provenance()
+    meta["guidance_profile"] = profile
     save_params(out, "agent", params, meta)
     return {"guidance": guidance.summary()}
 
@@ -339,25 +394,39 @@ def guidance_term(mu_theta: jax.Array, mu_omega: jax.Array, var: jax.Array, beta
     return -guidance_weight(var, beta, signal_variance, mode)[:, None] * (mu_theta - mu_omega)
 
 
+def guidance_variances(schedule: Schedule, config: GPDPConfig) -> jax.Array:
+    """Sigma_theta of eq. 6 for each reverse step (index i - 1), (N,).
+
+    `guidance_variance="step"`: the variance of the noise that step adds (beta_i, or DDPM's posterior variance
+    with `sampler_variance="posterior"`); "beta": beta_i whatever the sampler adds (what the guided sampler did
+    before the sampler variance became an option). Index 0, the noise-free last step, is only used with
+    `guide_last_step`, and then with beta_1."""
+    if config.guidance_variance == "beta":
+        return schedule.betas
+    return step_variances(schedule, config.sampler_variance).at[0].set(schedule.betas[0])
+
+
 class GPDPPolicy:
     """A trained GPDP agent as a batched policy: `act(obs (batch, obs_dim)) -> actions (batch, action_dim)`.
 
-    With `guidance=False` it is the plain diffusion policy (the ablation).
+    With `guidance=None` it is the plain diffusion policy (the ablation). How it samples (the SAMPLER_FIELDS
+    of `agent.config`: guidance mode, last-step guidance, per-step clipping, the variances) comes from the
+    agent's configuration; `GPDPPolicy.load` can override those fields.
     """
 
-    def __init__(self, agent: GPDP, params: dict, guidance: Guidance | None, low, high, seed: int = 0,
-                 guidance_mode: str | None = None, sampler_variance: str = "beta"):
+    def __init__(self, agent: GPDP, params: dict, guidance: Guidance | None, low, high, seed: int = 0):
         self.agent = agent
+        cfg = agent.config
+        self.config = cfg
         self.obs_dim, self.action_dim = agent.obs_dim, agent.action_dim
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
         self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
         self.guided = guidance is not None
-        mode = guidance_mode or agent.config.guidance_mode
-        if mode not in GUIDANCE_MODES:
-            raise GPDPError(f"unknown guidance mode {mode!r}; choose one of {', '.join(GUIDANCE_MODES)}")
-        self.guidance_mode = mode
-        self.sampler_variance = check_sampler_variance(sampler_variance)
+        self.guidance_summary = guidance.summary() if guidance is not None else None
+        self.guidance_mode = mode = cfg.guidance_mode
+        self.sampler_variance = sampler_variance = cfg.sampler_variance
         schedule = agent.schedule
+        sigma2 = guidance_variances(schedule, cfg)
         if guidance is not None:
             gp = guidance.gp
             ls = np.broadcast_to(np.asarray(gp.hyper.lengthscale, np.float64), (self.obs_dim,))
@@ -388,11 +457,14 @@ class GPDPPolicy:
             if g is None:
                 return sample(eps_fn, schedule, obs, key, agent.action_dim, variance=sampler_variance)
             mu_w, var = gp_predict(g, obs)
+            if cfg.clip_guided_mean:
+                mu_w = jnp.clip(mu_w, -1.0, 1.0)
 
-            def guide(mu, step):
-                return guidance_term(mu, mu_w, var, schedule.betas[step], sp2, mode)
+            def guide(mu, step):  # eq. 6, Sigma_theta = sigma2[step]
+                return guidance_term(mu, mu_w, var, sigma2[step], sp2, mode)
 
-            return sample(eps_fn, schedule, obs, key, agent.action_dim, guidance=guide, variance=sampler_variance)
+            return sample(eps_fn, schedule, obs, key, agent.action_dim, guidance=guide, variance=sampler_variance,
+                          guide_last_step=cfg.guide_last_step, clip_each_step=cfg.clip_guided_mean)
 
         self._act = jax.jit(act)
         self._gp_predict = jax.jit(gp_predict)
@@ -419,16 +491,24 @@ class GPDPPolicy:
         mu, var = self._gp_predict(self.gp_arrays, jnp.asarray(observations, jnp.float32))
         return np.asarray(mu), np.asarray(var)
 
+    def sampler_settings(self) -> dict:
+        """The sampling options in effect, for results records."""
+        return {"guided": self.guided, **{f: getattr(self.config, f) for f in SAMPLER_FIELDS}}
+
     @classmethod
-    def load(cls, path: str | Path, guidance: bool = True, seed: int = 0, guidance_mode: str | None = None,
-             sampler_variance: str = "beta"):
+    def load(cls, path: str | Path, guidance: bool = True, seed: int = 0, **sampler_overrides) -> GPDPPolicy:
+        """`sampler_overrides`: SAMPLER_FIELDS to use instead of the checkpoint's (None leaves one as saved)."""
         path = Path(path)
         params, meta = load_params(path, "agent", kind=KIND)
         config = GPDPConfig.from_dict(meta["config"])
+        unknown = set(sampler_overrides) - set(SAMPLER_FIELDS)
+        if unknown:
+            raise GPDPError(f"not a sampling option: {sorted(unknown)}; choose from {', '.join(SAMPLER_FIELDS)}")
+        config = replace(config, **{k: v for k, v in sampler_overrides.items() if v is not None})
         agent = GPDP(config, meta["obs_dim"], meta["action_dim"])
         _check_params(agent, params, path)
         g = Guidance.load(path / "guidance.npz") if guidance else None
-        return cls(agent, params, g, meta["action_low"], meta["action_high"], seed, guidance_mode, sampler_variance)
+        return cls(agent, params, g, meta["action_low"], meta["action_high"], seed)
 
 
 def _check_params(agent: GPDP, params: dict, path: Path) -> None:

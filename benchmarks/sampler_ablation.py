@@ -1,0 +1,126 @@
+"""Evaluation-time ablation of GPDP's sampler and GP settings on one trained agent (the networks are not retrained).
+
+Every difference between our guided sampler and the authors' code (PROTOCOL.md sections 3-5), alone and
+combined, under both samplers: last-step guidance, the GP's signal variance (fitted or fixed at 4), the GP's
+targets and inputs, per-step clipping, which variance enters eq. 6's weight. Each variant is evaluated with the
+protocol (10 episodes per condition, run seed 0) and written to OUT/<variant>.json; existing records are kept,
+so an interrupted run resumes. The GP variants are refitted into OUT/guidance/<name>/ (a copy of the agent
+with another guidance.npz). Then OUT/ablation.md tabulates every record.
+
+    python benchmarks/sampler_ablation.py results/walker2d-v5-hours/runs/gpdp-seed0 \
+        --dataset results/walker2d-v5-hours/dataset.npz --out results/walker2d-v5-hours/ablation
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+from gpdp.agents.gpdp import GPDPPolicy, refit_guidance
+from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, provenance
+from gpdp.data import OfflineDataset
+from gpdp.evaluate import evaluate
+
+# GP fits: name -> guidance options (refitted on the trained networks); "as-trained" is the run's own file
+GP_FITS = {
+    "as-trained": None,
+    "sp4": {"gp_signal_variance": "4"},
+    "paper": {"gp_standardize": False},  # eq. 9 on raw states, sigma_p fitted, altered targets
+    "authors": {"gp_signal_variance": "4", "gp_standardize": False, "gp_targets": "dataset"},
+}
+
+# variant -> (gp fit, sampler options); sampler options not named keep GPDPConfig's field defaults below
+BASE = {"guide_last_step": False, "clip_guided_mean": False, "guidance_variance": "step", "sampler_variance": "beta"}
+
+
+def variants() -> dict[str, tuple[str | None, dict]]:
+    v: dict[str, tuple[str | None, dict]] = {}
+    for noise in ("beta", "posterior"):
+        n = {"sampler_variance": noise}
+        v[f"{noise}/unguided"] = (None, n)
+        v[f"{noise}/guide-last-step"] = ("as-trained", {**n, "guide_last_step": True})
+        v[f"{noise}/guide-last-step+sp4"] = ("sp4", {**n, "guide_last_step": True})
+        v[f"{noise}/last-unguided"] = ("as-trained", n)
+        v[f"{noise}/last-unguided+sp4"] = ("sp4", n)
+        v[f"{noise}/last-unguided+clip"] = ("as-trained", {**n, "clip_guided_mean": True})
+        v[f"{noise}/last-unguided+sp4+clip"] = ("sp4", {**n, "clip_guided_mean": True})
+        v[f"{noise}/paper-gp"] = ("paper", {**n, "guide_last_step": True})
+        v[f"{noise}/paper-gp+last-unguided"] = ("paper", n)
+        v[f"{noise}/authors-gp+authors-sampler"] = ("authors", {**n, "clip_guided_mean": True,
+                                                                "guidance_variance": "beta"})
+        if noise == "posterior":  # which variance weighs the guidance when the noise is the posterior one
+            v[f"{noise}/last-unguided+beta-weight"] = ("as-trained", {**n, "guidance_variance": "beta"})
+            v[f"{noise}/last-unguided+sp4+beta-weight"] = ("sp4", {**n, "guidance_variance": "beta"})
+    return v
+
+
+def guidance_dir(run: Path, name: str | None, dataset: OfflineDataset | None, out: Path) -> Path:
+    if name in (None, "as-trained"):
+        return run
+    d = out / "guidance" / name
+    if not (d / "guidance.npz").exists():
+        if dataset is None:
+            raise SystemExit(f"refitting the {name} guidance needs --dataset")
+        d.mkdir(parents=True, exist_ok=True)
+        for f in ("agent.json", "agent.msgpack", "config.json"):
+            if (run / f).exists():
+                shutil.copy(run / f, d / f)
+        refit_guidance(d, dataset, GP_FITS[name], seed=0)
+    return d
+
+
+def table(out: Path) -> str:
+    rows = ["| variant | GP fit | sampler options | normal avg / max | shifted avg / max |",
+            "|---|---|---|---:|---:|"]
+    for name in variants():
+        f = out / (name.replace("/", "__") + ".json")
+        if not f.exists():
+            continue
+        rec = json.loads(f.read_text())
+        c = rec["conditions"]
+        opts = ", ".join(f"{k}={v}" for k, v in rec["sampler"].items() if k != "guided")
+        cells = " | ".join(f"{c[k]['average']:.1f} / {c[k]['maximum']:.1f}" for k in ("normal", "shifted"))
+        gp = rec["gp_fit"] or "-"
+        if rec.get("guidance"):
+            g = rec["guidance"]
+            gp += f" (sp2 {g['signal_variance']:.3g}, l {g['lengthscale']:.3g}, sn2 {g['noise_variance']:.2g})"
+        rows.append(f"| {name} | {gp} | {opts} | {cells} |")
+    return "\n".join(rows)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("run", type=Path, help="a trained GPDP run folder")
+    p.add_argument("--dataset", default=None, help="the dataset it was trained on (for the GP refits)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--only", default=None, help="comma-separated variant names")
+    a = p.parse_args()
+    a.out.mkdir(parents=True, exist_ok=True)
+    ds = OfflineDataset.load(a.dataset) if a.dataset else None
+    chosen = a.only.split(",") if a.only else list(variants())
+    for name in chosen:
+        gp, opts = variants()[name]
+        f = a.out / (name.replace("/", "__") + ".json")
+        if f.exists():
+            continue
+        t0 = time.perf_counter()
+        src = guidance_dir(a.run, gp, ds, a.out)
+        pol = GPDPPolicy.load(src, guidance=gp is not None, seed=0, **{**BASE, **opts})
+        conds = {c: evaluate(pol, "Walker2d-v5", c, a.episodes, seed=0, progress=False) for c in ("normal", "shifted")}
+        rec = {"kind": "gpdp-sampler-ablation", "run": str(a.run), "variant": name, "gp_fit": gp,
+               "gp_fit_options": GP_FITS.get(gp) if gp else None, "sampler": pol.sampler_settings(),
+               "guidance": pol.guidance_summary, "episodes": a.episodes, "seed": 0, **provenance(), "conditions": conds}
+        atomic_write_json(f, rec)
+        print(f"{name}: normal {conds['normal']['average']:.1f} shifted {conds['shifted']['average']:.1f} "
+              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    md = table(a.out)
+    atomic_write_bytes(a.out / "ablation.md", (md + "\n").encode())
+    print(md)
+
+
+if __name__ == "__main__":
+    main()

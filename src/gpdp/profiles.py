@@ -1,0 +1,117 @@
+"""Named profiles: the bundles of settings that decide how faithfully GPDP follows the paper or its authors' code.
+
+Each profile is one table, setting -> (value, where it comes from). A profile is resolved once, at the
+command-line boundary (`gpdp train | evaluate | reproduce --profile NAME`), into the frozen agent configs and
+the evaluation options; the code below sees only those values, never a profile's name. A single option given
+beside `--profile` overrides that one setting. The name is recorded in checkpoints and results records.
+
+- `paper`: what the paper's text specifies (arXiv 2506.13111, eqs. 1-15 and section 4).
+- `authors`: what the public code (GitHub AmornyosH/GPDP_IEEE_SSP_2025, read for PROTOCOL.md) does. Two of its
+  training defects, no terminal mask in the Bellman target and a "target" critic that is the online one, are
+  not part of it: they stay behind their own flags (`--terminal-mask false`, `--target-network false`).
+- `recommended`: the library's defaults, chosen by measurement on the trained Walker2d agents
+  (results/walker2d-v5-hours/ablation.md); the README says why each differs from the paper.
+
+Settings by where they act:
+  training:        beta_min
+  guidance fit:    gp_signal_variance, gp_targets, gp_standardize       (refit with `--refit-guidance`)
+  sampling:        guide_last_step, clip_guided_mean, guidance_variance, sampler_variance
+  evaluation:      episode_seeds
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from gpdp.errors import GPDPError
+
+EVALUATION_SETTINGS = ("episode_seeds",)
+GP_FIT_SETTINGS = ("gp_signal_variance", "gp_targets", "gp_standardize")
+
+PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
+    "paper": {
+        "beta_min": (0.1, "paper sec. 4: VP-SDE with beta_min = 0.1, beta_max = 10, N = 5"),
+        "gp_signal_variance": ("fit", "paper eq. 10: omega = {sigma_n, sigma_p, l} minimise the NLL"),
+        "gp_targets": ("altered", "paper eq. 11: argmax-Q of M unguided samples (altered observations)"),
+        "gp_standardize": (False, "paper eq. 9: the SE kernel on the states themselves; no scaling is named"),
+        "guide_last_step": (True, "paper eqs. 3 and 6: Sigma_theta = beta_i I in every step's guided mean"),
+        "clip_guided_mean": (False, "paper eqs. 2-6: no clipping inside the reverse chain is named"),
+        "guidance_variance": ("beta", "paper eq. 3: Sigma_theta = beta_i I"),
+        "sampler_variance": ("beta", "paper eq. 3: Sigma_theta = beta_i I"),
+        "episode_seeds": ("protocol", "paper sec. 4: 10 evaluation episodes (our protocol: one reset seed each)"),
+    },
+    "authors": {
+        "beta_min": (1.0, "authors' code: beta_min = 1 in the diffusion schedule (PROTOCOL.md sec. 3)"),
+        "gp_signal_variance": ("4", "authors' code: sigma_p fixed at 2, not fitted (PROTOCOL.md sec. 5)"),
+        "gp_targets": ("dataset", "authors' code: the relabelling call is commented out, so the GP regresses "
+                                  "the best episode's raw actions (PROTOCOL.md sec. 5)"),
+        "gp_standardize": (False, "authors' code: the GP's inputs are the raw states (PROTOCOL.md sec. 5)"),
+        "guide_last_step": (False, "authors' code: Sigma_dp = 0 on the noise-free last step (PROTOCOL.md sec. 3)"),
+        "clip_guided_mean": (True, "authors' code: clips the GP mean and each guided mean to [-1, 1]"),
+        "guidance_variance": ("beta", "authors' code: Sigma_dp = beta_i, its sampler's own noise"),
+        "sampler_variance": ("beta", "authors' code: samples GPDP and its D-QL with beta_i (PROTOCOL.md sec. 3)"),
+        "episode_seeds": ("authors", "authors' code: env.reset(seed=2203) for every episode (PROTOCOL.md sec. 1)"),
+    },
+    "recommended": {
+        "beta_min": (0.1, "the paper's schedule; all our agents are trained with it"),
+        "gp_signal_variance": ("4", "ablation.md: fitted sigma_p^2 (0.43) lies below most beta_i, so eq. 15's "
+                                    "fall-back fails; the authors' 4 scored higher under both conditions"),
+        "gp_targets": ("altered", "paper eq. 11"),
+        "gp_standardize": (True, "Walker2d's state dimensions differ in scale by 100x; one lengthscale needs "
+                                 "standardised inputs"),
+        "guide_last_step": (False, "eq. 6 with the last step's own covariance, which is zero; guiding it cost "
+                                   "three quarters of the return (ablation.md)"),
+        "clip_guided_mean": (False, "ablation.md: per-step clipping lowered the return"),
+        "guidance_variance": ("step", "eq. 6: Sigma_theta is the covariance of the Gaussian the step samples"),
+        "sampler_variance": ("beta", "paper eq. 3 (the posterior variance is an option; ablation.md)"),
+        "episode_seeds": ("protocol", "one reset seed per episode, so ten episodes are ten rollouts"),
+    },
+}
+DEFAULT_PROFILE = "recommended"
+
+
+def check_profile(name: str) -> dict[str, tuple[Any, str]]:
+    if name not in PROFILES:
+        raise GPDPError(f"unknown profile {name!r}; choose one of {', '.join(PROFILES)}")
+    return PROFILES[name]
+
+
+def profile_values(name: str) -> dict[str, Any]:
+    """setting -> value of one profile."""
+    return {k: v for k, (v, _) in check_profile(name).items()}
+
+
+def config_for(cls, profile: str, explicit: dict[str, Any] | None = None, **fixed):
+    """The config `cls(...)` from the dataclass defaults, then the profile's settings for the fields `cls` has,
+    then `fixed` (a preset's scale), then the options the user gave explicitly."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    values = {k: v for k, v in profile_values(profile).items() if k in names}
+    values.update(fixed)
+    values.update(explicit or {})
+    return cls(**values)
+
+
+def evaluation_options(profile: str, explicit: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The evaluation settings (episode_seeds) of a profile, overridden by explicit ones."""
+    values = {k: v for k, v in profile_values(profile).items() if k in EVALUATION_SETTINGS}
+    values.update({k: v for k, v in (explicit or {}).items() if v is not None})
+    return values
+
+
+def sampler_options(profile: str, cls, explicit: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The sampling settings of a profile that `cls` (a policy's config) has, overridden by explicit ones."""
+    from gpdp.agents.gpdp import SAMPLER_FIELDS
+
+    names = {f.name for f in dataclasses.fields(cls)} & set(SAMPLER_FIELDS)
+    values = {k: v for k, v in profile_values(profile).items() if k in names}
+    values.update({k: v for k, v in (explicit or {}).items() if v is not None and k in names})
+    return values
+
+
+def markdown_table() -> str:
+    """Every profile's settings with their sources, for the README and `gpdp info --profiles`."""
+    rows = ["| setting | " + " | ".join(PROFILES) + " |", "|---|" + "---|" * len(PROFILES)]
+    for key in PROFILES["paper"]:
+        rows.append(f"| {key} | " + " | ".join(str(PROFILES[p][key][0]) for p in PROFILES) + " |")
+    return "\n".join(rows)
