@@ -25,11 +25,16 @@ from gpdp.data import OfflineDataset
 from gpdp.evaluate import evaluate
 
 # GP fits: name -> guidance options (refitted on the trained networks); "as-trained" is the run's own file
+# (sampler_variance here is the sampler that draws eq. 11's candidates; "as-trained" drew them with beta_i)
 GP_FITS = {
     "as-trained": None,
-    "sp4": {"gp_signal_variance": "4"},
-    "paper": {"gp_standardize": False},  # eq. 9 on raw states, sigma_p fitted, altered targets
-    "authors": {"gp_signal_variance": "4", "gp_standardize": False, "gp_targets": "dataset"},
+    "sp4": {"gp_signal_variance": "4", "sampler_variance": "beta"},
+    "sp4-post": {"gp_signal_variance": "4", "sampler_variance": "posterior"},
+    "post": {"gp_signal_variance": "fit", "sampler_variance": "posterior"},
+    # eq. 9 on raw states, sigma_p fitted, altered targets
+    "paper": {"gp_signal_variance": "fit", "gp_standardize": False, "sampler_variance": "beta"},
+    "authors": {"gp_signal_variance": "4", "gp_standardize": False, "gp_targets": "dataset",
+                "sampler_variance": "beta"},
 }
 
 # variant -> (gp fit, sampler options); sampler options not named keep GPDPConfig's field defaults below
@@ -51,6 +56,9 @@ def variants() -> dict[str, tuple[str | None, dict]]:
         v[f"{noise}/paper-gp+last-unguided"] = ("paper", n)
         v[f"{noise}/authors-gp+authors-sampler"] = ("authors", {**n, "clip_guided_mean": True,
                                                                 "guidance_variance": "beta"})
+        if noise == "posterior":  # eq. 11's candidates drawn with the posterior sampler too
+            v[f"{noise}/last-unguided+post-targets"] = ("post", n)
+            v[f"{noise}/last-unguided+sp4+post-targets"] = ("sp4-post", n)
         if noise == "posterior":  # which variance weighs the guidance when the noise is the posterior one
             v[f"{noise}/last-unguided+beta-weight"] = ("as-trained", {**n, "guidance_variance": "beta"})
             v[f"{noise}/last-unguided+sp4+beta-weight"] = ("sp4", {**n, "guidance_variance": "beta"})

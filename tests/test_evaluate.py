@@ -81,3 +81,29 @@ def test_cli_rejects_bad_policy_and_shift(capsys):
     assert "no SAC checkpoint" in capsys.readouterr().err
     assert main(["evaluate", "--episodes", "1", "--condition", "shifted", "--shift-joints", "9"]) == 2
     assert "outside the action dimension" in capsys.readouterr().err
+
+
+def test_authors_episode_seeds_reset_every_episode_alike():
+    assert [episode_seed(n, 0, "authors") for n in range(3)] == [2203, 2203, 2203]
+    assert episode_seed(4, 5, "authors") == 2208
+    with pytest.raises(Exception, match="unknown episode seeds"):
+        episode_seed(0, 0, "d4rl")
+
+
+def test_deterministic_policy_repeats_one_rollout_under_authors_seeds(capsys, tmp_path):
+    """The paper's SAC-D average equals its maximum: with every episode reset by 2203, ten episodes of a
+    deterministic policy are one rollout; with the protocol's seeds they differ."""
+    out = tmp_path / "rec.json"
+    assert main(["evaluate", "--policy", "sac-d:Walker2d-v5", "--condition", "normal", "--episodes", "3",
+                 "--episode-seeds", "authors", "--out", str(out), "--quiet"]) == 0
+    rec = json.loads(out.read_text())
+    rets = [e["return"] for e in rec["conditions"]["normal"]["episodes"]]
+    assert len(set(rets)) == 1 and rec["config"]["episode_seed_rule"] == "authors"
+    assert rec["config"]["episode_seeds"] == [2203, 2203, 2203]
+    assert main(["evaluate", "--policy", "sac-d:Walker2d-v5", "--condition", "normal", "--episodes", "2",
+                 "--profile", "authors", "--out", str(tmp_path / "p.json"), "--quiet"]) == 0
+    assert json.loads((tmp_path / "p.json").read_text())["config"]["episode_seed_rule"] == "authors"
+    assert main(["evaluate", "--policy", "sac-d:Walker2d-v5", "--condition", "normal", "--episodes", "2",
+                 "--out", str(tmp_path / "q.json"), "--quiet"]) == 0
+    protocol = json.loads((tmp_path / "q.json").read_text())["conditions"]["normal"]["episodes"]
+    assert protocol[0]["return"] != protocol[1]["return"]

@@ -93,3 +93,19 @@ def test_jitter_escalation_and_clear_failure():
         cholesky_with_jitter(bad)
     with pytest.raises(GPError, match="NaN or infinite"):
         ExactGP.fit(np.array([[np.nan, 0.0]]), np.zeros((1, 1)))
+
+
+def test_fixed_signal_variance_is_held_and_the_rest_fitted():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-3, 3, (200, 1))
+    y = np.sin(x) + 0.05 * rng.normal(size=x.shape)
+    fitted = ExactGP.fit(x, y)
+    fixed = ExactGP.fit(x, y, signal_variance=4.0)
+    assert fixed.hyper.signal_variance == 4.0 and fitted.hyper.signal_variance != pytest.approx(4.0, rel=0.1)
+    # the held sigma_p^2 is the far-field variance; the lengthscale and noise are still fitted to the data
+    assert fixed.predict(np.array([[50.0]]))[1][0] == pytest.approx(4.0, rel=1e-6)
+    xs = np.linspace(-2.5, 2.5, 50)[:, None]
+    assert np.max(np.abs(fixed.predict(xs)[0] - np.sin(xs))) < 0.1
+    assert fixed.nll >= fitted.nll - 1e-6  # the constrained optimum cannot beat the free one
+    with pytest.raises(GPError, match="positive"):
+        ExactGP.fit(x, y, signal_variance=-1.0)

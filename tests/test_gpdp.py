@@ -149,15 +149,16 @@ def test_sampler_variance_option_via_cli(trained, tmp_path, capsys):
 
     _, out, _, _ = trained
     obs = np.random.default_rng(1).normal(size=(10, 17)).astype(np.float32)
-    post = GPDPPolicy.load(out, guidance=False, seed=3, sampler_variance="posterior").act(obs)
-    beta = GPDPPolicy.load(out, guidance=False, seed=3).act(obs)
+    post = GPDPPolicy.load(out, guidance=False, seed=3).act(obs)  # the default: posterior
+    beta = GPDPPolicy.load(out, guidance=False, seed=3, sampler_variance="beta").act(obs)
     assert np.all(np.abs(post) <= 1.0) and not np.array_equal(post, beta)
     with pytest.raises(GPDPError, match="unknown sampler variance"):
         GPDPPolicy.load(out, sampler_variance="ddim")
     rec = tmp_path / "r.json"
-    assert main(["evaluate", "--policy", f"diffusion:{out}", "--sampler-variance", "posterior", "--episodes", "1",
+    assert main(["evaluate", "--policy", f"diffusion:{out}", "--sampler-variance", "beta", "--episodes", "1",
                  "--condition", "normal", "--quiet", "--out", str(rec)]) == 0
-    assert json.loads(rec.read_text())["config"]["sampler_variance"] == "posterior"
+    cfg = json.loads(rec.read_text())["config"]
+    assert cfg["sampler_variance"] == "beta" and cfg["sampler"]["sampler_variance"] == "beta"
     assert main(["evaluate", "--policy", "random", "--sampler-variance", "posterior", "--episodes", "1"]) == 2
     assert "applies to gpdp:, diffusion: and dql:" in capsys.readouterr().err
 

@@ -239,3 +239,41 @@ def test_kill_9_then_resume_is_bit_identical(tmp_path):
         return [ln for ln in out.splitlines() if ln.startswith("params-hash:")]
 
     assert hash_line(tmp_path / "a") == hash_line(tmp_path / "b") != []
+
+
+def test_unbounded_dataset_outside_unit_box_is_rejected_before_any_output(tmp_path, capsys):
+    """Actions all 7.0 with no bounds in the metadata: training stops with one error line and writes nothing
+    (before, it trained on actions clipped to [-1, 1] without a word)."""
+    from gpdp.cli import main
+
+    ds = make_dataset(n_episodes=3, ep_len=10, obs_dim=17, act_dim=6)
+    ds.actions[:] = 7.0
+    del ds.metadata["action_low"], ds.metadata["action_high"]
+    path = tmp_path / "seven.npz"
+    ds.save(path)
+    out = tmp_path / "run"
+    for agent in ("gpdp", "dql"):
+        assert main(["train", agent, "--dataset", str(path), "--steps", "10", "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("gpdp: error:") and "no action bounds" in err[0], err
+        assert not out.exists()
+    # bounds the dataset does claim are checked against its actions when it is loaded
+    ds.metadata.update(action_low=[-1.0] * 6, action_high=[1.0] * 6)
+    ds.save(tmp_path / "claims.npz")
+    with pytest.raises(DatasetError, match="outside the action space"):
+        OfflineDataset.load(tmp_path / "claims.npz")
+
+
+def test_each_supported_task_has_a_default_failure_and_others_say_what_to_pass(capsys):
+    from gpdp.cli import main
+    from gpdp.envs import DEFAULT_FAILED_JOINTS, default_failed_joints, env_spec
+
+    for name, (joints, _) in DEFAULT_FAILED_JOINTS.items():
+        es = env_spec(f"{name}-v5")
+        assert max(joints) < es.action_dim, name
+    assert default_failed_joints("Hopper-v5") == (1, 2)
+    assert main(["evaluate", "--env", "Hopper-v5", "--condition", "both", "--episodes", "1", "--quiet"]) == 0
+    assert main(["evaluate", "--env", "InvertedPendulum-v5", "--condition", "shifted", "--episodes", "1",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "no default actuator failure" in err and "--shift-joints" in err

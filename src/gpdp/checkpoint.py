@@ -272,9 +272,44 @@ def describe_checkpoint(directory: str | os.PathLike) -> str:
             lines.append(f"[{name}] created: {prov.get('created')}  commit: {prov.get('git_commit')}")
         n = sum(int(np.asarray(x).size) for x in _leaves(params))
         lines.append(f"[{name}] parameters: {n}")
+        for key in ("profile", "guidance_profile", "dataset_hash"):
+            if meta.get(key):
+                lines.append(f"[{name}] {key.replace('_', ' ')}: {meta[key]}")
+        cfg = _effective_config(meta)
+        sampling = [f"{k}={cfg[k]}" for k in ("sampler_variance", "guidance_mode", "guide_last_step",
+                                              "clip_guided_mean", "guidance_variance") if k in cfg]
+        if sampling:
+            lines.append(f"[{name}] sampling: {' '.join(sampling)}")
+        g = meta.get("guidance")
+        if g:
+            source = g.get("signal_variance_source", "fit")
+            sp2 = g.get("signal_variance")
+            lines.append(f"[{name}] guidance: {g.get('points')} points, targets {g.get('targets')}, signal variance "
+                         f"{sp2:.4g} ({'fitted' if source == 'fit' else 'fixed at ' + source}), lengthscale "
+                         f"{g.get('lengthscale')}, noise variance {g.get('noise_variance'):.3g}, standardised inputs "
+                         f"{g.get('standardized_inputs', True)}")
         lines.append(f"params-hash: {params_hash(params)}" if name in ("policy", "agent")
                      else f"params-hash[{name}]: {params_hash(params)}")
     return "\n".join(lines)
+
+
+def _effective_config(meta: dict) -> dict:
+    """A diffusion agent's config with the fields its gpdp did not yet have at their defaults (as it loads)."""
+    from dataclasses import asdict
+
+    cfg = meta.get("config") or {}
+    try:
+        if meta.get("kind") == "gpdp":
+            from gpdp.agents.gpdp import GPDPConfig
+
+            return asdict(GPDPConfig.from_dict(cfg))
+        if meta.get("kind") == "dql":
+            from gpdp.agents.diffusion_ql import DQLConfig
+
+            return asdict(DQLConfig.from_dict(cfg))
+    except (CheckpointError, TypeError):
+        pass
+    return cfg
 
 
 def _leaves(tree: Any) -> list:

@@ -34,8 +34,9 @@ def _positive_int(text: str) -> int:
 
 def _add_shift_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("shifted condition (actuator failure, PROTOCOL.md section 1)")
-    g.add_argument("--shift-joints", type=_int_list, default=(3, 4, 5), metavar="I,J,K",
-                   help="action indices that fail (default 3,4,5: Walker2d's left thigh, leg and foot)")
+    g.add_argument("--shift-joints", type=_int_list, default=None, metavar="I,J,K",
+                   help="action indices that fail (default: the environment's, gpdp.envs.DEFAULT_FAILED_JOINTS: "
+                        "Walker2d 3,4,5 = the left leg, Hopper 1,2, HalfCheetah 3,4,5, Ant 0,1)")
     g.add_argument("--shift-start", type=int, default=301, metavar="T",
                    help="first failed step, 0-based within the episode (default 301, the protocol's 300 < t)")
     g.add_argument("--shift-steps", type=int, default=99, metavar="N",
@@ -47,7 +48,10 @@ def _add_shift_options(p: argparse.ArgumentParser) -> None:
 def _shift_from_args(args):
     from gpdp.envs import ActuatorFailureConfig
 
-    return ActuatorFailureConfig(joints=tuple(args.shift_joints), first_step=args.shift_start,
+    from gpdp.envs import default_failed_joints
+
+    joints = tuple(args.shift_joints) if args.shift_joints else default_failed_joints(args.env)
+    return ActuatorFailureConfig(joints=joints, first_step=args.shift_start,
                                  num_steps=args.shift_steps, ignore_termination=not args.shift_keep_termination)
 
 
@@ -263,6 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SAC behaviour agent: checkpoint folder (default: the agent shipped for --env)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: results/<env>-<preset>)")
     p.add_argument("--force", action="store_true", help="delete --out and redo every step")
+    p.add_argument("--evaluate-only", action="store_true",
+                   help="train nothing: evaluate and report the runs that have finished (and their snapshots)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     # render -------------------------------------------------------------------------------------------
@@ -350,8 +356,8 @@ def cmd_evaluate(args) -> int:
     options, evaluation = evaluation_settings(args)
     policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance, **options)
     _warn_if_guidance_differs(policy, args.profile, args.policy)
-    shift = _shift_from_args(args)
     conditions = ("normal", "shifted") if args.condition == "both" else (args.condition,)
+    shift = _shift_from_args(args) if "shifted" in conditions else None
     results = {}
     for cond in conditions:
         results[cond] = evaluate(policy, args.env, cond, args.episodes, args.seed, shift=shift,
@@ -430,10 +436,27 @@ def cmd_collect(args) -> int:
     raise GPDPError(f"unknown collect target {args.collect_command}")
 
 
-def cmd_train(args) -> int:
+def train_config(args):
+    """The agent config of `gpdp train`: dataclass defaults < --profile < the options given. With
+    --refit-guidance, a dict of the guidance fields to change on the trained config instead."""
     from gpdp.config import given_config_options
     from gpdp.profiles import config_for, profile_values
 
+    if args.agent == "gpdp":
+        from gpdp.agents.gpdp import GUIDANCE_FIELDS, GPDPConfig
+
+        explicit = given_config_options(GPDPConfig, args)
+        if args.refit_guidance:
+            # the trained networks stay; the profile's guidance settings, then the options given, replace the rest
+            overrides = {k: v for k, v in profile_values(args.profile).items() if k in GUIDANCE_FIELDS}
+            return {**overrides, **explicit}
+        return config_for(GPDPConfig, args.profile, explicit)
+    from gpdp.agents.diffusion_ql import DQLConfig
+
+    return config_for(DQLConfig, args.profile, given_config_options(DQLConfig, args))
+
+
+def cmd_train(args) -> int:
     ds = _load_any_dataset(args.dataset)
     env_id = ds.metadata.get("env_id")
     if env_id:
@@ -446,20 +469,16 @@ def cmd_train(args) -> int:
                   checkpoint_every=args.checkpoint_every, log_every=args.log_every, dataset_path=args.dataset,
                   snapshot_every=args.snapshot_every, profile=args.profile)
     if args.agent == "gpdp":
-        from gpdp.agents.gpdp import GUIDANCE_FIELDS, GPDPConfig, refit_guidance, train_gpdp
+        from gpdp.agents.gpdp import refit_guidance, train_gpdp
 
-        explicit = given_config_options(GPDPConfig, args)
         if args.refit_guidance:
-            # the trained networks stay; the profile's guidance settings, then the options given, replace the rest
-            overrides = {k: v for k, v in profile_values(args.profile).items() if k in GUIDANCE_FIELDS}
-            res = refit_guidance(args.out, ds, {**overrides, **explicit}, seed=args.seed, profile=args.profile)
+            res = refit_guidance(args.out, ds, train_config(args), seed=args.seed, profile=args.profile)
         else:
-            res = train_gpdp(config_for(GPDPConfig, args.profile, explicit), ds, args.out, **common)
+            res = train_gpdp(train_config(args), ds, args.out, **common)
     else:
-        from gpdp.agents.diffusion_ql import DQLConfig, train_dql
+        from gpdp.agents.diffusion_ql import train_dql
 
-        res = train_dql(config_for(DQLConfig, args.profile, given_config_options(DQLConfig, args)), ds, args.out,
-                        **common)
+        res = train_dql(train_config(args), ds, args.out, **common)
     print(json.dumps(res, default=str))
     if res.get("interrupted") and not res.get("done", True):
         print(f"interrupted at update {res['step']}; resume with --resume", file=sys.stderr)
@@ -481,7 +500,7 @@ def cmd_reproduce(args) -> int:
     preset = preset_from_args(args.preset, args.seeds)
     out = args.out or Path("results") / f"{args.env.lower()}-{preset.name}"
     res = reproduce(preset, out, env_id=args.env, behaviour=args.behaviour, force=args.force,
-                    progress=False if args.quiet else None, profile=args.profile)
+                    progress=False if args.quiet else None, profile=args.profile, evaluate_only=args.evaluate_only)
     print(f"wrote {res['table']} and {res['results']}")
     return 0
 
@@ -495,7 +514,8 @@ def cmd_render(args) -> int:
     check_output(args.out, args.force)
     policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance,
                          **_sampler_variance_option(args))
-    res = render_episode(policy, args.env, args.condition, args.seed, args.out, shift=_shift_from_args(args),
+    shift = _shift_from_args(args) if args.condition == "shifted" else None
+    res = render_episode(policy, args.env, args.condition, args.seed, args.out, shift=shift,
                          width=args.width, height=args.height, every=args.every, max_steps=args.max_steps,
                          progress=False if args.quiet else None)
     print(json.dumps(res))

@@ -45,6 +45,26 @@ class ActuatorFailureConfig:
         }
 
 
+# The actuators that fail by default in each supported MuJoCo task (Gymnasium v5 action orders): one limb, so
+# the walker must recover on it afterwards. Walker2d's is the protocol's; the others are ours.
+DEFAULT_FAILED_JOINTS: dict[str, tuple[tuple[int, ...], str]] = {
+    "Walker2d": ((3, 4, 5), "left thigh, leg and foot (PROTOCOL.md section 1)"),
+    "Hopper": ((1, 2), "leg and foot"),
+    "HalfCheetah": ((3, 4, 5), "front thigh, shin and foot"),
+    "Ant": ((0, 1), "hip and ankle of one leg"),
+}
+
+
+def default_failed_joints(env_id: str) -> tuple[int, ...]:
+    """The default failed actuators for `env_id` (its name before `-v`), or a GPDPError saying what to pass."""
+    name = env_id.split("-v")[0].split("/")[-1]
+    if name not in DEFAULT_FAILED_JOINTS:
+        raise GPDPError(f"no default actuator failure for {env_id} (defaults exist for "
+                        f"{', '.join(DEFAULT_FAILED_JOINTS)}); pass --shift-joints I,J with action indices of "
+                        f"{env_id} to fail")
+    return DEFAULT_FAILED_JOINTS[name][0]
+
+
 class ActuatorFailure(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Zero (or set to `value`) some action components during a window of steps within each episode.
 

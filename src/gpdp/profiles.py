@@ -54,17 +54,19 @@ PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
         "episode_seeds": ("authors", "authors' code: env.reset(seed=2203) for every episode (PROTOCOL.md sec. 1)"),
     },
     "recommended": {
-        "beta_min": (0.1, "the paper's schedule; all our agents are trained with it"),
-        "gp_signal_variance": ("4", "ablation.md: fitted sigma_p^2 (0.43) lies below most beta_i, so eq. 15's "
-                                    "fall-back fails; the authors' 4 scored higher under both conditions"),
-        "gp_targets": ("altered", "paper eq. 11"),
-        "gp_standardize": (True, "Walker2d's state dimensions differ in scale by 100x; one lengthscale needs "
-                                 "standardised inputs"),
-        "guide_last_step": (False, "eq. 6 with the last step's own covariance, which is zero; guiding it cost "
-                                   "three quarters of the return (ablation.md)"),
-        "clip_guided_mean": (False, "ablation.md: per-step clipping lowered the return"),
+        "beta_min": (0.1, "the paper's schedule (sec. 4); every agent we trained uses it"),
+        "gp_signal_variance": ("4", "ablation.md: the fitted sigma_p^2 (0.43) lies below most beta_i, so eq. 15's "
+                                    "fall-back fails; fixed at the authors' 4: 3968.9 vs 3331.7 normal (beta noise)"),
+        "gp_targets": ("altered", "paper eq. 11 (candidates drawn with the policy's own sampler)"),
+        "gp_standardize": (True, "Walker2d's state dimensions differ in scale by 100x and eq. 9 has one "
+                                 "lengthscale; on raw states the guided policy falls (ablation.md, paper-gp rows)"),
+        "guide_last_step": (False, "eq. 6 with the last step's own covariance, zero: guiding it with beta_1 pulls "
+                                   "the action onto the GP mean, 880.6 vs 3331.7 normal (ablation.md)"),
+        "clip_guided_mean": (False, "ablation.md: per-step clipping did not help (3770.4 vs 3331.7 with the fitted "
+                                    "GP, 3652.4 vs 3968.9 with sigma_p^2 = 4)"),
         "guidance_variance": ("step", "eq. 6: Sigma_theta is the covariance of the Gaussian the step samples"),
-        "sampler_variance": ("beta", "paper eq. 3 (the posterior variance is an option; ablation.md)"),
+        "sampler_variance": ("posterior", "ablation.md: DDPM's posterior variance (Ho et al. 2020, the Diffusion-QL "
+                                          "code) instead of beta_i: 4216.8 vs 3968.9 normal at N = 5"),
         "episode_seeds": ("protocol", "one reset seed per episode, so ten episodes are ten rollouts"),
     },
 }

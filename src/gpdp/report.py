@@ -206,3 +206,50 @@ def plot_learning_curve(progress_csv, path, title: str = "SAC on Walker2d-v5") -
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def curves_markdown(points: list[dict]) -> str:
+    """One row per (algorithm, training seed), one column per number of updates: normal / shifted average."""
+    steps = sorted({p["updates"] for p in points})
+    rows = {}
+    for p in points:
+        c = p["conditions"]
+        rows.setdefault((p["algorithm"], p["training_seed"]), {})[p["updates"]] = (
+            f"{c['normal']['average']:.0f} / {c['shifted']['average']:.0f}")
+    lines = ["| algorithm | seed | " + " | ".join(f"{s // 1000}k" for s in steps) + " |",
+             "|---|---:|" + "---:|" * len(steps)]
+    for (algo, seed), cells in sorted(rows.items()):
+        lines.append(f"| {algo} | {seed} | " + " | ".join(cells.get(s, "-") for s in steps) + " |")
+    return "\n".join(lines)
+
+
+def plot_curves(points: list[dict], path) -> None:
+    """Average return against updates, per algorithm (colour) and training seed (thin lines), mean over seeds
+    (thick), normal and shifted side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    algos = sorted({p["algorithm"] for p in points})
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
+    for ax, cond in zip(axes, ("normal", "shifted"), strict=True):
+        for i, algo in enumerate(algos):
+            color = f"C{i}"
+            by_seed: dict[int, dict[int, float]] = {}
+            for p in points:
+                if p["algorithm"] == algo:
+                    by_seed.setdefault(p["training_seed"], {})[p["updates"]] = p["conditions"][cond]["average"]
+            for series in by_seed.values():
+                xs = sorted(series)
+                ax.plot(xs, [series[x] for x in xs], color=color, lw=0.7, alpha=0.5, marker=".")
+            steps = sorted({x for s in by_seed.values() for x in s})
+            mean = [np.mean([s[x] for s in by_seed.values() if x in s]) for x in steps]
+            ax.plot(steps, mean, color=color, lw=2, label=f"{algo} ({len(by_seed)} seeds)")
+        ax.set_title(cond)
+        ax.set_xlabel("gradient updates")
+        ax.set_ylabel("average return (10 episodes)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -46,7 +46,10 @@ PRESETS = {
 
 
 def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour: str | None = None,
-              force: bool = False, progress: bool | None = None, log=print, profile: str = "recommended") -> dict:
+              force: bool = False, progress: bool | None = None, log=print, profile: str = "recommended",
+              evaluate_only: bool = False) -> dict:
+    """`evaluate_only`: train nothing; evaluate and report the runs that have finished (the seeds still
+    training elsewhere, e.g. by a campaign script, are left out of the table and named in the log)."""
     from gpdp.agents.diffusion_ql import DQLConfig, DQLPolicy, train_dql
     from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy, train_gpdp
     from gpdp.collect import collect_dataset, load_behaviour_policy
@@ -97,12 +100,17 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     gcfg = config_for(GPDPConfig, profile, gp_points=preset.gp_points, hidden=tuple(preset.hidden))
     dcfg = config_for(DQLConfig, profile, hidden=tuple(preset.hidden))
     episode_seeds = evaluation_options(profile)["episode_seeds"]
+    finished: dict[str, list[int]] = {"gpdp": [], "dql": []}
     for seed in preset.seeds:
         for name, steps, train, cfg in (("gpdp", preset.gpdp_steps, train_gpdp, gcfg),
                                         ("dql", preset.dql_steps, train_dql, dcfg)):
             d = runs / f"{name}-seed{seed}"
             if (d / "agent.json").exists():
                 log(f"[2/4] reusing {d}")
+                finished[name].append(seed)
+                continue
+            if evaluate_only:
+                log(f"[2/4] {d} has not finished training: left out (--evaluate-only)")
                 continue
             log(f"[2/4] training {name} seed {seed} for {steps} updates -> {d}")
             res = train(cfg, ds, d, steps=steps, seed=seed, resume=(d / "loop.json").exists(), progress=progress,
@@ -111,18 +119,20 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
                         snapshot_every=50_000 if steps >= 100_000 else None, profile=profile)
             if not res.get("done"):
                 raise KeyboardInterrupt
+            finished[name].append(seed)
 
     # 3. evaluation
     evals = out / "evals"
     evals.mkdir(exist_ok=True)
     policies = {"SAC-S": [(None, lambda s: SACPolicy.load(sac_dir, deterministic=False, seed=s))],
                 "SAC-D": [(None, lambda s: SACPolicy.load(sac_dir, deterministic=True, seed=s))]}
-    for seed in preset.seeds:
+    for seed in finished["gpdp"]:
         g = runs / f"gpdp-seed{seed}"
-        q = runs / f"dql-seed{seed}"
         policies.setdefault("GPDP", []).append((seed, lambda s, g=g: GPDPPolicy.load(g, seed=s)))
         policies.setdefault("Diffusion (no guidance)", []).append(
             (seed, lambda s, g=g: GPDPPolicy.load(g, guidance=False, seed=s)))
+    for seed in finished["dql"]:
+        q = runs / f"dql-seed{seed}"
         policies.setdefault("D-QL", []).append((seed, lambda s, q=q: DQLPolicy.load(q, seed=s)))
     records: dict[str, list[dict]] = {}
     for algo, items in policies.items():
@@ -142,14 +152,55 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
                 atomic_write_json(f, rec)
             records.setdefault(algo, []).append(rec)
 
+    # 3b. learning curves from the runs' snapshots (every 50k updates), each evaluated with the protocol
+    curves = learning_curves(runs, ds, env_id, preset.episodes, episode_seeds, evals / "curves", progress, log)
+
     # 4. report
     log("[4/4] writing the table, statistics and figures")
-    summary = write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile)
+    summary = write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, curves)
     return summary
 
 
+def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_seeds: str, cache: Path,
+                    progress: bool | None, log=print) -> list[dict]:
+    """Evaluate every `runs/*/snapshots/step-N/`: GPDP guided (its guidance refitted on that snapshot with the
+    run's own settings) and unguided, D-QL as it acts. One record per (run, step, policy), cached in `cache`."""
+    from gpdp.agents.diffusion_ql import DQLPolicy
+    from gpdp.agents.gpdp import GPDPPolicy, refit_guidance
+    from gpdp.checkpoint import read_json
+    from gpdp.evaluate import evaluate
+
+    cache.mkdir(parents=True, exist_ok=True)
+    points: list[dict] = []
+    for run in sorted(runs.glob("*-seed*")):
+        kind, _, seed = run.name.rpartition("-seed")
+        for snap in sorted((run / "snapshots").glob("step-*")):
+            step = int(snap.name[5:])
+            makers = {"D-QL": lambda s=snap: DQLPolicy.load(s, seed=0)} if kind == "dql" else {
+                "GPDP": lambda s=snap: GPDPPolicy.load(s, seed=0),
+                "Diffusion (no guidance)": lambda s=snap: GPDPPolicy.load(s, guidance=False, seed=0)}
+            for algo, make in makers.items():
+                f = cache / f"{run.name}-{algo.split(' ')[0].lower()}-{snap.name}.json"
+                if f.exists():
+                    points.append(read_json(f, "curve point"))
+                    continue
+                if algo == "GPDP" and not (snap / "guidance.npz").exists():
+                    log(f"[3/4] fitting the guidance of {snap}")
+                    refit_guidance(snap, dataset, {}, seed=int(seed))
+                log(f"[3/4] evaluating {algo} of {run.name} at {step} updates")
+                pol = make()
+                rec = {"algorithm": algo, "run": run.name, "training_seed": int(seed), "updates": step,
+                       "conditions": {c: {k: v for k, v in evaluate(pol, env_id, c, episodes, seed=0,
+                                                                    progress=progress,
+                                                                    episode_seeds=episode_seeds).items()
+                                          if k != "episodes"} for c in ("normal", "shifted")}}
+                atomic_write_json(f, rec)
+                points.append(rec)
+    return points
+
+
 def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_id: str, elapsed: float,
-                 profile: str = "recommended") -> dict:
+                 profile: str = "recommended", curves: list[dict] | None = None) -> dict:
     from gpdp.report import (
         aggregate,
         claims,
@@ -180,9 +231,16 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
     for c in checked:
         md.append(f"- {'HOLDS' if c['holds'] else 'DOES NOT HOLD'}: {c['claim']} ({c['detail']})")
     md.append("")
+    if curves:
+        from gpdp.report import curves_markdown, plot_curves
+
+        plot_curves(curves, out / "fig_curves.png")
+        md += ["Return vs updates (`fig_curves.png`, `curves` in results.json): protocol evaluations of the "
+               "snapshots kept every 50k updates; average return per training seed, normal / shifted:", "",
+               curves_markdown(curves), ""]
     atomic_write_bytes(out / "table.md", "\n".join(md).encode())
     result = {"kind": "gpdp-reproduce", "preset": asdict(preset), "profile": profile, "env_id": env_id, **prov,
-              "aggregate": agg, "claims": checked, "records": records}
+              "aggregate": agg, "claims": checked, "records": records, "curves": curves or []}
     atomic_write_json(out / "results.json", result)
     first = {a: recs[0]["conditions"]["shifted"] for a, recs in records.items()}
     plot_shifted_rewards(first, out / "fig_shifted_rewards.png")

@@ -38,7 +38,7 @@ from gpdp.checkpoint import (
     tree_to_bytes,
 )
 from gpdp.data import OfflineDataset
-from gpdp.errors import CheckpointError, GPDPError
+from gpdp.errors import CheckpointError, DatasetError, GPDPError
 
 
 def resident_memory_mb() -> float | None:
@@ -73,9 +73,24 @@ def normalise_actions(actions: np.ndarray, low, high) -> np.ndarray:
     return np.clip(2.0 * (actions - low) / (high - low) - 1.0, -1.0, 1.0).astype(np.float32)
 
 
+def action_bounds(ds: OfflineDataset) -> tuple[np.ndarray, np.ndarray]:
+    """The action box the agents normalise to [-1, 1]: the dataset's metadata bounds (validated against its
+    actions on load), or [-1, 1] when it names none and its actions lie inside; otherwise a DatasetError, since
+    clipping such actions to [-1, 1] would train a policy on actions the dataset does not hold."""
+    d = ds.actions.shape[1]
+    if "action_low" in ds.metadata and "action_high" in ds.metadata:
+        return (np.broadcast_to(np.asarray(ds.metadata["action_low"], np.float32), (d,)),
+                np.broadcast_to(np.asarray(ds.metadata["action_high"], np.float32), (d,)))
+    lo, hi = float(ds.actions.min()), float(ds.actions.max())
+    if lo < -1.0 - 1e-6 or hi > 1.0 + 1e-6:
+        raise DatasetError(f"the dataset's metadata names no action bounds (action_low/action_high) and its actions "
+                           f"span [{lo:.4g}, {hi:.4g}], outside the default [-1, 1]; add the environment's bounds "
+                           "to the metadata (gpdp collect and Minari datasets carry them)")
+    return -np.ones(d, np.float32), np.ones(d, np.float32)
+
+
 def device_data(ds: OfflineDataset) -> DeviceData:
-    low = ds.metadata.get("action_low", -1.0)
-    high = ds.metadata.get("action_high", 1.0)
+    low, high = action_bounds(ds)
     return DeviceData(jnp.asarray(ds.observations, jnp.float32),
                       jnp.asarray(normalise_actions(ds.actions, low, high)),
                       jnp.asarray(ds.rewards, jnp.float32), jnp.asarray(ds.next_observations, jnp.float32),
@@ -135,6 +150,7 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
     config_dict = {**asdict(config), **(extra_config or {})}
     config_dict = json.loads(json.dumps(config_dict))
     loop_file = out / "loop.json"
+    data = device_data(dataset)  # before anything is written: a dataset it cannot train on leaves no run folder
     if out.exists() and any(out.iterdir()) and not resume and not force:
         raise GPDPError(f"{out} already holds a run; pass --resume to continue it or --force to start over")
     out.mkdir(parents=True, exist_ok=True)
@@ -170,7 +186,6 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
         atomic_write_bytes(out / "state.msgpack", tree_to_bytes(sd))
         atomic_write_json(loop_file, {"step": step, "state_hash": params_hash(sd)})
 
-    data = device_data(dataset)
     root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
     chunk = make_chunk_fn(update, batch_size, updates_per_dispatch)
     interrupted = {"flag": False}

@@ -6,8 +6,6 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from gpdp.diffusion import SAMPLER_VARIANCES, SCHEDULES
 from gpdp.errors import CheckpointError, GPDPError
 
@@ -41,9 +39,9 @@ class DiffusionAgentConfig:
     """Discount gamma."""
     target_update_rate: float = 0.005
     """Polyak rate eta of the target critic."""
-    sampler_variance: str = "beta"
-    """Noise of each reverse step when acting: beta (Sigma_theta = beta_i, paper eq. 3) or posterior (DDPM's
-    posterior variance, what the Diffusion-QL code samples with); training is unaffected."""
+    sampler_variance: str = "posterior"
+    """Noise of each reverse step when acting: posterior (DDPM's posterior variance, what the Diffusion-QL code
+    samples with; the recommended profile) or beta (Sigma_theta = beta_i, paper eq. 3); training is unaffected."""
 
     def __post_init__(self):
         if self.sampler_variance not in SAMPLER_VARIANCES:
@@ -73,12 +71,13 @@ def agent_header(kind: str, config, dataset: OfflineDataset, trained_steps: int,
                  dataset_path: str | None, run_history: Any = None, dataset_hash: str | None = None) -> dict:
     """The checkpoint header every diffusion agent writes beside its parameters (final or snapshot)."""
     from gpdp.checkpoint import provenance
+    from gpdp.training import action_bounds
 
     action_dim = dataset.actions.shape[1]
+    low, high = action_bounds(dataset)
     return {"kind": kind, "env_id": dataset.metadata.get("env_id"), "obs_dim": dataset.observations.shape[1],
             "action_dim": action_dim,
-            "action_low": np.broadcast_to(dataset.metadata.get("action_low", -1.0), (action_dim,)).tolist(),
-            "action_high": np.broadcast_to(dataset.metadata.get("action_high", 1.0), (action_dim,)).tolist(),
+            "action_low": low.tolist(), "action_high": high.tolist(),
             "config": asdict(config), "trained_steps": int(trained_steps), "seed": seed,
             "dataset_hash": dataset_hash or dataset.content_hash(), "dataset_path": dataset_path,
             "provenance": provenance(), "run_history": run_history}

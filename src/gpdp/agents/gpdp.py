@@ -40,7 +40,7 @@ from gpdp.diffusion import NoiseNet, Schedule, epsilon_loss, make_schedule, samp
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.gp import ExactGP, GPHyperparameters
 from gpdp.iql import TwinQ, ValueNet, bellman_target, expectile_loss, soft_update
-from gpdp.training import Batch, normalise_actions, run_training
+from gpdp.training import Batch, action_bounds, normalise_actions, run_training
 
 KIND = "gpdp"
 GUIDANCE_MODES = ("eq6", "confidence")
@@ -68,8 +68,9 @@ class GPDPConfig(DiffusionAgentConfig):
     """L-BFGS iterations for the GP hyper-parameters."""
     guidance_mode: str = "eq6"
     """eq6 (the paper) or confidence (weight by 1 - var / sigma_p^2: exact fall-back far from the data)."""
-    gp_signal_variance: str = "fit"
-    """GP signal variance sigma_p^2: fit (eq. 10) or a fixed positive number (the authors' code: 4, sigma_p = 2)."""
+    gp_signal_variance: str = "4"
+    """GP signal variance sigma_p^2: fit (eq. 10) or a fixed positive number (the authors' code and the
+    recommended profile: 4, sigma_p = 2)."""
     guide_last_step: bool = False
     """Guide the noise-free last reverse step too, with beta_1 (eq. 6 read with Sigma_theta = beta_i there)."""
     clip_guided_mean: bool = False
@@ -200,7 +201,10 @@ class GPDP:
                      "v_mean": v.mean()}
 
     def sample_unguided(self, noise_params, obs, key):
-        return sample(self.eps_fn(noise_params), self.schedule, obs, key, self.action_dim)
+        """The plain diffusion policy, with the sampler it acts with (config.sampler_variance): eq. 11 draws
+        its candidates from the policy itself."""
+        return sample(self.eps_fn(noise_params), self.schedule, obs, key, self.action_dim,
+                      variance=self.config.sampler_variance)
 
     def q_min(self, q_params, obs, actions):
         return self.q_net.apply({"params": q_params}, obs, actions).min(axis=0)
@@ -291,8 +295,7 @@ def fit_guidance(agent: GPDP, params: dict, ds: OfflineDataset, key) -> Guidance
     if cfg.gp_targets == "altered":
         targets = altered_actions(agent, params, states, cfg.num_action_samples, key)
     else:
-        targets = normalise_actions(best.actions[: cfg.gp_points], ds.metadata.get("action_low", -1.0),
-                                    ds.metadata.get("action_high", 1.0))
+        targets = normalise_actions(best.actions[: cfg.gp_points], *action_bounds(ds))
     if cfg.gp_standardize:
         mean, std = state_statistics(ds)
     else:

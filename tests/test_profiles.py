@@ -1,0 +1,78 @@
+"""The named profiles: each one's settings pinned, the library defaults equal to `recommended`, and the
+command line resolving profile < single option."""
+
+import dataclasses
+
+import pytest
+
+from gpdp.agents.diffusion_ql import DQLConfig
+from gpdp.agents.gpdp import GPDPConfig
+from gpdp.cli import build_parser, evaluation_settings, train_config
+from gpdp.errors import GPDPError
+from gpdp.profiles import PROFILES, check_profile, config_for, profile_values
+
+PINNED = {
+    "paper": {"beta_min": 0.1, "gp_signal_variance": "fit", "gp_targets": "altered", "gp_standardize": False,
+              "guide_last_step": True, "clip_guided_mean": False, "guidance_variance": "beta",
+              "sampler_variance": "beta", "episode_seeds": "protocol"},
+    "authors": {"beta_min": 1.0, "gp_signal_variance": "4", "gp_targets": "dataset", "gp_standardize": False,
+                "guide_last_step": False, "clip_guided_mean": True, "guidance_variance": "beta",
+                "sampler_variance": "beta", "episode_seeds": "authors"},
+}
+
+
+@pytest.mark.parametrize("name", sorted(PINNED))
+def test_profile_settings_are_pinned(name):
+    assert profile_values(name) == PINNED[name]
+
+
+def test_every_setting_cites_its_source_and_profiles_name_the_same_settings():
+    keys = set(PROFILES["paper"])
+    for name, table in PROFILES.items():
+        assert set(table) == keys, name
+        for key, (_, source) in table.items():
+            assert len(source) > 10, (name, key)
+    with pytest.raises(GPDPError, match="unknown profile"):
+        check_profile("fastest")
+
+
+@pytest.mark.parametrize("cls", [GPDPConfig, DQLConfig])
+def test_library_defaults_are_the_recommended_profile(cls):
+    rec = profile_values("recommended")
+    for f in dataclasses.fields(cls):
+        if f.name in rec:
+            assert f.default == rec[f.name], f.name
+    assert config_for(cls, "recommended") == cls()
+
+
+def test_training_defects_stay_off_in_every_profile():
+    for name in PROFILES:
+        cfg = config_for(GPDPConfig, name)
+        assert cfg.terminal_mask and cfg.target_network, name
+
+
+def test_cli_profile_then_single_option_overrides_that_setting():
+    p = build_parser()
+    args = p.parse_args(["train", "gpdp", "--dataset", "x.npz", "--profile", "authors", "--gp-targets", "altered"])
+    cfg = train_config(args)
+    assert cfg.beta_min == 1.0 and cfg.gp_signal_variance == "4" and cfg.clip_guided_mean
+    assert cfg.gp_targets == "altered"  # the single option wins over the profile
+    args = p.parse_args(["train", "dql", "--dataset", "x.npz", "--profile", "authors"])
+    assert train_config(args) == DQLConfig(beta_min=1.0, sampler_variance="beta")
+    # a refit keeps the trained networks: only the guidance settings of the profile apply
+    args = p.parse_args(["train", "gpdp", "--dataset", "x.npz", "--refit-guidance", "--profile", "authors"])
+    over = train_config(args)
+    assert "beta_min" not in over and over["gp_signal_variance"] == "4" and over["gp_targets"] == "dataset"
+
+
+def test_cli_evaluate_profile_sampling_and_overrides():
+    p = build_parser()
+    opts, ev = evaluation_settings(p.parse_args(["evaluate", "--policy", "gpdp:run"]))
+    assert opts == {} and ev == {"episode_seeds": "protocol"}  # a checkpoint samples as it was configured
+    opts, ev = evaluation_settings(p.parse_args(["evaluate", "--policy", "gpdp:run", "--profile", "authors",
+                                                 "--guide-last-step", "true"]))
+    assert opts["clip_guided_mean"] and opts["guide_last_step"] and ev == {"episode_seeds": "authors"}
+    opts, _ = evaluation_settings(p.parse_args(["evaluate", "--policy", "dql:run", "--profile", "paper"]))
+    assert opts == {"sampler_variance": "beta"}
+    with pytest.raises(GPDPError, match="gpdp:PATH policies only"):
+        evaluation_settings(p.parse_args(["evaluate", "--policy", "sac-d:Walker2d-v5", "--guide-last-step", "1"]))
