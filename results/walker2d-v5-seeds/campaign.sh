@@ -4,8 +4,11 @@
 # parameters kept every 50k updates for the learning curves. Each run resumes from its last checkpoint, so
 # rerunning this script continues where it was stopped (`bash results/walker2d-v5-seeds/campaign.sh`).
 # Settings are those of `gpdp reproduce --preset hours` (same dataset path, dispatch, checkpoint and log sizes).
+# GPDP_SRC=DIR trains with the package in DIR/src (a git worktree of a fixed commit), so that editing this
+# checkout while the campaign runs cannot change the code of the runs that start later.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+if [ -n "${GPDP_SRC:-}" ]; then export PYTHONPATH="$GPDP_SRC/src"; fi
 DS=results/walker2d-v5-hours/dataset.npz
 RUNS=results/walker2d-v5-hours/runs
 train() {  # agent seed steps dispatch [extra options]

@@ -46,9 +46,7 @@ def _add_shift_options(p: argparse.ArgumentParser) -> None:
 
 
 def _shift_from_args(args):
-    from gpdp.envs import ActuatorFailureConfig
-
-    from gpdp.envs import default_failed_joints
+    from gpdp.envs import ActuatorFailureConfig, default_failed_joints
 
     joints = tuple(args.shift_joints) if args.shift_joints else default_failed_joints(args.env)
     return ActuatorFailureConfig(joints=joints, first_step=args.shift_start,
