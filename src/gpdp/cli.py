@@ -263,7 +263,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", default="Walker2d-v5", help="Gymnasium environment id")
     p.add_argument("--behaviour", default=None,
                    help="SAC behaviour agent: checkpoint folder (default: the agent shipped for --env)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: results/<env>-<preset>)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default: runs/reproduce/<env>-<preset>, which git ignores; the committed "
+                        "results/ folders are written with an explicit --out)")
     p.add_argument("--force", action="store_true", help="delete --out and redo every step")
     p.add_argument("--evaluate-only", action="store_true",
                    help="train nothing: evaluate and report the runs that have finished (and their snapshots)")
@@ -496,7 +498,7 @@ def cmd_reproduce(args) -> int:
     from gpdp.reproduce import preset_from_args, reproduce
 
     preset = preset_from_args(args.preset, args.seeds)
-    out = args.out or Path("results") / f"{args.env.lower()}-{preset.name}"
+    out = args.out or Path("runs") / "reproduce" / f"{args.env.lower()}-{preset.name}"
     res = reproduce(preset, out, env_id=args.env, behaviour=args.behaviour, force=args.force,
                     progress=False if args.quiet else None, profile=args.profile, evaluate_only=args.evaluate_only)
     print(f"wrote {res['table']} and {res['results']}")

@@ -1,0 +1,82 @@
+"""Does training several seeds in one vmapped update cost less than separate runs? (the guidance-fidelity issue)
+
+The same jitted chunk of GPDP (or Diffusion-QL) updates, batch 256 per seed, as `make_chunk_fn` builds it for
+one seed, and with `jax.vmap` over K independent states (each with its own initialisation and batch keys):
+K seeds' updates in one dispatch. Timed interleaved in one process (so machine drift hits every variant
+alike), medians over `--rounds` chunks after compilation. Reported: seed-updates per second, i.e. K x
+updates / wall time, against K = 1. Run with nothing else on the machine.
+
+    python benchmarks/vmap_seeds.py --seeds 1,2,3 --rounds 15
+    python benchmarks/vmap_seeds.py --agent dql --updates 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from gpdp.agents.gpdp import GPDP, GPDPConfig
+from gpdp.bench import _random_data
+from gpdp.training import SCAN_UNROLL, sample_batch
+
+
+def vmapped_chunk(update, batch_size: int, num_updates: int):
+    """jit(states (K, ...), data, root_keys (K, 2), start) -> states: K runs advanced by num_updates each."""
+
+    def one(state, data, root_key, start):
+        def body(st, step):
+            key = jax.random.fold_in(root_key, step)
+            k_batch, k_update = jax.random.split(key)
+            st, metrics = update(st, sample_batch(data, k_batch, batch_size), k_update)
+            return st, metrics
+
+        return jax.lax.scan(body, state, start + jnp.arange(num_updates, dtype=jnp.uint32),
+                            unroll=min(SCAN_UNROLL, num_updates))
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None, 0, None)), donate_argnums=(0,))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--agent", choices=("gpdp", "dql"), default="gpdp")
+    p.add_argument("--seeds", default="1,2,3", help="numbers of seeds per update to compare")
+    p.add_argument("--rounds", type=int, default=15)
+    p.add_argument("--updates", type=int, default=None, help="updates per chunk (default: 100 gpdp, 20 dql)")
+    args = p.parse_args()
+    if args.agent == "dql":
+        from gpdp.agents.diffusion_ql import DQL, DQLConfig
+
+        agent = DQL(DQLConfig(), 17, 6)
+    else:
+        agent = GPDP(GPDPConfig(), 17, 6)
+    updates = args.updates or (20 if args.agent == "dql" else 100)
+    data = _random_data(100_000)
+    runs = {}
+    for k in (int(x) for x in args.seeds.split(",")):
+        chunk = vmapped_chunk(agent.update, 256, updates)
+        states = jax.vmap(agent.init)(jax.random.split(jax.random.PRNGKey(0), k))
+        keys = jax.random.split(jax.random.PRNGKey(1), k)
+        states, _ = chunk(states, data, keys, jnp.uint32(0))
+        jax.block_until_ready(states)
+        runs[k] = {"chunk": chunk, "states": states, "keys": keys, "times": []}
+    for r in range(args.rounds):
+        for run in runs.values():
+            t0 = time.perf_counter()
+            run["states"], _ = run["chunk"](run["states"], data, run["keys"], jnp.uint32((r + 1) * updates))
+            jax.block_until_ready(run["states"])
+            run["times"].append(time.perf_counter() - t0)
+    base = None
+    print(f"{args.agent}: batch 256 per seed, {updates} updates per chunk, {args.rounds} rounds, medians")
+    for k, run in runs.items():
+        rate = k * updates / statistics.median(run["times"])
+        base = base or rate / k
+        print(f"K = {k}: {rate:7.1f} seed-updates/s  ({rate / k:6.1f} updates/s per seed; "
+              f"{rate / base:4.2f}x one seed's rate)")
+
+
+if __name__ == "__main__":
+    main()
