@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 
+from gpdp.errors import GPDPError
 from gpdp.report import aggregate, bootstrap_ci, claims, probability_of_improvement, table1_markdown
 
 
@@ -59,3 +60,28 @@ def test_reproduce_end_to_end_tiny(tiny_sac_dir, tmp_path):
     mtime = (out / "evals" / "gpdp-seed0.json").stat().st_mtime
     reproduce(p, out, behaviour=str(tiny_sac_dir), progress=False, log=lambda *_: None)  # everything reused
     assert (out / "evals" / "gpdp-seed0.json").stat().st_mtime == mtime
+    # more seeds than the plan had: accepted; --evaluate-only reports the finished runs and trains nothing
+    from dataclasses import replace
+
+    logs = []
+    reproduce(replace(p, seeds=(0, 1, 2)), out, behaviour=str(tiny_sac_dir), progress=False, log=logs.append,
+              evaluate_only=True)
+    assert not (out / "runs" / "gpdp-seed2").exists()
+    assert any("gpdp-seed2 has not finished training" in line for line in logs)
+    assert len(json.loads((out / "results.json").read_text())["records"]["GPDP"]) == 2
+    with pytest.raises(GPDPError, match="another plan"):  # another scale is another plan
+        reproduce(replace(p, gpdp_steps=200), out, behaviour=str(tiny_sac_dir), progress=False,
+                  log=lambda *_: None)
+
+
+def test_curves_table_and_figure(tmp_path):
+    from gpdp.report import curves_markdown, plot_curves
+
+    pts = [{"algorithm": a, "training_seed": s, "updates": u,
+            "conditions": {"normal": {"average": 100.0 * u / 50_000 + s}, "shifted": {"average": 10.0 * s}}}
+           for a in ("GPDP", "D-QL") for s in (1, 2) for u in (50_000, 100_000)]
+    md = curves_markdown(pts)
+    assert md.splitlines()[0] == "| algorithm | seed | 50k | 100k |"
+    assert "| GPDP | 2 | 102 / 20 | 202 / 20 |" in md
+    plot_curves(pts, tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 1000
