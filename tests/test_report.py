@@ -85,3 +85,13 @@ def test_curves_table_and_figure(tmp_path):
     assert "| GPDP | 2 | 102 / 20 | 202 / 20 |" in md
     plot_curves(pts, tmp_path / "c.png")
     assert (tmp_path / "c.png").stat().st_size > 1000
+
+
+def test_recovery_table_splits_the_shifted_episode_at_the_failure_window():
+    from gpdp.report import recovery_markdown
+
+    walk = [4.0] * 301 + [1.0] * 99 + [4.0] * 600  # recovers
+    fall = [4.0] * 301 + [1.0] * 99 + [0.0] * 600  # stays down
+    recs = {"A": [{"conditions": {"shifted": {"episodes": [{"rewards": walk}, {"rewards": fall}]}}}]}
+    row = recovery_markdown(recs).splitlines()[2]
+    assert row == "| A | 1204 | 99 | 1200 | 2400 | 1/2 |"

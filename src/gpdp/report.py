@@ -253,3 +253,22 @@ def plot_curves(points: list[dict], path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def recovery_markdown(records: dict[str, list[dict]], shift: ActuatorFailureConfig | None = None) -> str:
+    """Shifted condition, per algorithm (mean over training seeds and episodes): the return before, during and
+    after the failure window, and how many episodes earn at least half their pre-failure rate afterwards."""
+    shift = shift or ActuatorFailureConfig()
+    a, b = shift.first_step, shift.first_step + shift.num_steps
+    lines = [f"| algorithm | before (t < {a}) | during ({a} <= t < {b}) | after (t >= {b}) | after, best episode "
+             "| episodes walking again |", "|---|---:|---:|---:|---:|---:|"]
+    for algo, recs in records.items():
+        eps = [e for r in recs for e in r["conditions"]["shifted"]["episodes"]]
+        pre = np.array([np.sum(e["rewards"][:a]) for e in eps])
+        during = np.array([np.sum(e["rewards"][a:b]) for e in eps])
+        post = np.array([np.sum(e["rewards"][b:]) for e in eps])
+        rate = pre / a
+        again = int(np.sum(post / max(1, len(eps[0]["rewards"]) - b) >= 0.5 * rate))
+        lines.append(f"| {algo} | {pre.mean():.0f} | {during.mean():.0f} | {post.mean():.0f} | {post.max():.0f} | "
+                     f"{again}/{len(eps)} |")
+    return "\n".join(lines)

@@ -207,6 +207,7 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
         plot_return_distributions,
         plot_shifted_rewards,
         poi_markdown,
+        recovery_markdown,
         table1_markdown,
     )
 
@@ -230,7 +231,9 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
           poi_markdown(run_avgs), "", "Claims of the paper at this scale:", ""]
     for c in checked:
         md.append(f"- {'HOLDS' if c['holds'] else 'DOES NOT HOLD'}: {c['claim']} ({c['detail']})")
-    md.append("")
+    md += ["", "Recovery under the shift (return per phase of the shifted episodes, all seeds and episodes; "
+           "'walking again': at least half the pre-failure reward rate after the failure):", "",
+           recovery_markdown(records), ""]
     if curves:
         from gpdp.report import curves_markdown, plot_curves
 
