@@ -235,3 +235,33 @@ def test_snapshots_survive_resume_and_load_as_agents(tmp_path):
     snap = tmp_path / "a" / "snapshots" / "step-0000100"
     refit_guidance(snap, ds, TINY)
     GPDPPolicy.load(snap).act(np.zeros((2, 17), np.float32))
+
+
+@pytest.mark.parametrize("noise", ["beta", "posterior"])
+def test_policy_last_step_follows_its_own_covariance(trained, noise):
+    """A GP that predicts the constant action c with (nearly) zero variance everywhere: with the default sampler
+    the final action is the denoiser's output, not c (the last step adds no noise, so eq. 6 gives it no
+    guidance); with --guide-last-step it is c, which is what made the shipped GPDP act as its GP."""
+    from dataclasses import replace
+
+    from gpdp.agents.gpdp import GPDP, Guidance
+    from gpdp.checkpoint import load_params
+
+    _, out, _, _ = trained
+    params, meta = load_params(out, "agent", kind="gpdp")
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(20, 17))
+    c = np.linspace(-0.5, 0.5, 6)
+    gp = ExactGP.from_hyperparameters(x, np.tile(c, (20, 1)), GPHyperparameters(1e-6, 1.0, np.asarray(1e4)))
+    guidance = Guidance(gp, np.zeros(17), np.ones(17), "altered", 0, 0.0, 0.0)
+    obs = rng.normal(size=(8, 17)).astype(np.float32)
+    acts = {}
+    for last in (False, True):
+        cfg = replace(GPDPConfig.from_dict(meta["config"]), guide_last_step=last, sampler_variance=noise)
+        pol = GPDPPolicy(GPDP(cfg, 17, 6), params, guidance, -np.ones(6), np.ones(6), seed=0)
+        assert float(pol.gp_posterior(obs)[1].max()) < 1e-4
+        acts[last] = pol.act(obs)
+    np.testing.assert_allclose(acts[True], np.broadcast_to(c, (8, 6)), atol=1e-4)
+    assert np.abs(acts[False] - c).max() > 1e-2
+    # what the default returns is the unguided last step applied to a guided a^1: the denoiser's mean
+    assert not np.allclose(acts[False], acts[True], atol=1e-3)
