@@ -47,7 +47,7 @@ PRESETS = {
 
 def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour: str | None = None,
               force: bool = False, progress: bool | None = None, log=print, profile: str = "recommended",
-              evaluate_only: bool = False) -> dict:
+              evaluate_only: bool = False, curves: bool = True) -> dict:
     """`evaluate_only`: train nothing; evaluate and report the runs that have finished (the seeds still
     training elsewhere, e.g. by a campaign script, are left out of the table and named in the log)."""
     from gpdp.agents.diffusion_ql import DQLConfig, DQLPolicy, train_dql
@@ -56,7 +56,7 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     from gpdp.data import OfflineDataset
     from gpdp.evaluate import evaluate
     from gpdp.policies import resolve_sac_path
-    from gpdp.profiles import config_for, evaluation_options
+    from gpdp.profiles import config_for, evaluation_options, sampler_options
     from gpdp.sac import SACPolicy
 
     try:
@@ -126,14 +126,17 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     evals.mkdir(exist_ok=True)
     policies = {"SAC-S": [(None, lambda s: SACPolicy.load(sac_dir, deterministic=False, seed=s))],
                 "SAC-D": [(None, lambda s: SACPolicy.load(sac_dir, deterministic=True, seed=s))]}
+    # the profile's sampling settings apply to every diffusion policy, as `gpdp evaluate --profile` does
+    gpdp_sampling = sampler_options(profile, GPDPConfig)
+    dql_sampling = sampler_options(profile, DQLConfig)
     for seed in finished["gpdp"]:
         g = runs / f"gpdp-seed{seed}"
-        policies.setdefault("GPDP", []).append((seed, lambda s, g=g: GPDPPolicy.load(g, seed=s)))
+        policies.setdefault("GPDP", []).append((seed, lambda s, g=g: GPDPPolicy.load(g, seed=s, **gpdp_sampling)))
         policies.setdefault("Diffusion (no guidance)", []).append(
-            (seed, lambda s, g=g: GPDPPolicy.load(g, guidance=False, seed=s)))
+            (seed, lambda s, g=g: GPDPPolicy.load(g, guidance=False, seed=s, **gpdp_sampling)))
     for seed in finished["dql"]:
         q = runs / f"dql-seed{seed}"
-        policies.setdefault("D-QL", []).append((seed, lambda s, q=q: DQLPolicy.load(q, seed=s)))
+        policies.setdefault("D-QL", []).append((seed, lambda s, q=q: DQLPolicy.load(q, seed=s, **dql_sampling)))
     records: dict[str, list[dict]] = {}
     for algo, items in policies.items():
         for seed, make in items:
@@ -153,11 +156,22 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
             records.setdefault(algo, []).append(rec)
 
     # 3b. learning curves from the runs' snapshots (every 50k updates), each evaluated with the protocol
-    curves = learning_curves(runs, ds, env_id, preset.episodes, episode_seeds, evals / "curves", progress, log)
+    points = learning_curves(runs, ds, env_id, preset.episodes, episode_seeds, evals / "curves", progress,
+                             log) if curves else []
+
+    # a profile's training settings act only on agents trained with it: name any the agents here lack
+    notes = []
+    for name, cls in (("gpdp", GPDPConfig), ("dql", DQLConfig)):
+        for seed in finished[name]:
+            trained = cls.from_dict(json.loads((runs / f"{name}-seed{seed}" / "agent.json").read_text())["config"])
+            wanted = config_for(cls, profile)
+            if trained.beta_min != wanted.beta_min:
+                notes.append(f"{name} seed {seed} was trained with beta_min {trained.beta_min}, not the profile's "
+                             f"{wanted.beta_min}: only the profile's guidance, sampling and evaluation settings apply")
 
     # 4. report
     log("[4/4] writing the table, statistics and figures")
-    summary = write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, curves)
+    summary = write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, points, notes)
     return summary
 
 
@@ -200,7 +214,8 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
 
 
 def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_id: str, elapsed: float,
-                 profile: str = "recommended", curves: list[dict] | None = None) -> dict:
+                 profile: str = "recommended", curves: list[dict] | None = None,
+                 notes: list[str] | None = None) -> dict:
     from gpdp.report import (
         aggregate,
         claims,
@@ -224,6 +239,7 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
           f"{preset.description}.", "", f"Scale: {scale}.", "",
           f"Machine: {prov['machine']['cpus']} CPUs ({prov['machine']['processor']}); commit {prov['git_commit']}; "
           f"wall time {elapsed / 60:.1f} min (this call; reused steps not counted).", "",
+          *[f"Note: {n}." for n in (notes or [])], *([""] if notes else []),
           "Cells: ours [95 % bootstrap CI of the average] (paper). Average = mean over training seeds of the "
           "per-seed 10-episode average; maximum = mean over seeds of the per-seed maximum. The SAC rows are "
           "one behaviour agent, so their interval is over evaluation episodes.", "",
