@@ -31,6 +31,9 @@ GP_FITS = {
     "sp4": {"gp_signal_variance": "4", "sampler_variance": "beta"},
     "sp4-post": {"gp_signal_variance": "4", "sampler_variance": "posterior"},
     "post": {"gp_signal_variance": "fit", "sampler_variance": "posterior"},
+    # what session 2's fit did (sigma_p^2 fitted, candidates with beta_i): "as-trained" for a run whose own
+    # guidance file has since been refitted (--as-trained-fit fit-beta)
+    "fit-beta": {"gp_signal_variance": "fit", "sampler_variance": "beta"},
     # eq. 9 on raw states, sigma_p fitted, altered targets
     "paper": {"gp_signal_variance": "fit", "gp_standardize": False, "sampler_variance": "beta"},
     "authors": {"gp_signal_variance": "4", "gp_standardize": False, "gp_targets": "dataset",
@@ -65,7 +68,15 @@ def variants() -> dict[str, tuple[str | None, dict]]:
     return v
 
 
-def guidance_dir(run: Path, name: str | None, dataset: OfflineDataset | None, out: Path) -> Path:
+CORE = ("beta/unguided", "beta/guide-last-step", "beta/last-unguided", "beta/last-unguided+sp4",
+        "posterior/unguided", "posterior/guide-last-step", "posterior/last-unguided",
+        "posterior/last-unguided+sp4+post-targets")
+
+
+def guidance_dir(run: Path, name: str | None, dataset: OfflineDataset | None, out: Path,
+                 as_trained: str | None = None) -> Path:
+    if name == "as-trained" and as_trained:
+        name = as_trained
     if name in (None, "as-trained"):
         return run
     d = out / "guidance" / name
@@ -105,18 +116,22 @@ def main() -> None:
     p.add_argument("--dataset", default=None, help="the dataset it was trained on (for the GP refits)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--only", default=None, help="comma-separated variant names")
+    p.add_argument("--only", default=None, help="comma-separated variant names, or 'core' for the main rows")
+    p.add_argument("--as-trained-fit", default=None, choices=tuple(k for k in GP_FITS if k != "as-trained"),
+                   help="refit this GP in place of the run's own guidance file where a row says as-trained")
     a = p.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     ds = OfflineDataset.load(a.dataset) if a.dataset else None
-    chosen = a.only.split(",") if a.only else list(variants())
+    chosen = list(CORE) if a.only == "core" else a.only.split(",") if a.only else list(variants())
     for name in chosen:
         gp, opts = variants()[name]
         f = a.out / (name.replace("/", "__") + ".json")
         if f.exists():
             continue
         t0 = time.perf_counter()
-        src = guidance_dir(a.run, gp, ds, a.out)
+        src = guidance_dir(a.run, gp, ds, a.out, a.as_trained_fit)
+        if gp == "as-trained" and a.as_trained_fit:
+            gp = a.as_trained_fit
         pol = GPDPPolicy.load(src, guidance=gp is not None, seed=0, **{**BASE, **opts})
         conds = {c: evaluate(pol, "Walker2d-v5", c, a.episodes, seed=0, progress=False) for c in ("normal", "shifted")}
         rec = {"kind": "gpdp-sampler-ablation", "run": str(a.run), "variant": name, "gp_fit": gp,

@@ -4,7 +4,8 @@ The same jitted chunk of GPDP (or Diffusion-QL) updates, batch 256 per seed, as 
 one seed, and with `jax.vmap` over K independent states (each with its own initialisation and batch keys):
 K seeds' updates in one dispatch. Timed interleaved in one process (so machine drift hits every variant
 alike), medians over `--rounds` chunks after compilation. Reported: seed-updates per second, i.e. K x
-updates / wall time, against K = 1. Run with nothing else on the machine.
+updates / wall time, against the plain (not vmapped) single-seed chunk the trainer runs. Run with nothing else on
+the machine.
 
     python benchmarks/vmap_seeds.py --seeds 1,2,3 --rounds 15
     python benchmarks/vmap_seeds.py --agent dql --updates 20
@@ -21,7 +22,7 @@ import jax.numpy as jnp
 
 from gpdp.agents.gpdp import GPDP, GPDPConfig
 from gpdp.bench import _random_data
-from gpdp.training import SCAN_UNROLL, sample_batch
+from gpdp.training import SCAN_UNROLL, make_chunk_fn, sample_batch
 
 
 def vmapped_chunk(update, batch_size: int, num_updates: int):
@@ -56,26 +57,31 @@ def main() -> None:
     updates = args.updates or (20 if args.agent == "dql" else 100)
     data = _random_data(100_000)
     runs = {}
+    plain = make_chunk_fn(agent.update, 256, updates)
+    state, _ = plain(agent.init(jax.random.PRNGKey(0)), data, jax.random.PRNGKey(1), jnp.uint32(0))
+    jax.block_until_ready(state)
+    runs["plain"] = {"chunk": lambda st, d, k, t: plain(st, d, k, t), "states": state,
+                     "keys": jax.random.PRNGKey(1), "times": [], "k": 1}
     for k in (int(x) for x in args.seeds.split(",")):
         chunk = vmapped_chunk(agent.update, 256, updates)
         states = jax.vmap(agent.init)(jax.random.split(jax.random.PRNGKey(0), k))
         keys = jax.random.split(jax.random.PRNGKey(1), k)
         states, _ = chunk(states, data, keys, jnp.uint32(0))
         jax.block_until_ready(states)
-        runs[k] = {"chunk": chunk, "states": states, "keys": keys, "times": []}
+        runs[k] = {"chunk": chunk, "states": states, "keys": keys, "times": [], "k": k}
     for r in range(args.rounds):
         for run in runs.values():
             t0 = time.perf_counter()
             run["states"], _ = run["chunk"](run["states"], data, run["keys"], jnp.uint32((r + 1) * updates))
             jax.block_until_ready(run["states"])
             run["times"].append(time.perf_counter() - t0)
-    base = None
     print(f"{args.agent}: batch 256 per seed, {updates} updates per chunk, {args.rounds} rounds, medians")
-    for k, run in runs.items():
+    base = updates / statistics.median(runs["plain"]["times"])
+    for name, run in runs.items():
+        k = run["k"]
         rate = k * updates / statistics.median(run["times"])
-        base = base or rate / k
-        print(f"K = {k}: {rate:7.1f} seed-updates/s  ({rate / k:6.1f} updates/s per seed; "
-              f"{rate / base:4.2f}x one seed's rate)")
+        label = "one seed, not vmapped (the trainer)" if name == "plain" else f"K = {k} seeds vmapped"
+        print(f"{label:36s} {rate:7.1f} seed-updates/s ({rate / k:6.1f} per seed; {rate / base:4.2f}x the trainer)")
 
 
 if __name__ == "__main__":
