@@ -25,23 +25,23 @@ from gpdp.data import OfflineDataset
 from gpdp.evaluate import evaluate
 
 # GP fits: name -> guidance options (refitted on the trained networks); "as-trained" is the run's own file
-# (sampler_variance here is the sampler that draws eq. 11's candidates; "as-trained" drew them with beta_i)
+# (gp_candidate_variance: the noise of eq. 11's candidates; "as-trained" drew them with beta_i)
 GP_FITS = {
     "as-trained": None,
-    "sp4": {"gp_signal_variance": "4", "sampler_variance": "beta"},
-    "sp4-post": {"gp_signal_variance": "4", "sampler_variance": "posterior"},
-    "post": {"gp_signal_variance": "fit", "sampler_variance": "posterior"},
+    "sp4": {"gp_signal_variance": "4", "gp_candidate_variance": "beta"},
+    "sp4-post": {"gp_signal_variance": "4", "gp_candidate_variance": "posterior"},
+    "post": {"gp_signal_variance": "fit", "gp_candidate_variance": "posterior"},
     # what session 2's fit did (sigma_p^2 fitted, candidates with beta_i): "as-trained" for a run whose own
     # guidance file has since been refitted (--as-trained-fit fit-beta)
-    "fit-beta": {"gp_signal_variance": "fit", "sampler_variance": "beta"},
+    "fit-beta": {"gp_signal_variance": "fit", "gp_candidate_variance": "beta"},
     # eq. 9 on raw states, sigma_p fitted, altered targets
-    "paper": {"gp_signal_variance": "fit", "gp_standardize": False, "sampler_variance": "beta"},
+    "paper": {"gp_signal_variance": "fit", "gp_standardize": False, "gp_candidate_variance": "beta"},
     "authors": {"gp_signal_variance": "4", "gp_standardize": False, "gp_targets": "dataset",
-                "sampler_variance": "beta"},
+                "gp_candidate_variance": "beta"},
 }
 
 # variant -> (gp fit, sampler options); sampler options not named keep GPDPConfig's field defaults below
-BASE = {"guide_last_step": False, "clip_guided_mean": False, "guidance_variance": "step", "sampler_variance": "beta"}
+BASE = {"guide_last_step": False, "clip_guided_mean": False, "guidance_variance": "step", "gp_candidate_variance": "beta"}
 
 
 def variants() -> dict[str, tuple[str | None, dict]]:
@@ -59,18 +59,20 @@ def variants() -> dict[str, tuple[str | None, dict]]:
         v[f"{noise}/paper-gp+last-unguided"] = ("paper", n)
         v[f"{noise}/authors-gp+authors-sampler"] = ("authors", {**n, "clip_guided_mean": True,
                                                                 "guidance_variance": "beta"})
-        if noise == "posterior":  # eq. 11's candidates drawn with the posterior sampler too
-            v[f"{noise}/last-unguided+post-targets"] = ("post", n)
-            v[f"{noise}/last-unguided+sp4+post-targets"] = ("sp4-post", n)
+        # eq. 11's candidates drawn with the posterior sampler
+        v[f"{noise}/last-unguided+post-targets"] = ("post", n)
+        v[f"{noise}/last-unguided+sp4+post-targets"] = ("sp4-post", n)
         if noise == "posterior":  # which variance weighs the guidance when the noise is the posterior one
             v[f"{noise}/last-unguided+beta-weight"] = ("as-trained", {**n, "guidance_variance": "beta"})
             v[f"{noise}/last-unguided+sp4+beta-weight"] = ("sp4", {**n, "guidance_variance": "beta"})
     return v
 
 
-CORE = ("beta/unguided", "beta/guide-last-step", "beta/last-unguided", "beta/last-unguided+sp4",
-        "posterior/unguided", "posterior/guide-last-step", "posterior/last-unguided",
-        "posterior/last-unguided+sp4+post-targets")
+# the rows measured on every training seed: the unguided policies, the old sampler, and the full factorial of
+# the three choices that decide the recommended profile (noise x sigma_p^2 fit/4 x candidates' sampler)
+CORE = tuple(f"{noise}/{row}" for noise in ("beta", "posterior")
+             for row in ("unguided", "guide-last-step", "last-unguided", "last-unguided+sp4",
+                         "last-unguided+post-targets", "last-unguided+sp4+post-targets"))
 
 
 def guidance_dir(run: Path, name: str | None, dataset: OfflineDataset | None, out: Path,

@@ -12,10 +12,12 @@ from gpdp.errors import GPDPError
 from gpdp.profiles import PROFILES, check_profile, config_for, profile_values
 
 PINNED = {
-    "paper": {"beta_min": 0.1, "gp_signal_variance": "fit", "gp_targets": "altered", "gp_standardize": False,
+    "paper": {"beta_min": 0.1, "gp_signal_variance": "fit", "gp_targets": "altered", "gp_candidate_variance": "beta",
+              "gp_standardize": False,
               "guide_last_step": True, "clip_guided_mean": False, "guidance_variance": "beta",
               "sampler_variance": "beta", "episode_seeds": "protocol"},
-    "authors": {"beta_min": 1.0, "gp_signal_variance": "4", "gp_targets": "dataset", "gp_standardize": False,
+    "authors": {"beta_min": 1.0, "gp_signal_variance": "4", "gp_targets": "dataset", "gp_candidate_variance": "beta",
+                "gp_standardize": False,
                 "guide_last_step": False, "clip_guided_mean": True, "guidance_variance": "beta",
                 "sampler_variance": "beta", "episode_seeds": "authors"},
 }

@@ -14,7 +14,8 @@ beside `--profile` overrides that one setting. The name is recorded in checkpoin
 
 Settings by where they act:
   training:        beta_min
-  guidance fit:    gp_signal_variance, gp_targets, gp_standardize       (refit with `--refit-guidance`)
+  guidance fit:    gp_signal_variance, gp_targets, gp_candidate_variance, gp_standardize
+                   (refit with `--refit-guidance`)
   sampling:        guide_last_step, clip_guided_mean, guidance_variance, sampler_variance
   evaluation:      episode_seeds
 """
@@ -27,13 +28,14 @@ from typing import Any
 from gpdp.errors import GPDPError
 
 EVALUATION_SETTINGS = ("episode_seeds",)
-GP_FIT_SETTINGS = ("gp_signal_variance", "gp_targets", "gp_standardize")
+GP_FIT_SETTINGS = ("gp_signal_variance", "gp_targets", "gp_candidate_variance", "gp_standardize")
 
 PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
     "paper": {
         "beta_min": (0.1, "paper sec. 4: VP-SDE with beta_min = 0.1, beta_max = 10, N = 5"),
         "gp_signal_variance": ("fit", "paper eq. 10: omega = {sigma_n, sigma_p, l} minimise the NLL"),
         "gp_targets": ("altered", "paper eq. 11: argmax-Q of M unguided samples (altered observations)"),
+        "gp_candidate_variance": ("beta", "paper eqs. 3 and 11: the candidates come from the policy, beta_i noise"),
         "gp_standardize": (False, "paper eq. 9: the SE kernel on the states themselves; no scaling is named"),
         "guide_last_step": (True, "paper eqs. 3 and 6: Sigma_theta = beta_i I in every step's guided mean"),
         "clip_guided_mean": (False, "paper eqs. 2-6: no clipping inside the reverse chain is named"),
@@ -46,6 +48,8 @@ PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
         "gp_signal_variance": ("4", "authors' code: sigma_p fixed at 2, not fitted (PROTOCOL.md sec. 5)"),
         "gp_targets": ("dataset", "authors' code: the relabelling call is commented out, so the GP regresses "
                                   "the best episode's raw actions (PROTOCOL.md sec. 5)"),
+        "gp_candidate_variance": ("beta", "authors' code: its only sampler uses beta_i (the relabelling that would "
+                                          "use it is commented out)"),
         "gp_standardize": (False, "authors' code: the GP's inputs are the raw states (PROTOCOL.md sec. 5)"),
         "guide_last_step": (False, "authors' code: Sigma_dp = 0 on the noise-free last step (PROTOCOL.md sec. 3)"),
         "clip_guided_mean": (True, "authors' code: clips the GP mean and each guided mean to [-1, 1]"),
@@ -57,7 +61,9 @@ PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
         "beta_min": (0.1, "the paper's schedule (sec. 4); every agent we trained uses it"),
         "gp_signal_variance": ("4", "ablation.md: the fitted sigma_p^2 (0.43) lies below most beta_i, so eq. 15's "
                                     "fall-back fails; fixed at the authors' 4: 3968.9 vs 3331.7 normal (beta noise)"),
-        "gp_targets": ("altered", "paper eq. 11 (candidates drawn with the policy's own sampler)"),
+        "gp_targets": ("altered", "paper eq. 11"),
+        "gp_candidate_variance": ("beta", "ablation-seeds.md: diverse beta_i candidates give the argmax-Q more to "
+                                          "choose from: 4241 / 1590 vs 3706 / 1361 (posterior), 2 seeds"),
         "gp_standardize": (True, "Walker2d's state dimensions differ in scale by 100x and eq. 9 has one "
                                  "lengthscale; on raw states the guided policy falls (ablation.md, paper-gp rows)"),
         "guide_last_step": (False, "eq. 6 with the last step's own covariance, zero: guiding it with beta_1 pulls "
@@ -65,8 +71,8 @@ PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
         "clip_guided_mean": (False, "ablation.md: per-step clipping did not help (3770.4 vs 3331.7 with the fitted "
                                     "GP, 3652.4 vs 3968.9 with sigma_p^2 = 4)"),
         "guidance_variance": ("step", "eq. 6: Sigma_theta is the covariance of the Gaussian the step samples"),
-        "sampler_variance": ("posterior", "ablation.md: DDPM's posterior variance (Ho et al. 2020, the Diffusion-QL "
-                                          "code) instead of beta_i: 4216.8 vs 3968.9 normal at N = 5"),
+        "sampler_variance": ("posterior", "ablation-seeds.md: DDPM's posterior variance (Ho et al. 2020, the "
+                                          "Diffusion-QL code) instead of beta_i at N = 5: 4241 / 1590 vs 4004 / 1608"),
         "episode_seeds": ("protocol", "one reset seed per episode, so ten episodes are ten rollouts"),
     },
 }

@@ -60,6 +60,9 @@ class GPDPConfig(DiffusionAgentConfig):
     """M, unguided samples per GP state for the altered observations (eq. 11)."""
     gp_targets: str = "altered"
     """GP targets: altered (argmax-Q samples, the paper) or dataset (raw best-episode actions, the public code)."""
+    gp_candidate_variance: str = "beta"
+    """Noise of the unguided samples that eq. 11 picks the argmax-Q action from: beta (beta_i, eq. 3: diverse
+    candidates) or posterior (the smaller DDPM posterior variance)."""
     gp_ard: bool = False
     """One lengthscale per state dimension instead of one shared lengthscale."""
     gp_standardize: bool = True
@@ -85,6 +88,8 @@ class GPDPConfig(DiffusionAgentConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        if self.gp_candidate_variance not in ("beta", "posterior"):
+            raise GPDPError(f"unknown gp candidate variance {self.gp_candidate_variance!r}; choose beta or posterior")
         if self.guidance_variance not in GUIDANCE_VARIANCES:
             raise GPDPError(f"unknown guidance variance {self.guidance_variance!r}; choose one of "
                             f"{', '.join(GUIDANCE_VARIANCES)}")
@@ -114,7 +119,7 @@ class GPDPConfig(DiffusionAgentConfig):
 
 # Options that act only after training (the GP fit and the guided sampler): a run may be resumed with others.
 GUIDANCE_FIELDS = ("gp_points", "num_action_samples", "gp_targets", "gp_ard", "gp_standardize", "gp_max_iter",
-                   "guidance_mode", "gp_signal_variance", "guide_last_step", "clip_guided_mean", "guidance_variance",
+                   "guidance_mode", "gp_signal_variance", "gp_candidate_variance", "guide_last_step", "clip_guided_mean", "guidance_variance",
                    "sampler_variance")
 # The options that only change how a trained agent samples (no refit needed): evaluation may override them.
 SAMPLER_FIELDS = ("guidance_mode", "guide_last_step", "clip_guided_mean", "guidance_variance", "sampler_variance")
@@ -200,11 +205,9 @@ class GPDP:
         return new, {"eps_loss": eps_loss, "v_loss": v_loss, "q_loss": q_loss, "q_mean": q.mean(),
                      "v_mean": v.mean()}
 
-    def sample_unguided(self, noise_params, obs, key):
-        """The plain diffusion policy, with the sampler it acts with (config.sampler_variance): eq. 11 draws
-        its candidates from the policy itself."""
-        return sample(self.eps_fn(noise_params), self.schedule, obs, key, self.action_dim,
-                      variance=self.config.sampler_variance)
+    def sample_unguided(self, noise_params, obs, key, variance: str = "beta"):
+        """The plain diffusion policy (eq. 3) with the given per-step noise (`step_variances`)."""
+        return sample(self.eps_fn(noise_params), self.schedule, obs, key, self.action_dim, variance=variance)
 
     def q_min(self, q_params, obs, actions):
         return self.q_net.apply({"params": q_params}, obs, actions).min(axis=0)
@@ -279,7 +282,7 @@ def altered_actions(agent: GPDP, params: dict, states: np.ndarray, num_samples: 
     def pick(noise_params, q_params, obs, key):
         n = obs.shape[0]
         rep = jnp.repeat(obs, num_samples, axis=0)
-        acts = agent.sample_unguided(noise_params, rep, key)
+        acts = agent.sample_unguided(noise_params, rep, key, agent.config.gp_candidate_variance)
         q = agent.q_min(q_params, rep, acts).reshape(n, num_samples)
         best = jnp.argmax(q, axis=1)
         return acts.reshape(n, num_samples, -1)[jnp.arange(n), best]
