@@ -41,7 +41,7 @@ GP_FITS = {
 }
 
 # variant -> (gp fit, sampler options); sampler options not named keep GPDPConfig's field defaults below
-BASE = {"guide_last_step": False, "clip_guided_mean": False, "guidance_variance": "step", "gp_candidate_variance": "beta"}
+BASE = {"guide_last_step": False, "clip_guided_mean": False, "guidance_variance": "step", "sampler_variance": "beta"}
 
 
 def variants() -> dict[str, tuple[str | None, dict]]:

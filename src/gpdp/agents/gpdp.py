@@ -119,8 +119,8 @@ class GPDPConfig(DiffusionAgentConfig):
 
 # Options that act only after training (the GP fit and the guided sampler): a run may be resumed with others.
 GUIDANCE_FIELDS = ("gp_points", "num_action_samples", "gp_targets", "gp_ard", "gp_standardize", "gp_max_iter",
-                   "guidance_mode", "gp_signal_variance", "gp_candidate_variance", "guide_last_step", "clip_guided_mean", "guidance_variance",
-                   "sampler_variance")
+                   "guidance_mode", "gp_signal_variance", "gp_candidate_variance", "guide_last_step",
+                   "clip_guided_mean", "guidance_variance", "sampler_variance")
 # The options that only change how a trained agent samples (no refit needed): evaluation may override them.
 SAMPLER_FIELDS = ("guidance_mode", "guide_last_step", "clip_guided_mean", "guidance_variance", "sampler_variance")
 
