@@ -265,3 +265,28 @@ def test_policy_last_step_follows_its_own_covariance(trained, noise):
     assert np.abs(acts[False] - c).max() > 1e-2
     # what the default returns is the unguided last step applied to a guided a^1: the denoiser's mean
     assert not np.allclose(acts[False], acts[True], atol=1e-3)
+
+
+def test_authors_training_defects_only_behind_their_flags():
+    """--terminal-mask false drops the (1 - terminated) mask; --target-network false regresses V on the online
+    critic. With the defaults both matter; with the flags the update ignores terminations / the target critic."""
+    from dataclasses import replace
+
+    batch = _batch()
+    flip = batch._replace(terminations=1.0 - batch.terminations)
+
+    def run(cfg, b, perturb_target=False):
+        agent = GPDP(cfg, 5, 3)
+        s = agent.init(jax.random.PRNGKey(0))
+        if perturb_target:
+            s = s.replace(target_q=jax.tree_util.tree_map(lambda x: x + 0.1, s.target_q))
+        new, _ = jax.jit(agent.update)(s, b, jax.random.PRNGKey(1))
+        return jax.tree_util.tree_leaves(new.q), jax.tree_util.tree_leaves(new.v)
+
+    same = lambda a, b: all(np.allclose(x, y, atol=1e-7) for x, y in zip(a, b, strict=True))
+    assert not same(run(TINY, batch)[0], run(TINY, flip)[0])  # the mask matters by default
+    no_mask = replace(TINY, terminal_mask=False)
+    assert same(run(no_mask, batch)[0], run(no_mask, flip)[0])
+    assert not same(run(TINY, batch)[1], run(TINY, batch, perturb_target=True)[1])  # V reads the target critic
+    online = replace(TINY, target_network=False)
+    assert same(run(online, batch)[1], run(online, batch, perturb_target=True)[1])
