@@ -98,9 +98,10 @@ def _bool_arg(text: str) -> bool:
 
 def _add_sampler_variance(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sampler-variance", choices=("beta", "posterior"), default=None,
-                   help="gpdp/diffusion/dql policies: noise added per reverse step: beta (Sigma_theta = beta_i, "
-                        "the paper and protocol) or posterior (DDPM's posterior variance, as the Diffusion-QL "
-                        "code samples); an evaluation-time ablation, the trained networks are the same")
+                   help="gpdp/diffusion/dql policies: noise added per reverse step: posterior (DDPM's posterior "
+                        "variance, as the Diffusion-QL code samples; the recommended profile) or beta (Sigma_theta "
+                        "= beta_i, the paper's eq. 3); sampling only, the trained networks are the same (default: "
+                        "the checkpoint's)")
 
 
 def _sampler_variance_option(args) -> dict:
