@@ -89,6 +89,7 @@ def guidance_dir(run: Path, name: str | None, dataset: OfflineDataset | None, ou
         for f in ("agent.json", "agent.msgpack", "config.json"):
             if (run / f).exists():
                 shutil.copy(run / f, d / f)
+        # eq. 11's candidates keyed by 0 for every run and fit, so that rows differ only by their options
         refit_guidance(d, dataset, GP_FITS[name], seed=0)
     return d
 

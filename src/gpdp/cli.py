@@ -229,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train_options(q, default_out="runs/gpdp")
     q.add_argument("--refit-guidance", action="store_true",
                    help="only refit the GP guidance of a finished run in --out (e.g. with other --gp-* options or "
-                        "--profile); the networks are kept")
+                        "--profile); the networks are kept, eq. 11's candidates are drawn with the run's own seed")
     _add_profile(q, "recommended")
     add_config_options(q, GPDPConfig, title="GPDP hyper-parameters", profile_fields=_profile_fields())
     try:
@@ -473,7 +473,7 @@ def cmd_train(args) -> int:
         from gpdp.agents.gpdp import refit_guidance, train_gpdp
 
         if args.refit_guidance:
-            res = refit_guidance(args.out, ds, train_config(args), seed=args.seed, profile=args.profile)
+            res = refit_guidance(args.out, ds, train_config(args), seed=None, profile=args.profile)
         else:
             res = train_gpdp(train_config(args), ds, args.out, **common)
     else:

@@ -200,7 +200,7 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
                     continue
                 if algo == "GPDP" and not (snap / "guidance.npz").exists():
                     log(f"[3/4] fitting the guidance of {snap}")
-                    refit_guidance(snap, dataset, {}, seed=int(seed))
+                    refit_guidance(snap, dataset, {})  # the run's own seed, as at the end of training
                 log(f"[3/4] evaluating {algo} of {run.name} at {step} updates")
                 pol = make()
                 rec = {"algorithm": algo, "run": run.name, "training_seed": int(seed), "updates": step,

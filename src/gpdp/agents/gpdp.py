@@ -352,13 +352,15 @@ def train_gpdp(config: GPDPConfig, dataset: OfflineDataset, out: str | Path, ste
     return {k: v for k, v in res.items() if k != "state"} | {"guidance": guidance.summary()}
 
 
-def refit_guidance(out: str | Path, dataset: OfflineDataset, overrides: dict | GPDPConfig, seed: int = 0,
+def refit_guidance(out: str | Path, dataset: OfflineDataset, overrides: dict | GPDPConfig, seed: int | None = None,
                    profile: str | None = None) -> dict:
     """Refit the GP guidance of a finished run with other guidance options; the networks are unchanged.
 
-    `overrides`: GPDPConfig fields to change (guidance and sampling ones), or a whole GPDPConfig."""
+    `overrides`: GPDPConfig fields to change (guidance and sampling ones), or a whole GPDPConfig. `seed` keys
+    eq. 11's random candidates; None uses the run's training seed, as the fit at the end of training does."""
     out = Path(out)
     params, meta = load_params(out, "agent", kind=KIND)
+    seed = int(meta.get("seed") or 0) if seed is None else seed
     trained = GPDPConfig.from_dict(meta["config"])
     config = overrides if isinstance(overrides, GPDPConfig) else replace(trained, **overrides)
     net_fields = ("num_diffusion_steps", "schedule", "beta_min", "beta_max", "hidden", "activation", "time_embed_dim",
