@@ -63,7 +63,7 @@ PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
                                     "fall-back fails; fixed at the authors' 4: 3968.9 vs 3331.7 normal (beta noise)"),
         "gp_targets": ("altered", "paper eq. 11"),
         "gp_candidate_variance": ("beta", "ablation-seeds.md: diverse beta_i candidates give the argmax-Q more to "
-                                          "choose from: 4241 / 1590 vs 3706 / 1361 (posterior), 2 seeds"),
+                                          "choose from: 4207 / 1522 vs 3870 / 1368 (posterior), 3 seeds"),
         "gp_standardize": (True, "Walker2d's state dimensions differ in scale by 100x and eq. 9 has one "
                                  "lengthscale; on raw states the guided policy falls (ablation.md, paper-gp rows)"),
         "guide_last_step": (False, "eq. 6 with the last step's own covariance, zero: guiding it with beta_1 pulls "
@@ -72,7 +72,7 @@ PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
                                     "GP, 3652.4 vs 3968.9 with sigma_p^2 = 4)"),
         "guidance_variance": ("step", "eq. 6: Sigma_theta is the covariance of the Gaussian the step samples"),
         "sampler_variance": ("posterior", "ablation-seeds.md: DDPM's posterior variance (Ho et al. 2020, the "
-                                          "Diffusion-QL code) instead of beta_i at N = 5: 4241 / 1590 vs 4004 / 1608"),
+                                          "Diffusion-QL code) instead of beta_i at N = 5: 4207 / 1522 vs 4066 / 1554"),
         "episode_seeds": ("protocol", "one reset seed per episode, so ten episodes are ten rollouts"),
     },
 }
