@@ -290,3 +290,15 @@ def test_authors_training_defects_only_behind_their_flags():
     assert not same(run(TINY, batch)[1], run(TINY, batch, perturb_target=True)[1])  # V reads the target critic
     online = replace(TINY, target_network=False)
     assert same(run(online, batch)[1], run(online, batch, perturb_target=True)[1])
+
+
+def test_guidance_file_keeps_how_it_was_fitted(tmp_path, trained):
+    _, out, _, _ = trained
+    g = Guidance.load(out / "guidance.npz")
+    assert (g.signal_variance_source, g.standardized, g.candidate_variance) == ("4", True, "beta")
+    assert g.gp.hyper.signal_variance == 4.0
+    g.signal_variance_source, g.standardized, g.candidate_variance = "fit", False, "posterior"
+    g.save(tmp_path / "g.npz")
+    back = Guidance.load(tmp_path / "g.npz")
+    assert (back.signal_variance_source, back.standardized, back.candidate_variance) == ("fit", False, "posterior")
+    assert back.summary()["candidate_variance"] == "posterior"

@@ -287,7 +287,8 @@ def describe_checkpoint(directory: str | os.PathLike) -> str:
             lines.append(f"[{name}] guidance: {g.get('points')} points, targets {g.get('targets')}, signal variance "
                          f"{sp2:.4g} ({'fitted' if source == 'fit' else 'fixed at ' + source}), lengthscale "
                          f"{g.get('lengthscale')}, noise variance {g.get('noise_variance'):.3g}, standardised inputs "
-                         f"{g.get('standardized_inputs', True)}")
+                         f"{g.get('standardized_inputs', True)}, eq. 11 candidates with "
+                         f"{g.get('candidate_variance', 'beta')} noise")
         lines.append(f"params-hash: {params_hash(params)}" if name in ("policy", "agent")
                      else f"params-hash[{name}]: {params_hash(params)}")
     return "\n".join(lines)

@@ -339,7 +339,8 @@ def _warn_if_guidance_differs(policy, profile: str | None, spec: str) -> None:
 
     want = profile_values(profile)
     have = {"gp_signal_variance": summary.get("signal_variance_source", "fit"), "gp_targets": summary.get("targets"),
-            "gp_standardize": summary.get("standardized_inputs", True)}
+            "gp_standardize": summary.get("standardized_inputs", True),
+            "gp_candidate_variance": summary.get("candidate_variance", "beta")}
     diff = {k: (have[k], want[k]) for k in have if str(have[k]) != str(want[k])}
     if diff:
         print(f"gpdp: note: the guidance of {spec} was fitted with {', '.join(f'{k}={v[0]}' for k, v in diff.items())}"

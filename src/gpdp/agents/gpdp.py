@@ -230,6 +230,7 @@ class Guidance:
     fit_seconds: float
     signal_variance_source: str = "fit"  # "fit" or the fixed value as given
     standardized: bool = True
+    candidate_variance: str = "beta"  # the noise of eq. 11's candidates (files before it was an option: beta)
 
     def save(self, path: Path) -> None:
         hp = self.gp.hyper
@@ -240,7 +241,8 @@ class Guidance:
                   "targets": np.frombuffer(self.targets.encode(), np.uint8),
                   "fit_seconds": np.asarray(self.fit_seconds),
                   "signal_variance_source": np.frombuffer(self.signal_variance_source.encode(), np.uint8),
-                  "standardized": np.asarray(self.standardized)}
+                  "standardized": np.asarray(self.standardized),
+                  "candidate_variance": np.frombuffer(self.candidate_variance.encode(), np.uint8)}
         atomic_write(path, lambda f: np.savez(f, **arrays))
 
     @classmethod
@@ -252,9 +254,10 @@ class Guidance:
                 gp = ExactGP.from_hyperparameters(z["x"], z["y"], hp)
                 source = z["signal_variance_source"].tobytes().decode() if "signal_variance_source" in z else "fit"
                 standardized = bool(z["standardized"]) if "standardized" in z else bool(np.any(z["state_std"] != 1))
+                candidates = z["candidate_variance"].tobytes().decode() if "candidate_variance" in z else "beta"
                 return cls(gp, z["state_mean"], z["state_std"], z["targets"].tobytes().decode(),
                            int(z["episode_index"]), float(z["episode_return"]), float(z["fit_seconds"]), source,
-                           standardized)
+                           standardized, candidates)
         except FileNotFoundError:
             raise CheckpointError(f"guidance file not found: {path} (was the run finished?)") from None
         except (KeyError, ValueError, OSError) as exc:
@@ -263,6 +266,7 @@ class Guidance:
     def summary(self) -> dict:
         return {"points": int(len(self.gp.x)), "targets": self.targets, "signal_variance_source":
                 self.signal_variance_source, "standardized_inputs": self.standardized,
+                "candidate_variance": self.candidate_variance,
                 "episode_index": self.episode_index,
                 "episode_return": self.episode_return, "nll": self.gp.nll, "jitter": self.gp.jitter,
                 "fit_seconds": round(self.fit_seconds, 2), **self.gp.hyper.to_dict()}
@@ -306,7 +310,7 @@ def fit_guidance(agent: GPDP, params: dict, ds: OfflineDataset, key) -> Guidance
     gp = ExactGP.fit((states - mean) / std, targets, ard=cfg.gp_ard, max_iter=cfg.gp_max_iter,
                      signal_variance=cfg.fixed_signal_variance)
     return Guidance(gp, mean, std, cfg.gp_targets, best.index, best.total_return, time.perf_counter() - t0,
-                    cfg.gp_signal_variance, cfg.gp_standardize)
+                    cfg.gp_signal_variance, cfg.gp_standardize, cfg.gp_candidate_variance)
 
 
 # ---------------------------------------------------------------------------------------------------
