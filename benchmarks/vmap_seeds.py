@@ -22,23 +22,13 @@ import jax.numpy as jnp
 
 from gpdp.agents.gpdp import GPDP, GPDPConfig
 from gpdp.bench import _random_data
-from gpdp.training import SCAN_UNROLL, make_chunk_fn, sample_batch
+from gpdp.training import chunk_fn, make_chunk_fn
 
 
 def vmapped_chunk(update, batch_size: int, num_updates: int):
     """jit(states (K, ...), data, root_keys (K, 2), start) -> states: K runs advanced by num_updates each."""
-
-    def one(state, data, root_key, start):
-        def body(st, step):
-            key = jax.random.fold_in(root_key, step)
-            k_batch, k_update = jax.random.split(key)
-            st, metrics = update(st, sample_batch(data, k_batch, batch_size), k_update)
-            return st, metrics
-
-        return jax.lax.scan(body, state, start + jnp.arange(num_updates, dtype=jnp.uint32),
-                            unroll=min(SCAN_UNROLL, num_updates))
-
-    return jax.jit(jax.vmap(one, in_axes=(0, None, 0, None)), donate_argnums=(0,))
+    return jax.jit(jax.vmap(chunk_fn(update, batch_size, num_updates), in_axes=(0, None, 0, None)),
+                   donate_argnums=(0,))
 
 
 def main() -> None:

@@ -113,6 +113,11 @@ SCAN_UNROLL = 2
 
 def make_chunk_fn(update: Callable, batch_size: int, num_updates: int):
     """jit(state, data, root_key, start_step) -> (state, stacked metrics (num_updates, ...))."""
+    return jax.jit(chunk_fn(update, batch_size, num_updates), donate_argnums=(0,))
+
+
+def chunk_fn(update: Callable, batch_size: int, num_updates: int):
+    """The unjitted chunk of `make_chunk_fn` (benchmarks vmap it over seeds)."""
 
     def chunk(state, data, root_key, start):
         def body(st, step):
@@ -124,7 +129,7 @@ def make_chunk_fn(update: Callable, batch_size: int, num_updates: int):
         return jax.lax.scan(body, state, start + jnp.arange(num_updates, dtype=jnp.uint32),
                             unroll=min(SCAN_UNROLL, num_updates))
 
-    return jax.jit(chunk, donate_argnums=(0,))
+    return chunk
 
 
 def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_state, update: Callable,
