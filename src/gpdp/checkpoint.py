@@ -291,7 +291,32 @@ def describe_checkpoint(directory: str | os.PathLike) -> str:
                          f"{g.get('candidate_variance', 'beta')} noise")
         lines.append(f"params-hash: {params_hash(params)}" if name in ("policy", "agent")
                      else f"params-hash[{name}]: {params_hash(params)}")
+    shipped = directory / "shipped.json"
+    if shipped.exists():
+        lines += _describe_shipped(read_json(shipped, "shipped-agent record"))
     return "\n".join(lines)
+
+
+def _describe_shipped(rec: dict) -> list[str]:
+    """The provenance lines of an agent shipped with the package (its `shipped.json`)."""
+    lines = [f"shipped as: {rec.get('name')}  from run: {rec.get('source_run')} ({rec.get('why_this_run')})",
+             f"trained by: {rec.get('trained_by')}; {rec.get('updates')} updates, training seed "
+             f"{rec.get('training_seed')}"]
+    if rec.get("guidance_by"):
+        lines.append(f"guidance by: {rec['guidance_by']}")
+    lines.append(f"dataset: hash {rec.get('dataset_hash')}, {rec.get('dataset_recipe')}")
+    ev = rec.get("evaluation") or {}
+    if ev:
+        lines.append(f"committed evaluation ({rec.get('evaluation_record')}, {rec.get('evaluation_episode_seeds')} "
+                     f"episode seeds): normal {ev['normal']['average']:.1f} avg / {ev['normal']['maximum']:.1f} max, "
+                     f"shifted {ev['shifted']['average']:.1f} / {ev['shifted']['maximum']:.1f}")
+    seeds = rec.get("all_training_seeds")
+    if seeds:
+        avgs = seeds["averages"]
+        lines.append(f"all training seeds of that run ({seeds['preset']}, seeds {seeds['seeds']}): normal averages "
+                     f"{avgs['normal']}, shifted {avgs['shifted']}")
+    lines.append(f"shipped from commit: {rec.get('shipped_from_commit')}")
+    return lines
 
 
 def _effective_config(meta: dict) -> dict:

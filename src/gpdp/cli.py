@@ -252,12 +252,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     # reproduce ----------------------------------------------------------------------------------------
     p = sub.add_parser("reproduce", help="the paper's comparison end to end: dataset, agents, Table 1, figures",
-                       description="From the shipped SAC agent: generate the dataset, train GPDP and Diffusion-QL "
-                       "for each seed, evaluate every algorithm under both conditions, and write table.md, "
-                       "results.json and figures. Finished steps are reused; an interrupted run resumes.")
-    p.add_argument("--preset", default="quick", choices=("quick", "hours", "paper"),
-                   help="quick: ~10 min smoke scale; hours: 1e6 dataset, 300k GPDP/150k D-QL updates; "
-                        "paper: full protocol")
+                       description="By default (--preset shipped) evaluate the GPDP, Diffusion-QL and SAC agents "
+                       "shipped with the package under both conditions. The training presets start from the shipped "
+                       "SAC agent: generate the dataset, train GPDP and Diffusion-QL for each seed, evaluate every "
+                       "algorithm under both conditions. Both write table.md, results.json and figures. Finished "
+                       "steps are reused; an interrupted run resumes.")
+    p.add_argument("--preset", default="shipped", choices=("shipped", "quick", "hours", "paper"),
+                   help="shipped (default): evaluate the trained agents shipped with the package, ~2 min, trains "
+                        "nothing; quick: ~10 min smoke-scale training; hours: 1e6 dataset, 300k GPDP/150k D-QL "
+                        "updates; paper: full protocol (2e6 updates)")
     p.add_argument("--seeds", type=_int_list, default=None, metavar="S,S",
                    help="training seeds (default: the preset's)")
     _add_profile(p, "recommended")
@@ -291,7 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     # info ---------------------------------------------------------------------------------------------
     p = sub.add_parser("info", help="summarise a checkpoint folder, with a hash of all its parameters")
-    p.add_argument("checkpoint", type=Path, help="checkpoint folder (a run folder or a shipped agent)")
+    p.add_argument("checkpoint", help="checkpoint folder, or a shipped agent as KIND:ENV (gpdp:Walker2d-v5, "
+                   "dql:Walker2d-v5, sac-d:Walker2d-v5)")
 
     return parser
 
@@ -500,6 +504,10 @@ def cmd_reproduce(args) -> int:
     from gpdp.reproduce import preset_from_args, reproduce
 
     preset = preset_from_args(args.preset, args.seeds)
+    if preset.shipped:
+        from gpdp.render import ensure_headless_gl
+
+        ensure_headless_gl()  # the shipped preset renders a GIF: pick the GL back-end before mujoco is imported
     out = args.out or Path("runs") / "reproduce" / f"{args.env.lower()}-{preset.name}"
     res = reproduce(preset, out, env_id=args.env, behaviour=args.behaviour, force=args.force,
                     progress=False if args.quiet else None, profile=args.profile, evaluate_only=args.evaluate_only)
@@ -526,8 +534,13 @@ def cmd_render(args) -> int:
 
 def cmd_info(args) -> int:
     from gpdp.checkpoint import describe_checkpoint
+    from gpdp.policies import KINDS, resolve_agent_path
 
-    print(describe_checkpoint(args.checkpoint))
+    target = Path(args.checkpoint)
+    kind, sep, name = args.checkpoint.partition(":")
+    if not target.exists() and sep and kind in KINDS and kind != "random":
+        target = resolve_agent_path(kind, name)
+    print(describe_checkpoint(target))
     return 0
 
 

@@ -1,7 +1,10 @@
 """Policy specs for the CLI: `random`, `sac-s:PATH`, `sac-d:PATH`, `gpdp:PATH`, `diffusion:PATH`, `dql:PATH`.
 
-For SAC, PATH may also be an environment id (`sac-d:Walker2d-v5`): that names the agent shipped with
-the package for that environment. Any other PATH is a checkpoint folder.
+PATH is a checkpoint folder, or an environment id that names an agent shipped with the package for that
+environment (`sac-d:Walker2d-v5`, `gpdp:Walker2d-v5`, ...): the SAC behaviour agent (`sac-s`, `sac-d`), the
+trained GPDP agent with its guidance (`gpdp`; `diffusion` is the same networks without guidance) and the
+trained Diffusion-QL agent (`dql`). A folder that exists wins over a shipped agent of the same name.
+Each shipped folder holds a `shipped.json` naming the run, command, commit and dataset it came from.
 """
 
 from __future__ import annotations
@@ -14,21 +17,41 @@ from gpdp.errors import GPDPError
 KINDS = ("random", "sac-s", "sac-d", "gpdp", "diffusion", "dql")
 
 
-def shipped_agent_dir(env_id: str) -> Path | None:
-    """Folder of the SAC agent shipped for `env_id`, or None if there is none."""
-    root = resources.files("gpdp") / "assets" / env_id / "sac"
-    path = Path(str(root))
-    return path if (path / "policy.json").exists() else None
+# policy kind -> (folder under assets/<env_id>/, the checkpoint header that marks a complete agent)
+SHIPPED = {"sac-s": ("sac", "policy.json"), "sac-d": ("sac", "policy.json"), "gpdp": ("gpdp", "agent.json"),
+           "diffusion": ("gpdp", "agent.json"), "dql": ("dql", "agent.json")}
 
 
-def resolve_sac_path(path: str) -> Path:
+def shipped_agent_dir(env_id: str, kind: str = "sac-d") -> Path | None:
+    """Folder of the agent of `kind` shipped for `env_id`, or None if there is none."""
+    folder, header = SHIPPED[kind]
+    if not env_id or "/" in env_id or "\\" in env_id:
+        return None
+    path = Path(str(resources.files("gpdp") / "assets" / env_id / folder))
+    return path if (path / header).exists() else None
+
+
+def shipped_env_ids(kind: str) -> list[str]:
+    """Environments with a shipped agent of `kind`."""
+    root = Path(str(resources.files("gpdp") / "assets"))
+    return sorted(d.name for d in root.iterdir() if d.is_dir() and shipped_agent_dir(d.name, kind) is not None)
+
+
+def resolve_agent_path(kind: str, path: str) -> Path:
+    """The checkpoint folder PATH names for a policy of `kind`: an existing folder, or a shipped agent."""
     p = Path(path)
     if p.exists():
         return p
-    shipped = shipped_agent_dir(path)
+    shipped = shipped_agent_dir(path, kind)
     if shipped is not None:
         return shipped
-    raise GPDPError(f"no SAC checkpoint at {path!r} and no shipped agent for an environment of that name")
+    names = ", ".join(f"{kind}:{e}" for e in shipped_env_ids(kind)) or "none"
+    raise GPDPError(f"no checkpoint folder at {path!r} and no shipped {kind} agent for an environment of that "
+                    f"name (shipped: {names})")
+
+
+def resolve_sac_path(path: str) -> Path:
+    return resolve_agent_path("sac-d", path)
 
 
 def parse_spec(spec: str) -> tuple[str, str | None]:
@@ -62,11 +85,12 @@ def load_policy(spec: str, env_id: str, seed: int = 0, guidance: bool = True, **
     elif kind in ("gpdp", "diffusion"):
         from gpdp.agents.gpdp import GPDPPolicy
 
-        policy = GPDPPolicy.load(path, guidance=guidance and kind == "gpdp", seed=seed, **options)
+        policy = GPDPPolicy.load(resolve_agent_path(kind, path), guidance=guidance and kind == "gpdp", seed=seed,
+                                 **options)
     else:  # dql
         from gpdp.agents.diffusion_ql import DQLPolicy
 
-        policy = DQLPolicy.load(path, seed=seed, **options)
+        policy = DQLPolicy.load(resolve_agent_path(kind, path), seed=seed, **options)
     if policy.obs_dim != es.obs_dim or policy.action_dim != es.action_dim:
         raise GPDPError(f"{spec} was trained for observations of dim {policy.obs_dim} and actions of dim "
                         f"{policy.action_dim}, but {env_id} has {es.obs_dim} and {es.action_dim}")

@@ -1,5 +1,9 @@
 """`gpdp reproduce`: from the shipped SAC agent to the paper's Table 1, figures and statistics.
 
+The `shipped` preset (the default) trains nothing: it evaluates the GPDP, Diffusion-QL and SAC agents shipped
+with the package (`gpdp info gpdp:Walker2d-v5` says where they came from) with the same protocol, writes the
+same report and a GIF of GPDP under the failure. The training presets run these steps:
+
 Steps, each skipped when its output exists (so an interrupted reproduce resumes; `--force` redoes all):
   1. dataset: the medium-expert recipe from the shipped agent;
   2. for every seed: train GPDP (+ fit guidance) and Diffusion-QL, resuming partial runs;
@@ -31,9 +35,14 @@ class Preset:
     episodes: int = 10
     gp_points: int = 1000
     hidden: tuple[int, ...] = (256, 256, 256)
+    shipped: bool = False  # evaluate the agents shipped with the package instead of training
+    gif_steps: int = 0  # render the first this many steps of GPDP's first shifted episode (0: no GIF)
 
 
 PRESETS = {
+    "shipped": Preset("shipped", "the trained agents shipped with the package, evaluated under both conditions "
+                      "(about 2 minutes on 2 CPU cores; trains nothing: the training presets do)",
+                      dataset_size=0, gpdp_steps=0, dql_steps=0, seeds=(0,), shipped=True, gif_steps=520),
     "quick": Preset("quick", "smoke-scale demonstration (about 10 minutes on 2 CPU cores); its numbers say the "
                     "pipeline works, not how the algorithms compare", dataset_size=100_000, gpdp_steps=10_000,
                     dql_steps=2_000, seeds=(0, 1)),
@@ -64,10 +73,16 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     except ImportError:
         raise GPDPError("reproduce draws figures with matplotlib: pip install 'gpdp[plots]'") from None
     out = Path(out)
+    if preset.shipped and behaviour is not None:
+        raise GPDPError("the shipped preset evaluates the shipped agents; --behaviour is for the training presets")
+    if preset.shipped:
+        _shipped_dirs(env_id)  # fail before touching --out when there is nothing to evaluate
     if force and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    if preset.shipped:
+        return reproduce_shipped(preset, out, env_id, t_start, progress, log, profile)
     behaviour = behaviour or env_id
     sac_dir = resolve_sac_path(behaviour)
     plan_file = out / "plan.json"
@@ -175,6 +190,104 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     return summary
 
 
+def _shipped_dirs(env_id: str) -> dict[str, Path]:
+    from gpdp.policies import shipped_agent_dir, shipped_env_ids
+
+    dirs = {kind: shipped_agent_dir(env_id, kind) for kind in ("sac-d", "gpdp", "dql")}
+    missing = [k for k, d in dirs.items() if d is None]
+    if missing:
+        have = ", ".join(shipped_env_ids("gpdp")) or "none"
+        raise GPDPError(f"no {' / '.join(missing)} agent is shipped for {env_id} (the shipped preset exists for: "
+                        f"{have}); train one with --preset quick|hours|paper")
+    return dirs
+
+
+def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, progress: bool | None, log,
+                      profile: str) -> dict:
+    """Evaluate the shipped agents with the protocol and write the report (the `shipped` preset)."""
+    from gpdp.agents.diffusion_ql import DQLConfig, DQLPolicy
+    from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy
+    from gpdp.checkpoint import read_json
+    from gpdp.evaluate import evaluate
+    from gpdp.profiles import evaluation_options, sampler_options
+    from gpdp.sac import SACPolicy
+
+    dirs = _shipped_dirs(env_id)
+    plan_file = out / "plan.json"
+    plan = {"preset": asdict(preset), "env_id": env_id, "profile": profile,
+            "agents": {k: read_json(d / "shipped.json", "shipped-agent record")["params_hash"]
+                       for k, d in dirs.items() if k != "sac-d"}}
+    if plan_file.exists() and read_json(plan_file, "plan") != json.loads(json.dumps(plan)):
+        raise GPDPError(f"{out} holds a reproduce run with another plan (preset, profile or shipped agents); "
+                        "use another --out or --force")
+    atomic_write_json(plan_file, plan)
+    shipped = {k: read_json(d / "shipped.json", "shipped-agent record") for k, d in dirs.items() if k != "sac-d"}
+    episode_seeds = evaluation_options(profile)["episode_seeds"]
+    gpdp_sampling = sampler_options(profile, GPDPConfig)
+    dql_sampling = sampler_options(profile, DQLConfig)
+    g, q, sac = dirs["gpdp"], dirs["dql"], dirs["sac-d"]
+    g_seed, q_seed = shipped["gpdp"]["training_seed"], shipped["dql"]["training_seed"]
+    policies = {"SAC-S": (None, lambda s: SACPolicy.load(sac, deterministic=False, seed=s)),
+                "SAC-D": (None, lambda s: SACPolicy.load(sac, deterministic=True, seed=s)),
+                "GPDP": (g_seed, lambda s: GPDPPolicy.load(g, seed=s, **gpdp_sampling)),
+                "Diffusion (no guidance)": (g_seed, lambda s: GPDPPolicy.load(g, guidance=False, seed=s,
+                                                                              **gpdp_sampling)),
+                "D-QL": (q_seed, lambda s: DQLPolicy.load(q, seed=s, **dql_sampling))}
+    evals = out / "evals"
+    evals.mkdir(exist_ok=True)
+    records: dict[str, list[dict]] = {}
+    for i, (algo, (seed, make)) in enumerate(policies.items(), 1):
+        f = evals / f"{algo.split(' ')[0].lower()}.json"
+        if f.exists():
+            rec = read_json(f, "evaluation record")
+        else:
+            log(f"[{i}/{len(policies)}] evaluating the shipped {algo} under both conditions")
+            pol = make(0)
+            rec = {"algorithm": algo, "training_seed": seed,
+                   "sampler": pol.sampler_settings() if hasattr(pol, "sampler_settings") else None,
+                   "conditions": {c: evaluate(pol, env_id, c, preset.episodes, seed=0, progress=progress,
+                                              episode_seeds=episode_seeds) for c in ("normal", "shifted")}}
+            atomic_write_json(f, rec)
+        records[algo] = [rec]
+
+    notes = []
+    if profile != shipped["gpdp"].get("guidance_profile", "recommended"):
+        notes.append(f"the shipped GPDP guidance was fitted with the recommended profile; only the `{profile}` "
+                     "profile's sampling and evaluation settings apply here (refit a copy with "
+                     "`gpdp train gpdp --refit-guidance --profile ...` for its GP settings)")
+    gif = out / "gpdp-shifted.gif"
+    if preset.gif_steps and not gif.exists():
+        from gpdp.render import render_episode
+
+        log(f"rendering GPDP's first shifted episode ({preset.gif_steps} steps) -> {gif}")
+        try:
+            render_episode(GPDPPolicy.load(g, seed=0, **gpdp_sampling), env_id, "shifted", 0, gif,
+                           max_steps=preset.gif_steps, every=4, width=256, height=192, progress=progress)
+        except GPDPError as exc:  # no GL back-end or no video extra: the table does not depend on the GIF
+            notes.append(f"no GIF: {exc}")
+            log(f"warning: no GIF ({exc})")
+
+    def origin(rec: dict, label: str) -> str:
+        seeds = rec.get("all_training_seeds") or {}
+        spread = ""
+        if seeds:
+            spread = (f"; that run's training seeds {seeds['seeds']} average {seeds['averages']['normal']} normal "
+                      f"and {seeds['averages']['shifted']} shifted")
+        return (f"{label} `{rec['name']}` is training seed {rec['training_seed']} of `{rec['source_run']}` "
+                f"({rec['updates']} updates on the 1e6-transition dataset {rec['dataset_hash'][:8]}..., "
+                f"trained by {rec['trained_by']}{spread})")
+
+    scale = ("the agents shipped with the package, not trained here: " + "; ".join(
+        [origin(shipped["gpdp"], "GPDP (and Diffusion: its networks without guidance)"),
+         origin(shipped["dql"], "D-QL"), "SAC-S / SAC-D are the shipped behaviour agent"]) +
+        f". {preset.episodes} evaluation episodes per condition, profile `{profile}`. One training seed per "
+        "algorithm, so the intervals below are over evaluation episodes, not training seeds; the multi-seed "
+        "comparison is in results/walker2d-v5-hours/table.md")
+    log("writing the table and figures")
+    return write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, None, notes,
+                        scale=scale)
+
+
 def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_seeds: str, cache: Path,
                     progress: bool | None, log=print) -> list[dict]:
     """Evaluate every `runs/*/snapshots/step-N/`: GPDP guided (its guidance refitted on that snapshot with the
@@ -215,7 +328,7 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
 
 def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_id: str, elapsed: float,
                  profile: str = "recommended", curves: list[dict] | None = None,
-                 notes: list[str] | None = None) -> dict:
+                 notes: list[str] | None = None, scale: str | None = None) -> dict:
     from gpdp.report import (
         aggregate,
         claims,
@@ -228,11 +341,25 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
 
     agg = {a: {c: aggregate([r["conditions"][c] for r in recs]) for c in ("normal", "shifted")}
            for a, recs in records.items()}
-    run_avgs = {a: {c: [r["conditions"][c]["average"] for r in recs] for c in ("normal", "shifted")}
-                for a, recs in records.items()}
+    one_run = all(len(recs) == 1 for a, recs in records.items())
+    if one_run:  # one training run per algorithm: P(X > Y) over evaluation episodes, labelled as such
+        run_avgs = {a: {c: [e["return"] for e in recs[0]["conditions"][c]["episodes"]] for c in ("normal", "shifted")}
+                    for a, recs in records.items()}
+        poi_title = ("Probability of improvement over evaluation episodes (one training run per algorithm, so this "
+                     "is not rliable's across-seed P(X > Y)):")
+        cells = ("Cells: ours [95 % bootstrap CI of the average over the evaluation episodes] (paper). One training "
+                 "run per algorithm: the interval says how sure the average of this run is, not how another training "
+                 "seed would do.")
+    else:
+        run_avgs = {a: {c: [r["conditions"][c]["average"] for r in recs] for c in ("normal", "shifted")}
+                    for a, recs in records.items()}
+        poi_title = "Probability of improvement over training seeds (rliable's P(X > Y)):"
+        cells = ("Cells: ours [95 % bootstrap CI of the average] (paper). Average = mean over training seeds of the "
+                 "per-seed 10-episode average; maximum = mean over seeds of the per-seed maximum. The SAC rows are "
+                 "one behaviour agent, so their interval is over evaluation episodes.")
     checked = claims(agg)
     prov = provenance()
-    scale = (f"preset `{preset.name}`: {preset.dataset_size} transitions, GPDP {preset.gpdp_steps} and D-QL "
+    scale = scale or (f"preset `{preset.name}`: {preset.dataset_size} transitions, GPDP {preset.gpdp_steps} and D-QL "
              f"{preset.dql_steps} updates, training seeds {', '.join(map(str, preset.seeds))}, "
              f"{preset.episodes} evaluation episodes per condition, profile `{profile}`")
     md = [f"# Walker2d reproduction ({preset.name})", "",
@@ -240,10 +367,7 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
           f"Machine: {prov['machine']['cpus']} CPUs ({prov['machine']['processor']}); commit {prov['git_commit']}; "
           f"wall time {elapsed / 60:.1f} min (this call; reused steps not counted).", "",
           *[f"Note: {n}." for n in (notes or [])], *([""] if notes else []),
-          "Cells: ours [95 % bootstrap CI of the average] (paper). Average = mean over training seeds of the "
-          "per-seed 10-episode average; maximum = mean over seeds of the per-seed maximum. The SAC rows are "
-          "one behaviour agent, so their interval is over evaluation episodes.", "",
-          table1_markdown(agg), "", "Probability of improvement over training seeds (rliable's P(X > Y)):", "",
+          cells, "", table1_markdown(agg), "", poi_title, "",
           poi_markdown(run_avgs), "", "Claims of the paper at this scale:", ""]
     for c in checked:
         md.append(f"- {'HOLDS' if c['holds'] else 'DOES NOT HOLD'}: {c['claim']} ({c['detail']})")
@@ -257,6 +381,9 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
         md += ["Return vs updates (`fig_curves.png`, `curves` in results.json): protocol evaluations of the "
                "snapshots kept every 50k updates; average return per training seed, normal / shifted:", "",
                curves_markdown(curves), ""]
+    if (out / "gpdp-shifted.gif").exists():
+        md += ["`gpdp-shifted.gif`: GPDP's first shifted episode (the protocol's episode 0), the failure window "
+               "marked in red.", ""]
     atomic_write_bytes(out / "table.md", "\n".join(md).encode())
     result = {"kind": "gpdp-reproduce", "preset": asdict(preset), "profile": profile, "env_id": env_id, **prov,
               "aggregate": agg, "claims": checked, "records": records, "curves": curves or []}
@@ -274,4 +401,7 @@ def preset_from_args(name: str, seeds: tuple[int, ...] | None) -> Preset:
     if name not in PRESETS:
         raise GPDPError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
     p = PRESETS[name]
+    if p.shipped and seeds:
+        raise GPDPError("the shipped preset evaluates the one shipped agent per algorithm; --seeds is for the "
+                        "training presets")
     return replace(p, seeds=tuple(seeds)) if seeds else p

@@ -1,0 +1,100 @@
+"""The trained agents shipped with the package: specs, provenance, and the `shipped` reproduce preset."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import gymnasium
+import jax
+import mujoco
+import pytest
+
+from gpdp.checkpoint import load_params, params_hash
+from gpdp.cli import main
+from gpdp.policies import load_policy, resolve_agent_path, shipped_agent_dir
+from gpdp.reproduce import PRESETS, preset_from_args, reproduce
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("kind,folder", [("gpdp", "gpdp"), ("diffusion", "gpdp"), ("dql", "dql"),
+                                         ("sac-d", "sac"), ("sac-s", "sac")])
+def test_shipped_specs_name_the_package_folders(kind, folder):
+    path = resolve_agent_path(kind, "Walker2d-v5")
+    assert path == shipped_agent_dir("Walker2d-v5", kind)
+    assert path.parent.name == "Walker2d-v5" and path.name == folder
+
+
+@pytest.mark.parametrize("kind", ["gpdp", "dql"])
+def test_shipped_record_matches_the_shipped_parameters_and_the_committed_run(kind):
+    """shipped.json must describe the files beside it: same parameter hash as the agent file, and the same
+    evaluation numbers as the committed record it names (a stale copy fails here)."""
+    d = shipped_agent_dir("Walker2d-v5", kind)
+    rec = json.loads((d / "shipped.json").read_text())
+    params, meta = load_params(d, "agent", kind=kind)
+    assert rec["params_hash"] == params_hash(params) == meta["params_hash"]
+    assert rec["updates"] == meta["trained_steps"] and rec["dataset_hash"] == meta["dataset_hash"]
+    committed = json.loads((REPO / rec["evaluation_record"]).read_text())
+    for c in ("normal", "shifted"):
+        assert rec["evaluation"][c]["average"] == committed["conditions"][c]["average"]
+    run_header = json.loads((REPO / rec["source_run"] / "agent.json").read_text())
+    assert run_header["params_hash"] == rec["params_hash"]
+
+
+def test_info_names_the_shipped_agents_provenance(capsys):
+    assert main(["info", "gpdp:Walker2d-v5"]) == 0
+    out = capsys.readouterr().out
+    assert "shipped as: gpdp:Walker2d-v5" in out and "300000 updates" in out
+    assert "dataset: hash 177a3c3a" in out and "trained by: gpdp reproduce --preset hours" in out
+    assert "signal variance 4 (fixed at 4)" in out
+
+
+def test_unknown_shipped_agent_is_one_clear_error(capsys):
+    assert main(["evaluate", "--policy", "gpdp:Hopper-v5", "--env", "Hopper-v5", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("gpdp: error:") and "shipped: gpdp:Walker2d-v5" in err[0]
+
+
+def test_shipped_preset_rejects_training_options():
+    with pytest.raises(Exception, match="--seeds is for the training presets"):
+        preset_from_args("shipped", (0, 1))
+
+
+def test_shipped_diffusion_is_the_gpdp_networks_without_guidance():
+    g = load_policy("gpdp:Walker2d-v5", "Walker2d-v5")
+    u = load_policy("diffusion:Walker2d-v5", "Walker2d-v5")
+    assert g.guided and not u.guided and g.guidance_summary["signal_variance"] == 4.0
+    assert params_hash(g.params) == params_hash(u.params)
+
+
+def _same_software_as_committed(results_json: Path) -> bool:
+    v = json.loads(results_json.read_text())["versions"]
+    return (v["jax"], v["mujoco"], v["gymnasium"]) == (jax.__version__, mujoco.__version__, gymnasium.__version__)
+
+
+def test_shipped_preset_reproduces_the_committed_numbers(tmp_path):
+    """The default preset evaluates the shipped agents with the protocol: all five rows, both conditions, and
+    (evaluation being a pure function of agent and seed) the committed run's averages on the same software."""
+    preset = replace(PRESETS["shipped"], gif_steps=12)
+    res = reproduce(preset, tmp_path / "out", progress=False, log=lambda *a: None)
+    out = tmp_path / "out"
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["records"]) == {"SAC-S", "SAC-D", "GPDP", "Diffusion (no guidance)", "D-QL"}
+    table = (out / "table.md").read_text()
+    assert "Walker2d reproduction (shipped)" in table and "not trained here" in table
+    assert "training seed 0 of `results/walker2d-v5-hours/runs/gpdp-seed0`" in table
+    assert (out / "fig_returns.png").exists() and (out / "fig_shifted_rewards.png").exists()
+    assert (out / "gpdp-shifted.gif").exists() or "no GIF" in table
+    assert len(res["claims"]) == 3
+    if _same_software_as_committed(REPO / "results/walker2d-v5-hours/results.json"):
+        for kind, algo in (("gpdp", "GPDP"), ("dql", "D-QL")):
+            rec = json.loads((shipped_agent_dir("Walker2d-v5", kind) / "shipped.json").read_text())
+            for c in ("normal", "shifted"):
+                got = results["records"][algo][0]["conditions"][c]["average"]
+                assert got == pytest.approx(rec["evaluation"][c]["average"], rel=1e-9), (algo, c)
+    # a second call reuses every evaluation and refuses another plan in the same folder
+    reproduce(preset, out, progress=False, log=lambda *a: None)
+    with pytest.raises(Exception, match="another plan"):
+        reproduce(replace(preset, episodes=3), out, progress=False, log=lambda *a: None)
