@@ -2,7 +2,7 @@
 
     python scripts/ship_agent.py results/walker2d-v5-hours/runs/gpdp-seed0 --kind gpdp \
         --trained-by "gpdp reproduce --preset hours (at 58ccd13)" \
-        --evaluation results/walker2d-v5-hours/evals/gpdp-seed0.json --table results/walker2d-v5-hours/results.json
+        --results results/walker2d-v5-hours/results.json
 
 writes src/gpdp/assets/<env_id>/<kind>/ (agent.json, agent.msgpack and, for GPDP, guidance.npz; nothing else:
 the optimiser state, snapshots and logs stay in the run folder) and refuses to overwrite a shipped agent unless
@@ -30,8 +30,8 @@ def main() -> int:
     ap.add_argument("--kind", choices=sorted(FILES), required=True)
     ap.add_argument("--trained-by", required=True, help="the command (and commit) that trained the run")
     ap.add_argument("--guidance-by", default=None, help="the command (and commit) that fitted its guidance")
-    ap.add_argument("--evaluation", type=Path, required=True, help="the run's committed evaluation record")
-    ap.add_argument("--table", type=Path, default=None, help="the multi-seed results.json the run belongs to")
+    ap.add_argument("--results", type=Path, required=True,
+                    help="the committed results.json (gpdp reproduce) that holds the run's evaluation")
     ap.add_argument("--why", default="training seed 0 of the run, fixed before any evaluation (the first seed, "
                     "not the best)", help="why this run was chosen")
     ap.add_argument("--force", action="store_true", help="replace an agent already shipped")
@@ -47,7 +47,13 @@ def main() -> int:
     dest = ROOT / "src" / "gpdp" / "assets" / header["env_id"] / args.kind
     if dest.exists() and not args.force:
         raise SystemExit(f"{dest} exists; pass --force to replace it")
-    evaluation = json.loads(args.evaluation.read_text())
+    table = json.loads(args.results.read_text())
+    algo = {"gpdp": "GPDP", "dql": "D-QL"}[args.kind]
+    recs = table["records"].get(algo, [])
+    mine = [r for r in recs if r["training_seed"] == header.get("seed")]
+    if len(mine) != 1:
+        raise SystemExit(f"{args.results} holds no {algo} record of training seed {header.get('seed')}")
+    evaluation = mine[0]
     summary = {c: {k: evaluation["conditions"][c][k] for k in ("average", "maximum", "minimum", "std")}
                for c in ("normal", "shifted")}
     record = {
@@ -65,20 +71,15 @@ def main() -> int:
         "dataset_recipe": f"gpdp collect dataset --policy {header['env_id']} --size 1000000 --seed 0 "
                           "(the shipped SAC agent's medium-expert recipe, PROTOCOL.md section 2)",
         "params_hash": params_hash(params),
-        "evaluation_record": str(args.evaluation),
+        "evaluation_record": {"results": str(args.results), "algorithm": algo, "training_seed": header.get("seed")},
         "evaluation_episode_seeds": evaluation["conditions"]["normal"].get("episode_seeds", "protocol"),
         "evaluation": summary,
         "shipped_from_commit": subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
                                             text=True).stdout.strip(),
     }
-    if args.table is not None:
-        table = json.loads(args.table.read_text())
-        algo = evaluation["algorithm"]
-        recs = table["records"].get(algo, [])
-        record["all_training_seeds"] = {
-            "results": str(args.table), "preset": table["preset"]["name"],
-            "seeds": [r["training_seed"] for r in recs],
-            "averages": {c: [round(r["conditions"][c]["average"], 1) for r in recs] for c in ("normal", "shifted")}}
+    record["all_training_seeds"] = {
+        "results": str(args.results), "preset": table["preset"]["name"], "seeds": [r["training_seed"] for r in recs],
+        "averages": {c: [round(r["conditions"][c]["average"], 1) for r in recs] for c in ("normal", "shifted")}}
     tmp = dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)

@@ -36,7 +36,9 @@ def test_shipped_record_matches_the_shipped_parameters_and_the_committed_run(kin
     params, meta = load_params(d, "agent", kind=kind)
     assert rec["params_hash"] == params_hash(params) == meta["params_hash"]
     assert rec["updates"] == meta["trained_steps"] and rec["dataset_hash"] == meta["dataset_hash"]
-    committed = json.loads((REPO / rec["evaluation_record"]).read_text())
+    where = rec["evaluation_record"]
+    results = json.loads((REPO / where["results"]).read_text())
+    (committed,) = [r for r in results["records"][where["algorithm"]] if r["training_seed"] == where["training_seed"]]
     for c in ("normal", "shifted"):
         assert rec["evaluation"][c]["average"] == committed["conditions"][c]["average"]
     run_header = json.loads((REPO / rec["source_run"] / "agent.json").read_text())

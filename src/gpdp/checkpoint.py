@@ -307,7 +307,9 @@ def _describe_shipped(rec: dict) -> list[str]:
     lines.append(f"dataset: hash {rec.get('dataset_hash')}, {rec.get('dataset_recipe')}")
     ev = rec.get("evaluation") or {}
     if ev:
-        lines.append(f"committed evaluation ({rec.get('evaluation_record')}, {rec.get('evaluation_episode_seeds')} "
+        where = rec.get("evaluation_record") or {}
+        where = f"{where.get('results')}, {where.get('algorithm')} seed {where.get('training_seed')}"
+        lines.append(f"committed evaluation ({where}, {rec.get('evaluation_episode_seeds')} "
                      f"episode seeds): normal {ev['normal']['average']:.1f} avg / {ev['normal']['maximum']:.1f} max, "
                      f"shifted {ev['shifted']['average']:.1f} / {ev['shifted']['maximum']:.1f}")
     seeds = rec.get("all_training_seeds")
