@@ -109,3 +109,78 @@ def test_fixed_signal_variance_is_held_and_the_rest_fitted():
     assert fixed.nll >= fitted.nll - 1e-6  # the constrained optimum cannot beat the free one
     with pytest.raises(GPError, match="positive"):
         ExactGP.fit(x, y, signal_variance=-1.0)
+
+
+# --- sparse GP (SGPR) ---------------------------------------------------------------------------------
+
+def _sgpr_data(n=200, d=4, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, d))
+    y = np.stack([np.sin(x[:, 0]) + 0.1 * rng.normal(size=n), np.cos(x[:, 1]) * x[:, 2]], 1)
+    return x, y
+
+
+@pytest.mark.parametrize("ard", [False, True])
+def test_sgpr_gradient_matches_finite_differences(ard):
+    from gpdp.gp import kmeans_inducing, sgpr_negative_bound
+
+    x, y = _sgpr_data()
+    z = kmeans_inducing(x, 30, seed=0)
+    theta = np.concatenate([[np.log(0.05), np.log(1.3)], np.log([1.1, 0.9, 1.4, 2.0] if ard else [1.2])])
+    _, grad = sgpr_negative_bound(theta, x, y, z, ard, True, jitter=1e-6)
+    h = 1e-5
+    fd = [(sgpr_negative_bound(theta + e, x, y, z, ard, False, jitter=1e-6)
+           - sgpr_negative_bound(theta - e, x, y, z, ard, False, jitter=1e-6)) / (2 * h) for e in np.eye(len(theta)) * h]
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("ard", [False, True])
+def test_sgpr_with_every_point_inducing_is_the_exact_gp(ard):
+    from gpdp.gp import SparseGP
+
+    x, y = _sgpr_data()
+    hp = GPHyperparameters(0.05, 1.3, np.array([1.1, 0.9, 1.4, 2.0]) if ard else 1.2)
+    sparse = SparseGP.from_data(x, y, x, hp, jitter=1e-10)
+    exact = ExactGP.from_hyperparameters(x, y, hp)
+    xs = np.random.default_rng(1).normal(size=(50, 4))
+    (ms, vs), (me, ve) = sparse.predict(xs), exact.predict(xs)
+    np.testing.assert_allclose(ms, me, atol=1e-6)
+    np.testing.assert_allclose(vs, ve, atol=1e-6)
+    assert sparse.nll == pytest.approx(exact.nll, rel=1e-7)
+
+
+@pytest.mark.parametrize("m", [5, 20, 80])
+def test_sgpr_bound_is_below_the_exact_marginal_likelihood(m):
+    from gpdp.gp import SparseGP, kmeans_inducing, negative_log_marginal_likelihood, sgpr_negative_bound
+
+    x, y = _sgpr_data()
+    z = kmeans_inducing(x, m, seed=0)
+    for theta in (np.log([0.05, 1.3, 1.2]), np.log([0.01, 4.0, 3.0]), np.log([0.3, 0.5, 0.5])):
+        bound = sgpr_negative_bound(theta, x, y, z, False, False, jitter=1e-8)
+        exact = negative_log_marginal_likelihood(theta, x, y, False, False)
+        assert bound > exact  # -F >= -log p(y): F is a lower bound
+    fitted = SparseGP.fit(x, y, m)
+    assert fitted.nll > ExactGP.fit(x, y).nll and fitted.num_data == 200 and fitted.x.shape == (m, 4)
+
+
+def test_sgpr_bound_tightens_with_more_inducing_points_and_holds_a_fixed_signal_variance():
+    from gpdp.gp import SparseGP
+
+    x, y = _sgpr_data()
+    nlls = [SparseGP.fit(x, y, m).nll for m in (5, 20, 80)]
+    assert nlls[0] > nlls[1] > nlls[2] > ExactGP.fit(x, y).nll
+    held = SparseGP.fit(x, y, 20, signal_variance=4.0)
+    assert held.hyper.signal_variance == 4.0
+    with pytest.raises(GPError, match="at least one inducing point"):
+        SparseGP.fit(x, y, 0)
+
+
+def test_kmeans_inducing_is_seeded_and_inside_the_data():
+    from gpdp.gp import kmeans_inducing
+
+    x, _ = _sgpr_data()
+    a, b = kmeans_inducing(x, 16, seed=3), kmeans_inducing(x, 16, seed=3)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, kmeans_inducing(x, 16, seed=4))
+    assert np.all(a.min(0) >= x.min(0)) and np.all(a.max(0) <= x.max(0))
+    np.testing.assert_array_equal(kmeans_inducing(x, 500), x)

@@ -302,3 +302,35 @@ def test_guidance_file_keeps_how_it_was_fitted(tmp_path, trained):
     back = Guidance.load(tmp_path / "g.npz")
     assert (back.signal_variance_source, back.standardized, back.candidate_variance) == ("fit", False, "posterior")
     assert back.summary()["candidate_variance"] == "posterior"
+
+
+def test_sparse_multi_episode_guidance_refit_saves_loads_and_acts(trained, tmp_path):
+    """--gp-episodes K takes the first gp_points states of each of the K best episodes; --gp-inducing M fits
+    an SGPR whose file keeps its predictive factors, and the policy acts with it as with the exact GP."""
+    import shutil
+
+    from gpdp.agents.gpdp import guidance_episodes, refit_guidance
+    from gpdp.gp import SparseGP
+
+    ds, out, _, _ = trained
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    res = refit_guidance(run, ds, {"gp_episodes": 3, "gp_points": 30, "gp_inducing": 25})["guidance"]
+    assert (res["points"], res["episodes"], res["inducing"]) == (90, 3, 25)
+    best = guidance_episodes(ds, 3)
+    returns = ds.episode_returns()
+    assert [e.index for e in best] == list(np.argsort(-returns, kind="stable")[:3])
+    assert best[0].index == ds.best_episode().index
+    g = Guidance.load(run / "guidance.npz")
+    assert isinstance(g.gp, SparseGP) and g.gp.x.shape == (25, 17) and g.num_data == 90
+    assert g.gp.nll == pytest.approx(res["bound_nll"])
+    pol = GPDPPolicy.load(run)
+    states = best[1].observations[:5].astype(np.float64)
+    mu, var = pol.gp_posterior(states)
+    ref_mu, ref_var = g.gp.predict((states - g.state_mean) / g.state_std)
+    np.testing.assert_allclose(mu, ref_mu, atol=2e-3)
+    np.testing.assert_allclose(var, ref_var, atol=2e-3)
+    a = pol.act(states.astype(np.float32))
+    assert a.shape == (5, 6) and np.all(np.abs(a) <= 1)
+    with pytest.raises(GPDPError, match="more than the dataset's 6 episodes"):
+        refit_guidance(run, ds, {"gp_episodes": 7})

@@ -50,7 +50,7 @@ def test_info_names_the_shipped_agents_provenance(capsys):
     out = capsys.readouterr().out
     assert "shipped as: gpdp:Walker2d-v5" in out and "300000 updates" in out
     assert "dataset: hash 177a3c3a" in out and "trained by: gpdp reproduce --preset hours" in out
-    assert "signal variance 4 (fixed at 4)" in out
+    assert "signal variance 4 (fixed at 4)" in out and "exact GP on 1000 states of the 1 best" in out
 
 
 def test_unknown_shipped_agent_is_one_clear_error(capsys):

@@ -284,7 +284,9 @@ def describe_checkpoint(directory: str | os.PathLike) -> str:
         if g:
             source = g.get("signal_variance_source", "fit")
             sp2 = g.get("signal_variance")
-            lines.append(f"[{name}] guidance: {g.get('points')} points, targets {g.get('targets')}, signal variance "
+            kind = (f"sparse GP with {g['inducing']} inducing points" if g.get("inducing") else "exact GP")
+            lines.append(f"[{name}] guidance: {kind} on {g.get('points')} states of the {g.get('episodes', 1)} best "
+                         f"episode(s), targets {g.get('targets')}, signal variance "
                          f"{sp2:.4g} ({'fitted' if source == 'fit' else 'fixed at ' + source}), lengthscale "
                          f"{g.get('lengthscale')}, noise variance {g.get('noise_variance'):.3g}, standardised inputs "
                          f"{g.get('standardized_inputs', True)}, eq. 11 candidates with "

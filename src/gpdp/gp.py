@@ -222,3 +222,259 @@ def _check_inputs(x: np.ndarray, y: np.ndarray) -> None:
         raise GPError("GP needs at least one training point")
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         raise GPError("GP training data has NaN or infinite values")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Sparse GP: Titsias' collapsed variational bound (SGPR)
+#
+# Titsias (2009), "Variational learning of inducing variables in sparse Gaussian processes", AISTATS, eq. 9:
+#   F = log N(y | 0, Qff + sn2 I) - tr(Kff - Qff) / (2 sn2),   Qff = Kfu Kuu^-1 Kuf,
+# summed over the m output columns (one kernel shared by all action dimensions, as the exact GP does). F is a
+# lower bound on the exact log marginal likelihood for any inducing inputs Z; with Z = X it equals it.
+# With Luu = chol(Kuu), A A^T = Luu^-1 Kuf Kfu Luu^-T / sn2 and B = I + A A^T = LB LB^T (well conditioned):
+#   log|Qff + sn2 I| = N log sn2 + log|B|,
+#   y^T (Qff + sn2 I)^-1 y = y^T y / sn2 - ||c||^2,   c = LB^-1 Luu^-1 Kuf y / sn2,
+#   tr(Qff) = sn2 tr(A A^T).
+# The data enter only through P = Kuf Kfu (M x M), R = Kuf y (M x m) and y^T y, so one evaluation costs two
+# M x N products (P, and for the gradient H = 2 dF/dP Kuf + dF/dR y^T) plus O(M^3) work on M x M matrices,
+# whose gradient is taken by JAX in float64. Predictions (Titsias eq. 6):
+#   mean(s) = k_su Sigma^-1 Kuf y / sn2,  var(s) = sp2 - k_su (Kuu^-1 - Sigma^-1) k_us,  Sigma = Kuu + P / sn2,
+# kept as alpha (M, m) and W (M, M) with W^T W = Kuu^-1 - Sigma^-1 = Luu^-T (I - B^-1) Luu^-1, so a query is
+# the same two mat-vecs as the exact GP's (`ExactGP.alpha`, `ExactGP.chol_inv`) and the policy need not know
+# which GP it has.
+
+SPARSE_JITTERS = (1e-6, 1e-5, 1e-4, 1e-3)  # relative to sp2, added to Kuu (raised during a fit only if needed)
+
+
+def kmeans_inducing(x: np.ndarray, num_inducing: int, seed: int = 0, iters: int = 15,
+                    block: int = 8192) -> np.ndarray:
+    """`num_inducing` inducing inputs: k-means centres (Lloyd's algorithm, `iters` rounds) from a random subset.
+
+    With `num_inducing >= len(x)` the inputs themselves (then SGPR is the exact GP)."""
+    x = np.asarray(x, np.float64)
+    if num_inducing >= len(x):
+        return x.copy()
+    rng = np.random.default_rng(seed)
+    z = x[np.sort(rng.choice(len(x), num_inducing, replace=False))].copy()
+    for _ in range(iters):
+        assign = np.concatenate([np.argmin(sq_dists(x[i:i + block], z, 1.0), axis=1)
+                                 for i in range(0, len(x), block)])
+        counts = np.bincount(assign, minlength=len(z))
+        sums = np.zeros_like(z)
+        np.add.at(sums, assign, x)
+        filled = counts > 0  # an empty cluster keeps its centre
+        z[filled] = sums[filled] / counts[filled, None]
+    return z
+
+
+def _x64():
+    import jax
+
+    if hasattr(jax, "enable_x64"):
+        return jax.enable_x64(True)
+    from jax.experimental import enable_x64  # jax < 0.5
+
+    return enable_x64()
+
+
+_SMALL_BOUND = None
+
+
+def _small_bound():
+    """The negative bound as a function of the M x M statistics, with its gradient (jitted once, float64)."""
+    global _SMALL_BOUND
+    if _SMALL_BOUND is None:
+        import jax
+        import jax.numpy as jnp
+        from jax.scipy.linalg import solve_triangular
+
+        def neg_bound(kuu, p, r, log_sn2, sp2, yy, n):
+            sn2 = jnp.exp(log_sn2)
+            m = r.shape[1]
+            luu = jnp.linalg.cholesky(kuu)
+            aat = solve_triangular(luu, solve_triangular(luu, p, lower=True).T, lower=True) / sn2
+            b = jnp.eye(kuu.shape[0]) + 0.5 * (aat + aat.T)
+            lb = jnp.linalg.cholesky(b)
+            c = solve_triangular(lb, solve_triangular(luu, r, lower=True), lower=True) / sn2
+            return 0.5 * (n * m * jnp.log(2 * jnp.pi) + m * n * log_sn2 + 2 * m * jnp.sum(jnp.log(jnp.diag(lb)))
+                          + yy / sn2 - jnp.sum(c * c) + m * (n * sp2 - sn2 * jnp.trace(aat)) / sn2)
+
+        _SMALL_BOUND = jax.jit(jax.value_and_grad(neg_bound, argnums=(0, 1, 2, 3, 4)))
+    return _SMALL_BOUND
+
+
+def _kuu_with_jitter(z: np.ndarray, hp: GPHyperparameters) -> tuple[np.ndarray, np.ndarray, float]:
+    kuu = se_kernel(z, z, hp.signal_variance, hp.lengthscale)
+    for j in SPARSE_JITTERS:
+        kj = kuu + (j * hp.signal_variance) * np.eye(len(z))
+        try:
+            scipy.linalg.cholesky(kj, lower=True)
+            return kuu, kj, j * hp.signal_variance
+        except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+            continue
+    raise GPError("the inducing points' kernel matrix is not positive definite even with jitter "
+                  f"{SPARSE_JITTERS[-1]:g} x sp2; use fewer inducing points")
+
+
+def sgpr_negative_bound(theta: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, ard: bool = False,
+                        with_grad: bool = True, jitter: float | None = None):
+    """-F (Titsias' collapsed bound, summed over the columns of y) and its gradient w.r.t. theta = log(sn2, sp2, l...).
+
+    `jitter` (absolute, added to Kuu) is held fixed during a fit so the objective is smooth; None picks it."""
+    import jax.numpy as jnp
+
+    hp = _unpack(theta, x.shape[1] if ard else None)
+    n = len(x)
+    if jitter is None:
+        kuu, kuu_j, jitter = _kuu_with_jitter(z, hp)
+    else:
+        kuu = se_kernel(z, z, hp.signal_variance, hp.lengthscale)
+        kuu_j = kuu + jitter * np.eye(len(z))
+    d_uf = sq_dists(z, x, hp.lengthscale)
+    kuf = hp.signal_variance * np.exp(-0.5 * d_uf)
+    p = kuf @ kuf.T
+    r = kuf @ y
+    with _x64():
+        val, grads = _small_bound()(jnp.asarray(kuu_j), jnp.asarray(p), jnp.asarray(r),
+                                    jnp.asarray(np.log(hp.noise_variance)), jnp.asarray(hp.signal_variance),
+                                    jnp.asarray(float(np.sum(y * y))), jnp.asarray(float(n)))
+        g_kuu, g_p, g_r, g_logsn2, g_sp2 = (np.asarray(g, np.float64) for g in grads)
+    if not np.isfinite(val):
+        raise GPError("the sparse GP bound is not finite; check the inputs and hyper-parameters")
+    if not with_grad:
+        return float(val)
+    g_p = 0.5 * (g_p + g_p.T)
+    g_kuu = 0.5 * (g_kuu + g_kuu.T)
+    w_uf = (2.0 * g_p @ kuf + g_r @ y.T) * kuf  # dF/dKuf elementwise times Kuf (d Kuf / d log sp2 = Kuf)
+    w_uu = g_kuu * kuu
+    grad = np.empty_like(theta)
+    grad[0] = float(g_logsn2)
+    grad[1] = float(np.sum(w_uf) + np.sum(w_uu) + g_sp2 * hp.signal_variance)
+    if ard:
+        for j in range(x.shape[1]):
+            zj, xj = z[:, j] / hp.lengthscale[j], x[:, j] / hp.lengthscale[j]
+            # sum_uf w_uf (z_uj - x_fj)^2 without forming the (M, N) difference
+            grad[2 + j] = (w_uf.sum(1) @ zj**2 - 2.0 * zj @ (w_uf @ xj) + w_uf.sum(0) @ xj**2
+                           + w_uu.sum(1) @ zj**2 - 2.0 * zj @ (w_uu @ zj) + w_uu.sum(0) @ zj**2)
+    else:
+        grad[2] = float(np.sum(w_uf * d_uf) + np.sum(w_uu * sq_dists(z, z, hp.lengthscale)))
+    return float(val), grad
+
+
+@dataclass
+class SparseGP:
+    """A fitted SGPR: inducing inputs and the predictive factors, used exactly like `ExactGP`.
+
+    `x` holds the M inducing inputs (not the N training inputs); `alpha` and `chol_inv` play the roles they
+    play in ExactGP (mean = k(s, x) alpha, latent variance = sp2 - ||chol_inv k(x, s)||^2)."""
+
+    x: np.ndarray  # (M, d) inducing inputs
+    hyper: GPHyperparameters
+    alpha: np.ndarray  # (M, m)
+    chol_inv: np.ndarray  # (M, M) W with W^T W = Kuu^-1 - Sigma^-1
+    jitter: float
+    nll: float  # -F at the fitted hyper-parameters: an upper bound on the exact NLL
+    num_data: int
+
+    @classmethod
+    def from_data(cls, x: np.ndarray, y: np.ndarray, z: np.ndarray, hyper: GPHyperparameters,
+                  jitter: float | None = None) -> SparseGP:
+        """The SGPR posterior for inputs x, targets y, inducing inputs z and given hyper-parameters."""
+        x, y, z = _as_gp_data(x, y, z)
+        if jitter is None:
+            _, kuu_j, jitter = _kuu_with_jitter(z, hyper)
+        else:
+            kuu_j = se_kernel(z, z, hyper.signal_variance, hyper.lengthscale) + jitter * np.eye(len(z))
+        sn2 = hyper.noise_variance
+        luu = scipy.linalg.cholesky(kuu_j, lower=True)
+        kuf = se_kernel(z, x, hyper.signal_variance, hyper.lengthscale)
+        luu_inv = _triangular_inverse(luu)
+        a = luu_inv @ kuf  # (M, N) / sqrt(sn2) below
+        b = np.eye(len(z)) + (a @ a.T) / sn2
+        b = 0.5 * (b + b.T)
+        lam, u = scipy.linalg.eigh(b)
+        lam = np.maximum(lam, 1.0)  # B = I + A A^T has every eigenvalue >= 1
+        # alpha = Sigma^-1 Kuf y / sn2 = Luu^-T B^-1 Luu^-1 Kuf y / sn2
+        alpha = luu_inv.T @ (u @ ((u.T @ (a @ y)) / lam[:, None])) / sn2
+        w = np.sqrt(1.0 - 1.0 / lam)[:, None] * (u.T @ luu_inv)
+        theta = _pack(hyper)
+        nll = sgpr_negative_bound(theta, x, y, z, ard=np.ndim(hyper.lengthscale) > 0, with_grad=False, jitter=jitter)
+        return cls(z, hyper, alpha, w, float(jitter), float(nll), len(x))
+
+    @classmethod
+    def from_factors(cls, z, alpha, chol_inv, hyper: GPHyperparameters, jitter: float, nll: float,
+                     num_data: int) -> SparseGP:
+        """Rebuild a saved SGPR from its predictive factors (nothing to refactorise)."""
+        return cls(np.asarray(z, np.float64), hyper, np.asarray(alpha, np.float64), np.asarray(chol_inv, np.float64),
+                   float(jitter), float(nll), int(num_data))
+
+    @classmethod
+    def fit(cls, x: np.ndarray, y: np.ndarray, num_inducing: int, ard: bool = False, max_iter: int = 200,
+            init: GPHyperparameters | None = None, signal_variance: float | None = None, seed: int = 0,
+            z: np.ndarray | None = None) -> SparseGP:
+        """Maximise the collapsed bound over log hyper-parameters (L-BFGS-B, the exact GP's bounds), with the
+        inducing inputs fixed at k-means centres of x (or `z`); `signal_variance` holds sp2 fixed."""
+        x, y, _ = _as_gp_data(x, y, None)
+        if num_inducing < 1:
+            raise GPError(f"a sparse GP needs at least one inducing point, got {num_inducing}")
+        if signal_variance is not None and not (np.isfinite(signal_variance) and signal_variance > 0):
+            raise GPError(f"a fixed signal variance must be a positive number, got {signal_variance!r}")
+        z = kmeans_inducing(x, num_inducing, seed) if z is None else np.asarray(z, np.float64)
+        hp0 = init or initial_hyperparameters(x, y, ard)
+        if signal_variance is not None:
+            hp0 = GPHyperparameters(hp0.noise_variance, float(signal_variance), hp0.lengthscale)
+        theta0 = _pack(hp0)
+        bounds = [LOG_NOISE_VAR_BOUNDS, LOG_SIGNAL_VAR_BOUNDS] + [LOG_LENGTHSCALE_BOUNDS] * (len(theta0) - 2)
+        free = np.ones(len(theta0), bool)
+        if signal_variance is not None:
+            free[1] = False
+            bounds[1] = (theta0[1], theta0[1])
+        lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
+        theta0 = np.clip(theta0, lo, hi)
+        # the jitter is fixed at what the initial hyper-parameters need, so the objective is smooth
+        _, _, jitter = _kuu_with_jitter(z, _unpack(theta0, x.shape[1] if ard else None))
+
+        def objective(t_free):
+            # a trial step far out (a long lengthscale makes Kuu nearly singular) may need more jitter: raise it
+            # for the rest of the fit rather than hand L-BFGS-B a non-finite value it cannot back off from
+            nonlocal jitter
+            theta = theta0.copy()
+            theta[free] = t_free
+            while True:
+                try:
+                    val, grad = sgpr_negative_bound(theta, x, y, z, ard, True, jitter)
+                    return val, grad[free]
+                except GPError:
+                    sp2 = float(np.exp(theta[1]))
+                    if jitter >= SPARSE_JITTERS[-1] * sp2:
+                        raise
+                    jitter = next(j * sp2 for j in SPARSE_JITTERS if j * sp2 > jitter)
+
+        res = scipy.optimize.minimize(objective, theta0[free], jac=True, method="L-BFGS-B",
+                                      bounds=[b for b, f in zip(bounds, free, strict=True) if f],
+                                      options={"maxiter": max_iter})
+        if not np.all(np.isfinite(res.x)):
+            raise GPError("sparse GP hyper-parameter fit diverged (non-finite hyper-parameters)")
+        theta = theta0.copy()
+        theta[free] = res.x
+        return cls.from_data(x, y, z, _unpack(theta, x.shape[1] if ard else None), jitter)
+
+    def predict(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """xs (k, d) -> mean (k, m), latent variance (k,)."""
+        xs = np.asarray(xs, np.float64)
+        ks = se_kernel(xs, self.x, self.hyper.signal_variance, self.hyper.lengthscale)
+        v = ks @ self.chol_inv.T
+        return ks @ self.alpha, np.maximum(self.hyper.signal_variance - np.sum(v * v, axis=1), 0.0)
+
+
+def _as_gp_data(x, y, z):
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    if y.ndim == 1:
+        y = y[:, None]
+    _check_inputs(x, y)
+    if z is not None:
+        z = np.asarray(z, np.float64)
+        if z.ndim != 2 or z.shape[1] != x.shape[1] or not np.all(np.isfinite(z)):
+            raise GPError(f"inducing inputs must be finite with shape (M, {x.shape[1]}), got {z.shape}")
+    return x, y, z

@@ -7,9 +7,10 @@ Training (`update`, one jitted function for all networks):
   4. target critic: Polyak step, rate `target_update_rate` (eta).
 The policy never sees Q during training: policy improvement comes from the guidance.
 
-Guidance (`fit_guidance`): the dataset's best episode (first `gp_points` states); for each state draw
-`num_action_samples` actions from the unguided policy and keep the argmax of min(Q1, Q2) ("altered
-observations", eq. 11); fit an exact GP state -> action on them (eqs. 7-10).
+Guidance (`fit_guidance`): the dataset's best episode (first `gp_points` states; `gp_episodes=K`: the first
+`gp_points` states of each of the K best episodes); for each state draw `num_action_samples` actions from the
+unguided policy and keep the argmax of min(Q1, Q2) ("altered observations", eq. 11); fit an exact GP state ->
+action on them (eqs. 7-10), or with `gp_inducing=M` a sparse one (Titsias' SGPR, gpdp.gp.SparseGP).
 
 Acting (`GPDPPolicy.act`): the reverse process of eq. 6, where every step's mean becomes
     mu_theta - Sigma_theta Sigma_omega^-1 (mu_theta - mu_omega),  Sigma_theta = beta_i I,
@@ -38,7 +39,7 @@ from gpdp.checkpoint import atomic_write, load_params, provenance, save_params
 from gpdp.data import OfflineDataset
 from gpdp.diffusion import NoiseNet, Schedule, epsilon_loss, make_schedule, sample, step_variances
 from gpdp.errors import CheckpointError, GPDPError
-from gpdp.gp import ExactGP, GPHyperparameters
+from gpdp.gp import ExactGP, GPHyperparameters, SparseGP
 from gpdp.iql import TwinQ, ValueNet, bellman_target, expectile_loss, soft_update
 from gpdp.training import Batch, action_bounds, normalise_actions, run_training
 
@@ -63,6 +64,12 @@ class GPDPConfig(DiffusionAgentConfig):
     gp_candidate_variance: str = "beta"
     """Noise of the unguided samples that eq. 11 picks the argmax-Q action from: beta (beta_i, eq. 3: diverse
     candidates) or posterior (the smaller DDPM posterior variance)."""
+    gp_episodes: int = 1
+    """GP training data from the K highest-return episodes (the paper: 1, the best one); the first gp_points
+    states of each, all of them, so K * gp_points states in all."""
+    gp_inducing: int = 0
+    """Inducing points of a sparse GP (Titsias' collapsed bound, k-means centres of the GP's states); 0: the
+    exact GP (cubic in the number of states: use a sparse one beyond a few thousand)."""
     gp_ard: bool = False
     """One lengthscale per state dimension instead of one shared lengthscale."""
     gp_standardize: bool = True
@@ -100,8 +107,10 @@ class GPDPConfig(DiffusionAgentConfig):
             raise GPDPError(f"unknown gp targets {self.gp_targets!r}; choose one of {', '.join(GP_TARGETS)}")
         if not 0.0 < self.expectile < 1.0:
             raise GPDPError("expectile must be in (0, 1)")
-        if self.gp_points < 1 or self.num_action_samples < 1:
-            raise GPDPError("gp_points and num_action_samples must be >= 1")
+        if self.gp_points < 1 or self.num_action_samples < 1 or self.gp_episodes < 1:
+            raise GPDPError("gp_points, gp_episodes and num_action_samples must be >= 1")
+        if self.gp_inducing < 0:
+            raise GPDPError("gp_inducing must be >= 0 (0: the exact GP)")
 
     @property
     def fixed_signal_variance(self) -> float | None:
@@ -118,7 +127,7 @@ class GPDPConfig(DiffusionAgentConfig):
 
 
 # Options that act only after training (the GP fit and the guided sampler): a run may be resumed with others.
-GUIDANCE_FIELDS = ("gp_points", "num_action_samples", "gp_targets", "gp_ard", "gp_standardize", "gp_max_iter",
+GUIDANCE_FIELDS = ("gp_points", "gp_episodes", "gp_inducing", "num_action_samples", "gp_targets", "gp_ard", "gp_standardize", "gp_max_iter",
                    "guidance_mode", "gp_signal_variance", "gp_candidate_variance", "guide_last_step",
                    "clip_guided_mean", "guidance_variance", "sampler_variance")
 # The options that only change how a trained agent samples (no refit needed): evaluation may override them.
@@ -221,7 +230,7 @@ class GPDP:
 class Guidance:
     """The fitted GP and how its inputs are standardised."""
 
-    gp: ExactGP
+    gp: ExactGP | SparseGP
     state_mean: np.ndarray  # (obs_dim,)
     state_std: np.ndarray  # (obs_dim,)
     targets: str
@@ -231,10 +240,25 @@ class Guidance:
     signal_variance_source: str = "fit"  # "fit" or the fixed value as given
     standardized: bool = True
     candidate_variance: str = "beta"  # the noise of eq. 11's candidates (files before it was an option: beta)
+    episodes: int = 1  # how many of the best episodes the GP's states come from
+
+    @property
+    def sparse(self) -> bool:
+        return isinstance(self.gp, SparseGP)
+
+    @property
+    def num_data(self) -> int:
+        return self.gp.num_data if self.sparse else len(self.gp.x)
 
     def save(self, path: Path) -> None:
         hp = self.gp.hyper
-        arrays = {"x": self.gp.x, "y": self.gp.y, "noise_variance": np.asarray(hp.noise_variance),
+        if self.sparse:  # the predictive factors: a 50k-state GP is not refactorised on load
+            gp_arrays = {"gp_kind": np.frombuffer(b"sparse", np.uint8), "z": self.gp.x, "alpha": self.gp.alpha,
+                         "chol_inv": self.gp.chol_inv, "jitter": np.asarray(self.gp.jitter),
+                         "bound_nll": np.asarray(self.gp.nll), "num_data": np.asarray(self.gp.num_data)}
+        else:
+            gp_arrays = {"x": self.gp.x, "y": self.gp.y}
+        arrays = {**gp_arrays, "episodes": np.asarray(self.episodes), "noise_variance": np.asarray(hp.noise_variance),
                   "signal_variance": np.asarray(hp.signal_variance), "lengthscale": np.asarray(hp.lengthscale),
                   "state_mean": self.state_mean, "state_std": self.state_std,
                   "episode_index": np.asarray(self.episode_index), "episode_return": np.asarray(self.episode_return),
@@ -251,20 +275,26 @@ class Guidance:
             with np.load(path, allow_pickle=False) as z:
                 hp = GPHyperparameters(float(z["noise_variance"]), float(z["signal_variance"]),
                                        np.asarray(z["lengthscale"]))
-                gp = ExactGP.from_hyperparameters(z["x"], z["y"], hp)
+                if "gp_kind" in z and z["gp_kind"].tobytes() == b"sparse":
+                    gp = SparseGP.from_factors(z["z"], z["alpha"], z["chol_inv"], hp, float(z["jitter"]),
+                                               float(z["bound_nll"]), int(z["num_data"]))
+                else:
+                    gp = ExactGP.from_hyperparameters(z["x"], z["y"], hp)
+                episodes = int(z["episodes"]) if "episodes" in z else 1
                 source = z["signal_variance_source"].tobytes().decode() if "signal_variance_source" in z else "fit"
                 standardized = bool(z["standardized"]) if "standardized" in z else bool(np.any(z["state_std"] != 1))
                 candidates = z["candidate_variance"].tobytes().decode() if "candidate_variance" in z else "beta"
                 return cls(gp, z["state_mean"], z["state_std"], z["targets"].tobytes().decode(),
                            int(z["episode_index"]), float(z["episode_return"]), float(z["fit_seconds"]), source,
-                           standardized, candidates)
+                           standardized, candidates, episodes)
         except FileNotFoundError:
             raise CheckpointError(f"guidance file not found: {path} (was the run finished?)") from None
         except (KeyError, ValueError, OSError) as exc:
             raise CheckpointError(f"cannot read guidance {path}: {type(exc).__name__}: {exc}") from None
 
     def summary(self) -> dict:
-        return {"points": int(len(self.gp.x)), "targets": self.targets, "signal_variance_source":
+        sparse = {"inducing": int(len(self.gp.x)), "bound_nll": self.gp.nll} if self.sparse else {"inducing": 0}
+        return {"points": int(self.num_data), "episodes": int(self.episodes), **sparse, "targets": self.targets, "signal_variance_source":
                 self.signal_variance_source, "standardized_inputs": self.standardized,
                 "candidate_variance": self.candidate_variance,
                 "episode_index": self.episode_index,
@@ -297,20 +327,36 @@ def altered_actions(agent: GPDP, params: dict, states: np.ndarray, num_samples: 
 def fit_guidance(agent: GPDP, params: dict, ds: OfflineDataset, key) -> Guidance:
     cfg = agent.config
     t0 = time.perf_counter()
-    best = ds.best_episode()
-    states = best.observations[: cfg.gp_points].astype(np.float64)
+    episodes = guidance_episodes(ds, cfg.gp_episodes)
+    best = episodes[0]
+    states = np.concatenate([e.observations[: cfg.gp_points] for e in episodes]).astype(np.float64)
     if cfg.gp_targets == "altered":
         targets = altered_actions(agent, params, states, cfg.num_action_samples, key)
     else:
-        targets = normalise_actions(best.actions[: cfg.gp_points], *action_bounds(ds))
+        targets = normalise_actions(np.concatenate([e.actions[: cfg.gp_points] for e in episodes]),
+                                    *action_bounds(ds))
     if cfg.gp_standardize:
         mean, std = state_statistics(ds)
     else:
         mean, std = np.zeros(ds.observations.shape[1]), np.ones(ds.observations.shape[1])
-    gp = ExactGP.fit((states - mean) / std, targets, ard=cfg.gp_ard, max_iter=cfg.gp_max_iter,
-                     signal_variance=cfg.fixed_signal_variance)
+    inputs = (states - mean) / std
+    if cfg.gp_inducing:
+        kmeans_seed = int(jax.random.randint(jax.random.fold_in(key, 1), (), 0, 2**31 - 1))
+        gp = SparseGP.fit(inputs, targets, cfg.gp_inducing, ard=cfg.gp_ard, max_iter=cfg.gp_max_iter,
+                          signal_variance=cfg.fixed_signal_variance, seed=kmeans_seed)
+    else:
+        gp = ExactGP.fit(inputs, targets, ard=cfg.gp_ard, max_iter=cfg.gp_max_iter,
+                         signal_variance=cfg.fixed_signal_variance)
     return Guidance(gp, mean, std, cfg.gp_targets, best.index, best.total_return, time.perf_counter() - t0,
-                    cfg.gp_signal_variance, cfg.gp_standardize, cfg.gp_candidate_variance)
+                    cfg.gp_signal_variance, cfg.gp_standardize, cfg.gp_candidate_variance, len(episodes))
+
+
+def guidance_episodes(ds: OfflineDataset, k: int) -> list:
+    """The k highest-return episodes, best first (ties: the earlier episode first)."""
+    if k > ds.num_episodes:
+        raise GPDPError(f"--gp-episodes {k} is more than the dataset's {ds.num_episodes} episodes")
+    order = np.argsort(-ds.episode_returns(), kind="stable")[:k]
+    return [ds.episode(int(i)) for i in order]
 
 
 # ---------------------------------------------------------------------------------------------------
