@@ -130,7 +130,8 @@ def test_sgpr_gradient_matches_finite_differences(ard):
     _, grad = sgpr_negative_bound(theta, x, y, z, ard, True, jitter=1e-6)
     h = 1e-5
     fd = [(sgpr_negative_bound(theta + e, x, y, z, ard, False, jitter=1e-6)
-           - sgpr_negative_bound(theta - e, x, y, z, ard, False, jitter=1e-6)) / (2 * h) for e in np.eye(len(theta)) * h]
+           - sgpr_negative_bound(theta - e, x, y, z, ard, False, jitter=1e-6)) / (2 * h)
+          for e in np.eye(len(theta)) * h]
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-4)
 
 

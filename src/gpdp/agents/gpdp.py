@@ -127,7 +127,8 @@ class GPDPConfig(DiffusionAgentConfig):
 
 
 # Options that act only after training (the GP fit and the guided sampler): a run may be resumed with others.
-GUIDANCE_FIELDS = ("gp_points", "gp_episodes", "gp_inducing", "num_action_samples", "gp_targets", "gp_ard", "gp_standardize", "gp_max_iter",
+GUIDANCE_FIELDS = ("gp_points", "gp_episodes", "gp_inducing", "num_action_samples", "gp_targets", "gp_ard",
+                   "gp_standardize", "gp_max_iter",
                    "guidance_mode", "gp_signal_variance", "gp_candidate_variance", "guide_last_step",
                    "clip_guided_mean", "guidance_variance", "sampler_variance")
 # The options that only change how a trained agent samples (no refit needed): evaluation may override them.
@@ -294,7 +295,8 @@ class Guidance:
 
     def summary(self) -> dict:
         sparse = {"inducing": int(len(self.gp.x)), "bound_nll": self.gp.nll} if self.sparse else {"inducing": 0}
-        return {"points": int(self.num_data), "episodes": int(self.episodes), **sparse, "targets": self.targets, "signal_variance_source":
+        return {"points": int(self.num_data), "episodes": int(self.episodes), **sparse, "targets": self.targets,
+                "signal_variance_source":
                 self.signal_variance_source, "standardized_inputs": self.standardized,
                 "candidate_variance": self.candidate_variance,
                 "episode_index": self.episode_index,
