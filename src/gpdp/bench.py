@@ -2,7 +2,9 @@
 
 Keys: gpdp_update_steps_per_s (batch 256, the paper's networks), gpdp_action_ms_1 / _10 (one guided
 action for 1 / 10 environments, numpy in and out, GP with 1000 points), gp_fit_s_1000 / gp_fit_s_5000
-(hyper-parameter fit + factorisation, 17-d states, 6 outputs), dql_update_steps_per_s.
+(hyper-parameter fit + factorisation, 17-d states, 6 outputs), dql_update_steps_per_s,
+sgpr_fit_s_50000_m1000 (sparse GP, 50k states, 1000 inducing points, sigma_p^2 held at 4 as the recommended
+profile does), gpdp_action_ms_1_m1000 / _10_m1000 (one guided action with that sparse GP).
 """
 
 from __future__ import annotations
@@ -57,15 +59,21 @@ def update_steps_per_s(agent, batch_size: int, updates: int, repeats: int) -> fl
     return updates / _median_time(run, repeats)
 
 
-def gpdp_action_ms(num_envs: int, gp_points: int = 1000, calls: int = 200) -> float:
+def gpdp_action_ms(num_envs: int, gp_points: int = 1000, calls: int = 200, sparse: bool = False) -> float:
+    """One guided action; `sparse`: with a SparseGP of `gp_points` inducing points (fitted on 4x as many)."""
     from gpdp.agents.gpdp import GPDP, GPDPConfig, GPDPPolicy, Guidance
-    from gpdp.gp import ExactGP, GPHyperparameters
+    from gpdp.gp import ExactGP, GPHyperparameters, SparseGP, kmeans_inducing
 
     rng = np.random.default_rng(0)
     agent = GPDP(GPDPConfig(), 17, 6)
     state = agent.init(jax.random.PRNGKey(0))
-    x = rng.normal(size=(gp_points, 17))
-    gp = ExactGP.from_hyperparameters(x, rng.uniform(-1, 1, (gp_points, 6)), GPHyperparameters(0.05, 1.0, 3.0))
+    hp = GPHyperparameters(0.05, 1.0, 3.0)
+    if sparse:
+        x = rng.normal(size=(4 * gp_points, 17))
+        gp = SparseGP.from_data(x, rng.uniform(-1, 1, (len(x), 6)), kmeans_inducing(x, gp_points, iters=2), hp)
+    else:
+        x = rng.normal(size=(gp_points, 17))
+        gp = ExactGP.from_hyperparameters(x, rng.uniform(-1, 1, (gp_points, 6)), hp)
     g = Guidance(gp, np.zeros(17), np.ones(17), "altered", 0, 0.0, 0.0)
     pol = GPDPPolicy(agent, {"noise": state.noise, "q": state.q, "v": state.v}, g, -np.ones(6), np.ones(6))
     obs = rng.normal(size=(num_envs, 17))
@@ -86,6 +94,21 @@ def gp_fit_s(n: int, repeats: int) -> float:
     w = rng.normal(size=(17, 6)) / 4
     y = np.tanh(x @ w) + 0.05 * rng.normal(size=(n, 6))
     return _median_time(lambda: ExactGP.fit(x, y), repeats)
+
+
+def sgpr_fit_s(n: int, m: int, repeats: int) -> float:
+    """SparseGP.fit on n states along smooth synthetic trajectories (50 of n / 50 steps), 6 outputs."""
+    from gpdp.gp import SparseGP
+
+    rng = np.random.default_rng(n)
+    steps = n // 50
+    t = np.linspace(0, 8 * np.pi, steps)[None, :, None]
+    phase = rng.uniform(0, 2 * np.pi, (50, 1, 17))
+    x = (np.sin(t * rng.uniform(0.5, 1.5, (1, 1, 17)) + phase) + 0.05 * rng.normal(size=(50, steps, 17)))
+    x = x.reshape(-1, 17)
+    w = rng.normal(size=(17, 6)) / 4
+    y = np.tanh(x @ w) + 0.05 * rng.normal(size=(len(x), 6))
+    return _median_time(lambda: SparseGP.fit(x, y, m, signal_variance=4.0), repeats)
 
 
 def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
@@ -115,6 +138,12 @@ def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
         res["gp_fit_s_1000"] = round(gp_fit_s(1000, 1 if quick else 3), 2)
     if want("gp_fit_s_5000"):
         res["gp_fit_s_5000"] = None if quick else round(gp_fit_s(5000, 1), 1)
+    if want("sgpr_fit_s_50000_m1000"):
+        res["sgpr_fit_s_50000_m1000"] = None if quick else round(sgpr_fit_s(50_000, 1000, 1), 1)
+    for envs in (1, 10):
+        if want(f"gpdp_action_ms_{envs}_m1000"):
+            res[f"gpdp_action_ms_{envs}_m1000"] = round(gpdp_action_ms(envs, calls=100 if quick else 500,
+                                                                       sparse=True), 3)
     if "gpdp_update_steps_per_s" in res and "dql_update_steps_per_s" in res:
         res["dql_to_gpdp_update_ratio"] = round(res["dql_update_steps_per_s"] / res["gpdp_update_steps_per_s"], 3)
     return res

@@ -235,14 +235,19 @@ def _check_inputs(x: np.ndarray, y: np.ndarray) -> None:
 #   log|Qff + sn2 I| = N log sn2 + log|B|,
 #   y^T (Qff + sn2 I)^-1 y = y^T y / sn2 - ||c||^2,   c = LB^-1 Luu^-1 Kuf y / sn2,
 #   tr(Qff) = sn2 tr(A A^T).
-# The data enter only through P = Kuf Kfu (M x M), R = Kuf y (M x m) and y^T y, so one evaluation costs two
-# M x N products (P, and for the gradient H = 2 dF/dP Kuf + dF/dR y^T) plus O(M^3) work on M x M matrices,
-# whose gradient is taken by JAX in float64. Predictions (Titsias eq. 6):
+# With T = Luu^-1 Kuf (one triangular solve, M x N) the bound is a function of S = T T^T, Q = T y and y^T y
+# only, whose gradient JAX takes in float64 on M x M matrices; the chain back through T costs one more M x N
+# product (dF/dKuf = Luu^-T (2 dF/dS T + dF/dQ y^T)), and dF/dLuu = -dF/dKuf T^T needs only S and Q. Forming
+# T rather than Kuf Kfu matters: tr(Kff - Qff) / sn2 cancels to a few digits, and Luu^-1 (Kuf Kfu) Luu^-T
+# loses as many digits as Kuu's condition number has (measured: an objective noisy at 1e-6 relative, which
+# stopped L-BFGS), T T^T only its square root.
+# Predictions (Titsias eq. 6):
 #   mean(s) = k_su Sigma^-1 Kuf y / sn2,  var(s) = sp2 - k_su (Kuu^-1 - Sigma^-1) k_us,  Sigma = Kuu + P / sn2,
 # kept as alpha (M, m) and W (M, M) with W^T W = Kuu^-1 - Sigma^-1 = Luu^-T (I - B^-1) Luu^-1, so a query is
 # the same two mat-vecs as the exact GP's (`ExactGP.alpha`, `ExactGP.chol_inv`) and the policy need not know
 # which GP it has.
 
+INIT_SUBSET = 1000  # states of the exact GP whose hyper-parameters start a sparse fit
 SPARSE_JITTERS = (1e-6, 1e-5, 1e-4, 1e-3)  # relative to sp2, added to Kuu (raised during a fit only if needed)
 
 
@@ -281,25 +286,27 @@ _SMALL_BOUND = None
 
 
 def _small_bound():
-    """The negative bound as a function of the M x M statistics, with its gradient (jitted once, float64)."""
+    """(-F, its gradient w.r.t. S, Q, log sn2, sp2) as a function of the M x M statistics (jitted once, float64),
+    and the vector-Jacobian product of the Cholesky factorisation."""
     global _SMALL_BOUND
     if _SMALL_BOUND is None:
         import jax
         import jax.numpy as jnp
         from jax.scipy.linalg import solve_triangular
 
-        def neg_bound(kuu, p, r, log_sn2, sp2, yy, n):
+        def neg_bound(s, q, log_sn2, sp2, yy, n):
             sn2 = jnp.exp(log_sn2)
-            m = r.shape[1]
-            luu = jnp.linalg.cholesky(kuu)
-            aat = solve_triangular(luu, solve_triangular(luu, p, lower=True).T, lower=True) / sn2
-            b = jnp.eye(kuu.shape[0]) + 0.5 * (aat + aat.T)
+            m = q.shape[1]
+            b = jnp.eye(s.shape[0]) + 0.5 * (s + s.T) / sn2
             lb = jnp.linalg.cholesky(b)
-            c = solve_triangular(lb, solve_triangular(luu, r, lower=True), lower=True) / sn2
+            c = solve_triangular(lb, q, lower=True) / sn2
             return 0.5 * (n * m * jnp.log(2 * jnp.pi) + m * n * log_sn2 + 2 * m * jnp.sum(jnp.log(jnp.diag(lb)))
-                          + yy / sn2 - jnp.sum(c * c) + m * (n * sp2 - sn2 * jnp.trace(aat)) / sn2)
+                          + yy / sn2 - jnp.sum(c * c) + m * (n * sp2 - jnp.trace(s)) / sn2)
 
-        _SMALL_BOUND = jax.jit(jax.value_and_grad(neg_bound, argnums=(0, 1, 2, 3, 4)))
+        def chol_vjp(kuu, g_l):
+            return jax.vjp(jnp.linalg.cholesky, kuu)[1](jnp.tril(g_l))[0]
+
+        _SMALL_BOUND = (jax.jit(jax.value_and_grad(neg_bound, argnums=(0, 1, 2, 3))), jax.jit(chol_vjp))
     return _SMALL_BOUND
 
 
@@ -332,20 +339,31 @@ def sgpr_negative_bound(theta: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.n
         kuu_j = kuu + jitter * np.eye(len(z))
     d_uf = sq_dists(z, x, hp.lengthscale)
     kuf = hp.signal_variance * np.exp(-0.5 * d_uf)
-    p = kuf @ kuf.T
-    r = kuf @ y
+    try:
+        luu = scipy.linalg.cholesky(kuu_j, lower=True)
+    except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+        raise GPError("the inducing points' kernel matrix is not positive definite at these hyper-parameters") from None
+    t = scipy.linalg.solve_triangular(luu, kuf, lower=True)
+    s_mat = t @ t.T
+    q = t @ y
+    bound, chol_vjp = _small_bound()
     with _x64():
-        val, grads = _small_bound()(jnp.asarray(kuu_j), jnp.asarray(p), jnp.asarray(r),
-                                    jnp.asarray(np.log(hp.noise_variance)), jnp.asarray(hp.signal_variance),
-                                    jnp.asarray(float(np.sum(y * y))), jnp.asarray(float(n)))
-        g_kuu, g_p, g_r, g_logsn2, g_sp2 = (np.asarray(g, np.float64) for g in grads)
-    if not np.isfinite(val):
-        raise GPError("the sparse GP bound is not finite; check the inputs and hyper-parameters")
-    if not with_grad:
-        return float(val)
-    g_p = 0.5 * (g_p + g_p.T)
+        val, grads = bound(jnp.asarray(s_mat), jnp.asarray(q), jnp.asarray(np.log(hp.noise_variance)),
+                           jnp.asarray(hp.signal_variance), jnp.asarray(float(np.sum(y * y))), jnp.asarray(float(n)))
+        val = float(val)
+        if not np.isfinite(val):
+            raise GPError("the sparse GP bound is not finite; check the inputs and hyper-parameters")
+        if not with_grad:
+            return val
+        g_s, g_q, g_logsn2, g_sp2 = (np.asarray(g, np.float64) for g in grads)
+        g_s = 0.5 * (g_s + g_s.T)
+        lg = scipy.linalg.solve_triangular(luu, g_s, lower=True, trans="T")  # Luu^-T dF/dS
+        lq = scipy.linalg.solve_triangular(luu, g_q, lower=True, trans="T")
+        g_kuf = 2.0 * lg @ t + lq @ y.T
+        g_luu = -(2.0 * lg @ s_mat + lq @ q.T)
+        g_kuu = np.asarray(chol_vjp(jnp.asarray(kuu_j), jnp.asarray(g_luu)), np.float64)
     g_kuu = 0.5 * (g_kuu + g_kuu.T)
-    w_uf = (2.0 * g_p @ kuf + g_r @ y.T) * kuf  # dF/dKuf elementwise times Kuf (d Kuf / d log sp2 = Kuf)
+    w_uf = g_kuf * kuf  # d Kuf / d log sp2 = Kuf
     w_uu = g_kuu * kuu
     grad = np.empty_like(theta)
     grad[0] = float(g_logsn2)
@@ -413,13 +431,19 @@ class SparseGP:
             init: GPHyperparameters | None = None, signal_variance: float | None = None, seed: int = 0,
             z: np.ndarray | None = None) -> SparseGP:
         """Maximise the collapsed bound over log hyper-parameters (L-BFGS-B, the exact GP's bounds), with the
-        inducing inputs fixed at k-means centres of x (or `z`); `signal_variance` holds sp2 fixed."""
+        inducing inputs fixed at k-means centres of x (or `z`); `signal_variance` holds sp2 fixed. Without
+        `init`, the start is the exact GP fitted on a random INIT_SUBSET of the states (when there are more)."""
         x, y, _ = _as_gp_data(x, y, None)
         if num_inducing < 1:
             raise GPError(f"a sparse GP needs at least one inducing point, got {num_inducing}")
         if signal_variance is not None and not (np.isfinite(signal_variance) and signal_variance > 0):
             raise GPError(f"a fixed signal variance must be a positive number, got {signal_variance!r}")
         z = kmeans_inducing(x, num_inducing, seed) if z is None else np.asarray(z, np.float64)
+        if init is None and len(x) > INIT_SUBSET:
+            # start from the exact GP of a random subset (seconds): the bound then needs a few L-BFGS steps, each
+            # of which costs about 2.5 M^2 N multiply-adds, instead of a few dozen from the median heuristic
+            sub = np.sort(np.random.default_rng(seed).choice(len(x), INIT_SUBSET, replace=False))
+            init = ExactGP.fit(x[sub], y[sub], ard=ard, max_iter=max_iter, signal_variance=signal_variance).hyper
         hp0 = init or initial_hyperparameters(x, y, ard)
         if signal_variance is not None:
             hp0 = GPHyperparameters(hp0.noise_variance, float(signal_variance), hp0.lengthscale)
