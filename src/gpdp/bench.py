@@ -116,7 +116,8 @@ def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
 
     want = (lambda k: not only or k in only)
     machine = {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-               "jax_backend": jax.default_backend(), "jax": jax.__version__}
+               "jax_backend": jax.default_backend(), "jax": jax.__version__,
+               "device": f"{len(jax.devices())} x {jax.devices()[0].device_kind}"}
     res: dict = {"quick": quick, "machine": machine}
     reps = 3 if quick else 7
     if want("gpdp_update_steps_per_s"):
@@ -156,6 +157,6 @@ def format_bench(res: dict) -> str:
             continue
         lines.append(f"| {k} | {'skipped (--quick)' if v is None else v} |")
     m = res["machine"]
-    lines.append(f"\n{m['cpus']} CPUs, {m['processor']}, JAX {m['jax']} on {m['jax_backend']}"
+    lines.append(f"\n{m['cpus']} CPUs, {m['processor']}, JAX {m['jax']} on {m['jax_backend']} ({m.get('device')})"
                  + (" (quick)" if res["quick"] else ""))
     return "\n".join(lines)
