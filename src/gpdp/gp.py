@@ -261,9 +261,16 @@ def kmeans_inducing(x: np.ndarray, num_inducing: int, seed: int = 0, iters: int 
         return x.copy()
     rng = np.random.default_rng(seed)
     z = x[np.sort(rng.choice(len(x), num_inducing, replace=False))].copy()
+    buf = np.empty((min(block, len(x)), len(z)))
+    assign = np.empty(len(x), np.int64)
     for _ in range(iters):
-        assign = np.concatenate([np.argmin(sq_dists(x[i:i + block], z, 1.0), axis=1)
-                                 for i in range(0, len(x), block)])
+        zz = np.sum(z * z, 1)
+        for i in range(0, len(x), block):
+            xb = x[i:i + block]
+            d = buf[: len(xb)]
+            np.matmul(xb, -2.0 * z.T, out=d)  # ||x - z||^2 - ||x||^2: enough for the argmin
+            d += zz
+            assign[i:i + len(xb)] = np.argmin(d, axis=1)
         counts = np.bincount(assign, minlength=len(z))
         sums = np.zeros_like(z)
         np.add.at(sums, assign, x)
@@ -323,12 +330,28 @@ def _kuu_with_jitter(z: np.ndarray, hp: GPHyperparameters) -> tuple[np.ndarray, 
                   f"{SPARSE_JITTERS[-1]:g} x sp2; use fewer inducing points")
 
 
+class _Workspace:
+    """The (M, N) buffers of one fit, allocated once: a fresh 400 MB temporary per evaluation (M = 1000,
+    N = 50k) cost about as much in page faults as the products themselves."""
+
+    def __init__(self):
+        self.shape = None
+
+    def get(self, m: int, n: int) -> tuple[np.ndarray, ...]:
+        if self.shape != (m, n):
+            self.d, self.kuf, self.t, self.g = (np.empty((m, n)) for _ in range(4))
+            self.shape = (m, n)
+        return self.d, self.kuf, self.t, self.g
+
+
 def sgpr_negative_bound(theta: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, ard: bool = False,
-                        with_grad: bool = True, jitter: float | None = None):
+                        with_grad: bool = True, jitter: float | None = None, workspace: _Workspace | None = None):
     """-F (Titsias' collapsed bound, summed over the columns of y) and its gradient w.r.t. theta = log(sn2, sp2, l...).
 
-    `jitter` (absolute, added to Kuu) is held fixed during a fit so the objective is smooth; None picks it."""
+    `jitter` (absolute, added to Kuu) is held fixed during a fit so the objective is smooth; None picks it.
+    `workspace` keeps the (M, N) buffers between calls of one fit."""
     import jax.numpy as jnp
+    from scipy.linalg.blas import dgemm, dtrsm
 
     hp = _unpack(theta, x.shape[1] if ard else None)
     n = len(x)
@@ -337,13 +360,22 @@ def sgpr_negative_bound(theta: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.n
     else:
         kuu = se_kernel(z, z, hp.signal_variance, hp.lengthscale)
         kuu_j = kuu + jitter * np.eye(len(z))
-    d_uf = sq_dists(z, x, hp.lengthscale)
-    kuf = hp.signal_variance * np.exp(-0.5 * d_uf)
+    d_uf, kuf, t, g_kuf = (workspace or _Workspace()).get(len(z), n)
+    zs, xs = z / hp.lengthscale, x / hp.lengthscale
+    np.matmul(zs, -2.0 * xs.T, out=d_uf)  # squared distances, in place
+    d_uf += np.sum(zs * zs, 1)[:, None]
+    d_uf += np.sum(xs * xs, 1)[None, :]
+    np.maximum(d_uf, 0.0, out=d_uf)
+    np.multiply(d_uf, -0.5, out=kuf)
+    np.exp(kuf, out=kuf)
+    kuf *= hp.signal_variance
     try:
         luu = scipy.linalg.cholesky(kuu_j, lower=True)
     except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
         raise GPError("the inducing points' kernel matrix is not positive definite at these hyper-parameters") from None
-    t = scipy.linalg.solve_triangular(luu, kuf, lower=True)
+    # T = Luu^-1 Kuf in place: the C-ordered (M, N) buffer is the Fortran-ordered T^T, and T^T = Kuf^T Luu^-T
+    np.copyto(t, kuf)
+    dtrsm(1.0, luu, t.T, side=1, lower=1, trans_a=1, overwrite_b=1)
     s_mat = t @ t.T
     q = t @ y
     bound, chol_vjp = _small_bound()
@@ -359,23 +391,26 @@ def sgpr_negative_bound(theta: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.n
         g_s = 0.5 * (g_s + g_s.T)
         lg = scipy.linalg.solve_triangular(luu, g_s, lower=True, trans="T")  # Luu^-T dF/dS
         lq = scipy.linalg.solve_triangular(luu, g_q, lower=True, trans="T")
-        g_kuf = 2.0 * lg @ t + lq @ y.T
         g_luu = -(2.0 * lg @ s_mat + lq @ q.T)
         g_kuu = np.asarray(chol_vjp(jnp.asarray(kuu_j), jnp.asarray(g_luu)), np.float64)
+    # dF/dKuf = 2 Luu^-T dF/dS T + Luu^-T dF/dQ y^T, in place (as its transpose, Fortran-ordered)
+    np.matmul(2.0 * lg, t, out=g_kuf)
+    dgemm(1.0, y, lq, beta=1.0, c=g_kuf.T, trans_b=1, overwrite_c=1)
     g_kuu = 0.5 * (g_kuu + g_kuu.T)
-    w_uf = g_kuf * kuf  # d Kuf / d log sp2 = Kuf
+    g_kuf *= kuf  # w_uf: d Kuf / d log sp2 = Kuf
+    w_uf = g_kuf
     w_uu = g_kuu * kuu
     grad = np.empty_like(theta)
     grad[0] = float(g_logsn2)
     grad[1] = float(np.sum(w_uf) + np.sum(w_uu) + g_sp2 * hp.signal_variance)
     if ard:
-        for j in range(x.shape[1]):
-            zj, xj = z[:, j] / hp.lengthscale[j], x[:, j] / hp.lengthscale[j]
-            # sum_uf w_uf (z_uj - x_fj)^2 without forming the (M, N) difference
-            grad[2 + j] = (w_uf.sum(1) @ zj**2 - 2.0 * zj @ (w_uf @ xj) + w_uf.sum(0) @ xj**2
-                           + w_uu.sum(1) @ zj**2 - 2.0 * zj @ (w_uu @ zj) + w_uu.sum(0) @ zj**2)
+        # sum_uf w_uf (z_uj - x_fj)^2 / l_j^2 for every j without forming the (M, N, d) differences
+        wx, r_uf, c_uf = w_uf @ xs, w_uf.sum(1), w_uf.sum(0)
+        wz, r_uu, c_uu = w_uu @ zs, w_uu.sum(1), w_uu.sum(0)
+        grad[2:] = (r_uf @ zs**2 - 2.0 * np.sum(zs * wx, 0) + c_uf @ xs**2
+                    + r_uu @ zs**2 - 2.0 * np.sum(zs * wz, 0) + c_uu @ zs**2)
     else:
-        grad[2] = float(np.sum(w_uf * d_uf) + np.sum(w_uu * sq_dists(z, z, hp.lengthscale)))
+        grad[2] = float(np.dot(w_uf.ravel(), d_uf.ravel()) + np.sum(w_uu * sq_dists(z, z, hp.lengthscale)))
     return float(val), grad
 
 
@@ -457,6 +492,7 @@ class SparseGP:
         theta0 = np.clip(theta0, lo, hi)
         # the jitter is fixed at what the initial hyper-parameters need, so the objective is smooth
         _, _, jitter = _kuu_with_jitter(z, _unpack(theta0, x.shape[1] if ard else None))
+        workspace = _Workspace()
 
         def objective(t_free):
             # a trial step far out (a long lengthscale makes Kuu nearly singular) may need more jitter: raise it
@@ -466,7 +502,7 @@ class SparseGP:
             theta[free] = t_free
             while True:
                 try:
-                    val, grad = sgpr_negative_bound(theta, x, y, z, ard, True, jitter)
+                    val, grad = sgpr_negative_bound(theta, x, y, z, ard, True, jitter, workspace)
                     return val, grad[free]
                 except GPError:
                     sp2 = float(np.exp(theta[1]))
