@@ -301,6 +301,8 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
     points: list[dict] = []
     for run in sorted(runs.glob("*-seed*")):
         kind, _, seed = run.name.rpartition("-seed")
+        if kind not in ("gpdp", "dql") or not seed.isdigit():
+            continue  # another profile's run kept beside these (e.g. gpdp-authors-seed0): not this table's
         for snap in sorted((run / "snapshots").glob("step-*")):
             step = int(snap.name[5:])
             makers = {"D-QL": lambda s=snap: DQLPolicy.load(s, seed=0)} if kind == "dql" else {
