@@ -8,6 +8,12 @@ authors' beta_min = 1) are not applied: those need their own training runs, and 
 
     python benchmarks/profile_claims.py results/walker2d-v5-hours --profile paper \
         --out results/walker2d-v5-hours/profiles/paper --seeds 0,1,2
+
+`--gpdp-run gpdp-authors` takes the GPDP agents from runs/gpdp-authors-seed<S> instead (trained with the
+profile's training settings, e.g. `--beta-min 1`), so the profile is judged on networks it trained:
+
+    python benchmarks/profile_claims.py results/walker2d-v5-hours --profile authors --gpdp-run gpdp-authors \
+        --out results/walker2d-v5-hours/profiles/authors-trained --seeds 0
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--preset", default="hours")
     p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--gpdp-run", default="gpdp", help="GPDP run folders are runs/<this>-seed<S>")
     a = p.parse_args()
     seeds = tuple(int(s) for s in a.seeds.split(","))
     runs = a.out / "runs"
@@ -40,8 +47,8 @@ def main() -> None:
     ds = OfflineDataset.load(a.out / "dataset.npz")
     guidance = {k: v for k, v in profile_values(a.profile).items() if k in GUIDANCE_FIELDS}
     for seed in seeds:
-        src = a.source / "runs" / f"gpdp-seed{seed}"
-        dst = runs / src.name
+        src = a.source / "runs" / f"{a.gpdp_run}-seed{seed}"
+        dst = runs / f"gpdp-seed{seed}"
         if (src / "agent.json").exists() and not (dst / "guidance.npz").exists():
             dst.mkdir(exist_ok=True)
             for f in ("agent.json", "agent.msgpack", "config.json"):
