@@ -258,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "algorithm under both conditions. Both write table.md, results.json and figures. Finished "
                        "steps are reused; an interrupted run resumes.")
     p.add_argument("--preset", default="shipped", choices=("shipped", "quick", "hours", "paper"),
-                   help="shipped (default): evaluate the trained agents shipped with the package, ~2 min, trains "
+                   help="shipped (default): evaluate the trained agents shipped with the package, ~1 min, trains "
                         "nothing; quick: ~10 min smoke-scale training; hours: 1e6 dataset, 300k GPDP/150k D-QL "
                         "updates; paper: full protocol (2e6 updates)")
     p.add_argument("--seeds", type=_int_list, default=None, metavar="S,S",

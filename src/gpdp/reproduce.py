@@ -41,7 +41,7 @@ class Preset:
 
 PRESETS = {
     "shipped": Preset("shipped", "the trained agents shipped with the package, evaluated under both conditions "
-                      "(about 2 minutes on 2 CPU cores; trains nothing: the training presets do)",
+                      "(about a minute on 2 CPU cores; trains nothing: the training presets do)",
                       dataset_size=0, gpdp_steps=0, dql_steps=0, seeds=(0,), shipped=True, gif_steps=520),
     "quick": Preset("quick", "smoke-scale demonstration (about 10 minutes on 2 CPU cores); its numbers say the "
                     "pipeline works, not how the algorithms compare", dataset_size=100_000, gpdp_steps=10_000,
