@@ -91,7 +91,10 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
         old = json.loads(plan_file.read_text())
         # more (or other) seeds add run folders beside the old ones: only the scale and the profile must agree;
         # a plan written before profiles existed trained what the recommended profile trains
-        same = {**old, "profile": old.get("profile", "recommended"), "preset": {**old["preset"], "seeds": None}}
+        # preset fields added since the plan was written take their values from this preset (the old code had
+        # no such setting, which is what the field's default means)
+        old_preset = {**plan["preset"], **old["preset"], "seeds": None}
+        same = {**old, "profile": old.get("profile", "recommended"), "preset": old_preset}
         new = json.loads(json.dumps({**plan, "preset": {**plan["preset"], "seeds": None}}))
         if same != new:
             raise GPDPError(f"{out} holds a reproduce run with another plan ({old['preset']['name']}); "
