@@ -288,7 +288,7 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
         "comparison is in results/walker2d-v5-hours/table.md")
     log("writing the table and figures")
     return write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, None, notes,
-                        scale=scale)
+                        scale=scale, gif=gif.exists())
 
 
 def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_seeds: str, cache: Path,
@@ -333,7 +333,7 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
 
 def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_id: str, elapsed: float,
                  profile: str = "recommended", curves: list[dict] | None = None,
-                 notes: list[str] | None = None, scale: str | None = None) -> dict:
+                 notes: list[str] | None = None, scale: str | None = None, gif: bool = False) -> dict:
     from gpdp.report import (
         aggregate,
         claims,
@@ -386,7 +386,7 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
         md += ["Return vs updates (`fig_curves.png`, `curves` in results.json): protocol evaluations of the "
                "snapshots kept every 50k updates; average return per training seed, normal / shifted:", "",
                curves_markdown(curves), ""]
-    if (out / "gpdp-shifted.gif").exists():
+    if gif:
         md += ["`gpdp-shifted.gif`: GPDP's first shifted episode (the protocol's episode 0), the failure window "
                "marked in red.", ""]
     atomic_write_bytes(out / "table.md", "\n".join(md).encode())
