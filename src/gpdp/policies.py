@@ -46,8 +46,9 @@ def resolve_agent_path(kind: str, path: str) -> Path:
     if shipped is not None:
         return shipped
     names = ", ".join(f"{kind}:{e}" for e in shipped_env_ids(kind)) or "none"
-    raise GPDPError(f"no checkpoint folder at {path!r} and no shipped {kind} agent for an environment of that "
-                    f"name (shipped: {names})")
+    label = {"sac-s": "SAC", "sac-d": "SAC", "gpdp": "GPDP", "diffusion": "GPDP", "dql": "D-QL"}[kind]
+    raise GPDPError(f"no {label} checkpoint folder at {path!r} and no shipped {kind} agent for an environment of "
+                    f"that name (shipped: {names})")
 
 
 def resolve_sac_path(path: str) -> Path:
