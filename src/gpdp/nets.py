@@ -75,9 +75,18 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = activation(self.activation)
+        dt = COMPUTE_DTYPE[0]
+        if dt is not None:  # experimental (benchmarks/bf16_update.py): matmuls and activations in dt
+            x = x.astype(dt)
         for width in self.hidden:
-            x = act(nn.Dense(width)(x))
-        return nn.Dense(self.out_dim)(x)
+            x = act(nn.Dense(width, dtype=dt)(x))
+        out = nn.Dense(self.out_dim, dtype=dt)(x)
+        return out if dt is None else out.astype(jnp.float32)
+
+
+# The dtype MLPs compute in when traced (None: float32, the default and the only tested setting; parameters stay
+# float32 either way). A one-element list so a benchmark can set it before tracing; not a user option yet.
+COMPUTE_DTYPE: list = [None]
 
 
 class QEnsemble(nn.Module):
