@@ -202,7 +202,13 @@ class OfflineDataset:
 
     def best_episode(self) -> Episode:
         """The episode with the highest return (the first one on ties): GPDP's guidance trajectory."""
-        return self.episode(int(np.argmax(self.episode_returns())))
+        return self.best_episodes(1)[0]
+
+    def best_episodes(self, k: int) -> list[Episode]:
+        """The k highest-return episodes, best first (ties: the earlier episode first)."""
+        if not 1 <= k <= self.num_episodes:
+            raise DatasetError(f"asked for the {k} best episodes of a dataset with {self.num_episodes}")
+        return [self.episode(int(i)) for i in np.argsort(-self.episode_returns(), kind="stable")[:k]]
 
     def episode_sources(self) -> np.ndarray | None:
         if self.sources is None:

@@ -135,6 +135,39 @@ def initial_hyperparameters(x: np.ndarray, y: np.ndarray, ard: bool = False) -> 
     return GPHyperparameters(0.1 * sp2, sp2, ls)
 
 
+def _check_signal_variance(signal_variance: float | None) -> None:
+    if signal_variance is not None and not (np.isfinite(signal_variance) and signal_variance > 0):
+        raise GPError(f"a fixed signal variance must be a positive number, got {signal_variance!r}")
+
+
+def _fit_start(hp0: GPHyperparameters, signal_variance: float | None):
+    """theta0 (log hyper-parameters, clipped into the bounds), L-BFGS-B bounds and the mask of free entries;
+    `signal_variance` holds sigma_p^2 fixed (outside the optimiser's bounds if need be)."""
+    _check_signal_variance(signal_variance)
+    if signal_variance is not None:
+        hp0 = GPHyperparameters(hp0.noise_variance, float(signal_variance), hp0.lengthscale)
+    theta0 = _pack(hp0)
+    bounds = [LOG_NOISE_VAR_BOUNDS, LOG_SIGNAL_VAR_BOUNDS] + [LOG_LENGTHSCALE_BOUNDS] * (len(theta0) - 2)
+    free = np.ones(len(theta0), bool)
+    if signal_variance is not None:
+        free[1] = False
+        bounds[1] = (theta0[1], theta0[1])
+    lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
+    return np.clip(theta0, lo, hi), bounds, free
+
+
+def _minimize(objective, theta0: np.ndarray, bounds: list, free: np.ndarray, max_iter: int, what: str) -> np.ndarray:
+    """L-BFGS-B over the free entries of theta; the full theta at the optimum."""
+    res = scipy.optimize.minimize(objective, theta0[free], jac=True, method="L-BFGS-B",
+                                  bounds=[b for b, f in zip(bounds, free, strict=True) if f],
+                                  options={"maxiter": max_iter})
+    if not np.all(np.isfinite(res.x)):
+        raise GPError(f"{what} hyper-parameter fit diverged (non-finite hyper-parameters)")
+    theta = theta0.copy()
+    theta[free] = res.x
+    return theta
+
+
 @dataclass
 class ExactGP:
     """A fitted GP: training inputs, hyper-parameters and the cached factorisation."""
@@ -149,11 +182,7 @@ class ExactGP:
 
     @classmethod
     def from_hyperparameters(cls, x: np.ndarray, y: np.ndarray, hyper: GPHyperparameters) -> ExactGP:
-        x = np.asarray(x, np.float64)
-        y = np.asarray(y, np.float64)
-        if y.ndim == 1:
-            y = y[:, None]
-        _check_inputs(x, y)
+        x, y, _ = _as_gp_data(x, y, None)
         n = len(x)
         ky = se_kernel(x, x, hyper.signal_variance, hyper.lengthscale) + hyper.noise_variance * np.eye(n)
         chol, jitter = cholesky_with_jitter(ky)
@@ -171,24 +200,8 @@ class ExactGP:
         `signal_variance` fixes sigma_p^2 (the authors' code fixes sigma_p = 2, i.e. 4) and fits only the noise
         variance and the lengthscale(s); None fits all three (eq. 10 over omega = {sigma_n, sigma_p, l}).
         """
-        x = np.asarray(x, np.float64)
-        y = np.asarray(y, np.float64)
-        if y.ndim == 1:
-            y = y[:, None]
-        _check_inputs(x, y)
-        if signal_variance is not None and not (np.isfinite(signal_variance) and signal_variance > 0):
-            raise GPError(f"a fixed signal variance must be a positive number, got {signal_variance!r}")
-        hp0 = init or initial_hyperparameters(x, y, ard)
-        if signal_variance is not None:
-            hp0 = GPHyperparameters(hp0.noise_variance, float(signal_variance), hp0.lengthscale)
-        theta0 = _pack(hp0)
-        bounds = [LOG_NOISE_VAR_BOUNDS, LOG_SIGNAL_VAR_BOUNDS] + [LOG_LENGTHSCALE_BOUNDS] * (len(theta0) - 2)
-        free = np.ones(len(theta0), bool)
-        if signal_variance is not None:
-            free[1] = False  # held at log(signal_variance), outside the optimiser's bounds if need be
-            bounds[1] = (theta0[1], theta0[1])
-        lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
-        theta0 = np.clip(theta0, lo, hi)
+        x, y, _ = _as_gp_data(x, y, None)
+        theta0, bounds, free = _fit_start(init or initial_hyperparameters(x, y, ard), signal_variance)
 
         def objective(t_free):
             theta = theta0.copy()
@@ -196,13 +209,7 @@ class ExactGP:
             nll, grad = negative_log_marginal_likelihood(theta, x, y, ard, True)
             return nll, grad[free]
 
-        res = scipy.optimize.minimize(objective, theta0[free], jac=True, method="L-BFGS-B",
-                                      bounds=[b for b, f in zip(bounds, free, strict=True) if f],
-                                      options={"maxiter": max_iter})
-        if not np.all(np.isfinite(res.x)):
-            raise GPError("GP hyper-parameter fit diverged (non-finite hyper-parameters)")
-        theta = theta0.copy()
-        theta[free] = res.x
+        theta = _minimize(objective, theta0, bounds, free, max_iter, "GP")
         return cls.from_hyperparameters(x, y, _unpack(theta, x.shape[1] if ard else None))
 
     def predict(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -471,25 +478,14 @@ class SparseGP:
         x, y, _ = _as_gp_data(x, y, None)
         if num_inducing < 1:
             raise GPError(f"a sparse GP needs at least one inducing point, got {num_inducing}")
-        if signal_variance is not None and not (np.isfinite(signal_variance) and signal_variance > 0):
-            raise GPError(f"a fixed signal variance must be a positive number, got {signal_variance!r}")
+        _check_signal_variance(signal_variance)  # before the k-means, not after
         z = kmeans_inducing(x, num_inducing, seed) if z is None else np.asarray(z, np.float64)
         if init is None and len(x) > INIT_SUBSET:
             # start from the exact GP of a random subset (seconds): the bound then needs a few L-BFGS steps, each
             # of which costs about 2.5 M^2 N multiply-adds, instead of a few dozen from the median heuristic
             sub = np.sort(np.random.default_rng(seed).choice(len(x), INIT_SUBSET, replace=False))
             init = ExactGP.fit(x[sub], y[sub], ard=ard, max_iter=max_iter, signal_variance=signal_variance).hyper
-        hp0 = init or initial_hyperparameters(x, y, ard)
-        if signal_variance is not None:
-            hp0 = GPHyperparameters(hp0.noise_variance, float(signal_variance), hp0.lengthscale)
-        theta0 = _pack(hp0)
-        bounds = [LOG_NOISE_VAR_BOUNDS, LOG_SIGNAL_VAR_BOUNDS] + [LOG_LENGTHSCALE_BOUNDS] * (len(theta0) - 2)
-        free = np.ones(len(theta0), bool)
-        if signal_variance is not None:
-            free[1] = False
-            bounds[1] = (theta0[1], theta0[1])
-        lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
-        theta0 = np.clip(theta0, lo, hi)
+        theta0, bounds, free = _fit_start(init or initial_hyperparameters(x, y, ard), signal_variance)
         # the jitter is fixed at what the initial hyper-parameters need, so the objective is smooth
         _, _, jitter = _kuu_with_jitter(z, _unpack(theta0, x.shape[1] if ard else None))
         workspace = _Workspace()
@@ -510,13 +506,7 @@ class SparseGP:
                         raise
                     jitter = next(j * sp2 for j in SPARSE_JITTERS if j * sp2 > jitter)
 
-        res = scipy.optimize.minimize(objective, theta0[free], jac=True, method="L-BFGS-B",
-                                      bounds=[b for b, f in zip(bounds, free, strict=True) if f],
-                                      options={"maxiter": max_iter})
-        if not np.all(np.isfinite(res.x)):
-            raise GPError("sparse GP hyper-parameter fit diverged (non-finite hyper-parameters)")
-        theta = theta0.copy()
-        theta[free] = res.x
+        theta = _minimize(objective, theta0, bounds, free, max_iter, "sparse GP")
         return cls.from_data(x, y, z, _unpack(theta, x.shape[1] if ard else None), jitter)
 
     def predict(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

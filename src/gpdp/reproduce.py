@@ -63,7 +63,6 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy, train_gpdp
     from gpdp.collect import collect_dataset, load_behaviour_policy
     from gpdp.data import OfflineDataset
-    from gpdp.evaluate import evaluate
     from gpdp.policies import resolve_sac_path
     from gpdp.profiles import config_for, evaluation_options, sampler_options
     from gpdp.sac import SACPolicy
@@ -160,17 +159,8 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
         for seed, make in items:
             tag = algo.split(" ")[0].lower() + ("" if seed is None else f"-seed{seed}")
             f = evals / f"{tag}.json"
-            if f.exists():
-                rec = json.loads(f.read_text())
-            else:
-                log(f"[3/4] evaluating {algo}" + ("" if seed is None else f" (training seed {seed})"))
-                pol = make(0)
-                rec = {"algorithm": algo, "training_seed": seed,
-                       "sampler": pol.sampler_settings() if hasattr(pol, "sampler_settings") else None,
-                       "conditions": {c: evaluate(pol, env_id, c, preset.episodes, seed=0, progress=progress,
-                                                  episode_seeds=episode_seeds)
-                                      for c in ("normal", "shifted")}}
-                atomic_write_json(f, rec)
+            rec = evaluation_cached(f, algo, seed, make, env_id, preset.episodes, episode_seeds, progress, log,
+                                    f"[3/4] evaluating {algo}" + ("" if seed is None else f" (training seed {seed})"))
             records.setdefault(algo, []).append(rec)
 
     # 3b. learning curves from the runs' snapshots (every 50k updates), each evaluated with the protocol
@@ -193,6 +183,24 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     return summary
 
 
+def evaluation_cached(f: Path, algo: str, seed: int | None, make, env_id: str, episodes: int, episode_seeds: str,
+                      progress: bool | None, log, message: str) -> dict:
+    """The record of `make(0)` evaluated under both conditions with the protocol, read from `f` if it is there."""
+    from gpdp.checkpoint import read_json
+    from gpdp.evaluate import evaluate
+
+    if f.exists():
+        return read_json(f, "evaluation record")
+    log(message)
+    pol = make(0)
+    rec = {"algorithm": algo, "training_seed": seed,
+           "sampler": pol.sampler_settings() if hasattr(pol, "sampler_settings") else None,
+           "conditions": {c: evaluate(pol, env_id, c, episodes, seed=0, progress=progress,
+                                      episode_seeds=episode_seeds) for c in ("normal", "shifted")}}
+    atomic_write_json(f, rec)
+    return rec
+
+
 def _shipped_dirs(env_id: str) -> dict[str, Path]:
     from gpdp.policies import shipped_agent_dir, shipped_env_ids
 
@@ -211,7 +219,6 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
     from gpdp.agents.diffusion_ql import DQLConfig, DQLPolicy
     from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy
     from gpdp.checkpoint import read_json
-    from gpdp.evaluate import evaluate
     from gpdp.profiles import evaluation_options, sampler_options
     from gpdp.sac import SACPolicy
 
@@ -241,17 +248,9 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
     records: dict[str, list[dict]] = {}
     for i, (algo, (seed, make)) in enumerate(policies.items(), 1):
         f = evals / f"{algo.split(' ')[0].lower()}.json"
-        if f.exists():
-            rec = read_json(f, "evaluation record")
-        else:
-            log(f"[{i}/{len(policies)}] evaluating the shipped {algo} under both conditions")
-            pol = make(0)
-            rec = {"algorithm": algo, "training_seed": seed,
-                   "sampler": pol.sampler_settings() if hasattr(pol, "sampler_settings") else None,
-                   "conditions": {c: evaluate(pol, env_id, c, preset.episodes, seed=0, progress=progress,
-                                              episode_seeds=episode_seeds) for c in ("normal", "shifted")}}
-            atomic_write_json(f, rec)
-        records[algo] = [rec]
+        records[algo] = [evaluation_cached(f, algo, seed, make, env_id, preset.episodes, episode_seeds, progress,
+                                           log, f"[{i}/{len(policies)}] evaluating the shipped {algo} under both "
+                                           "conditions")]
 
     notes = []
     if profile != shipped["gpdp"].get("guidance_profile", "recommended"):

@@ -354,11 +354,10 @@ def fit_guidance(agent: GPDP, params: dict, ds: OfflineDataset, key) -> Guidance
 
 
 def guidance_episodes(ds: OfflineDataset, k: int) -> list:
-    """The k highest-return episodes, best first (ties: the earlier episode first)."""
+    """The k best episodes the guidance is fitted on, with the error naming the option."""
     if k > ds.num_episodes:
         raise GPDPError(f"--gp-episodes {k} is more than the dataset's {ds.num_episodes} episodes")
-    order = np.argsort(-ds.episode_returns(), kind="stable")[:k]
-    return [ds.episode(int(i)) for i in order]
+    return ds.best_episodes(k)
 
 
 # ---------------------------------------------------------------------------------------------------
