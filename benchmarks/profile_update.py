@@ -1,9 +1,12 @@
-"""Per-kernel profile of the jitted GPDP update (batch 256): traces one chunk of updates with the JAX
-profiler and sums the duration of every XLA kernel (thunk) by kind, in thread-milliseconds per update.
+"""Per-kernel profile of the jitted GPDP (or Diffusion-QL) update (batch 256): traces one chunk of updates with
+the JAX profiler and sums the duration of every XLA kernel (thunk) by kind, in thread-milliseconds per update,
+beside the wall time per update and the busy time of each thread.
 
     python benchmarks/profile_update.py                  # 50 updates, prints the table
     python benchmarks/profile_update.py --batch 128
+    python benchmarks/profile_update.py --precision bfloat16 [--agent dql]
 
+`ffi_call` is gpdp.kernels' AMX matmul (bfloat16), packing included.
 Kinds: `ynn_fusion` are matmuls (with their fused elementwise epilogues) run by XLA's YNNPACK library,
 `dot` the matmuls left to Eigen (mostly weight gradients X^T dY), the rest elementwise loop fusions:
 Mish and its derivative (`minimum_exponential`, `divide_select`, `select_multiply`, `multiply_select`),
@@ -19,6 +22,7 @@ import glob
 import os
 import re
 import tempfile
+import time
 
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_xprof_traceme=true").strip()
 
@@ -35,9 +39,16 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--updates", type=int, default=50)
     p.add_argument("--activation", default="mish")
+    p.add_argument("--precision", default="float32", help="--matmul-precision of the agent")
+    p.add_argument("--agent", choices=("gpdp", "dql"), default="gpdp")
     args = p.parse_args()
 
-    agent = GPDP(GPDPConfig(activation=args.activation), 17, 6)
+    if args.agent == "dql":
+        from gpdp.agents.diffusion_ql import DQL, DQLConfig
+
+        agent = DQL(DQLConfig(activation=args.activation, matmul_precision=args.precision), 17, 6)
+    else:
+        agent = GPDP(GPDPConfig(activation=args.activation, matmul_precision=args.precision), 17, 6)
     data = _random_data(100_000)
     chunk = make_chunk_fn(agent.update, args.batch, args.updates)
     state = agent.init(jax.random.PRNGKey(0))
@@ -46,20 +57,26 @@ def main() -> None:
     jax.block_until_ready(state)
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d):
+            t0 = time.perf_counter()
             state, _ = chunk(state, data, key, jnp.uint32(args.updates))
             jax.block_until_ready(state)
+            wall = time.perf_counter() - t0
         profile = jax.profiler.ProfileData.from_file(glob.glob(f"{d}/**/*.xplane.pb", recursive=True)[0])
         kinds: collections.Counter = collections.Counter()
+        threads: collections.Counter = collections.Counter()
         for plane in profile.planes:
             for line in plane.lines:
                 for ev in line.events:
                     name = ev.name
-                    if name.startswith(("Thunk", "$", "Slinky", "Pjit", "end:")) or name.startswith("while"):
+                    if name.startswith(("Thunk", "$", "Slinky", "Pjit", "end:", "Common")) or name.startswith("while"):
                         continue  # containers and host-side events, not kernels
                     kinds[re.sub(r"[._]\d+$", "", name)] += ev.duration_ns
+                    threads[line.name.split("/")[0]] += ev.duration_ns
     total = sum(kinds.values())
-    print(f"GPDP update, batch {args.batch}, {args.activation}: kernel thread-time per update "
-          f"{total / 1e6 / args.updates:.2f} ms")
+    print(f"{args.agent.upper()} update, batch {args.batch}, {args.activation}, {args.precision} matmuls: kernel "
+          f"thread-time per update {total / 1e6 / args.updates:.2f} ms, wall {1e3 * wall / args.updates:.2f} ms "
+          f"(traced); busy per thread kind: "
+          + ", ".join(f"{k} {v / 1e6 / args.updates:.2f} ms" for k, v in threads.most_common()))
     print("| kernel kind | thread-ms / update | share |")
     print("|---|---:|---:|")
     for name, ns in kinds.most_common(14):

@@ -146,7 +146,14 @@ def provenance() -> dict[str, Any]:
         "git_commit": git_commit(),
         "versions": versions(),
         "machine": {"cpus": os.cpu_count(), "processor": platform.machine()},
+        "bf16_matmul": _bf16_matmul_status(),
     }
+
+
+def _bf16_matmul_status() -> str:
+    from gpdp.kernels import status
+
+    return status()
 
 
 def record_run_start(out: Path | str, resumed: bool) -> dict[str, Any]:

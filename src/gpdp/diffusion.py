@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpdp.errors import GPDPError
+from gpdp.kernels import dot_general_for
 from gpdp.nets import activation, sinusoidal_embedding
 
 SCHEDULES = ("vp", "linear", "cosine")
@@ -89,16 +90,19 @@ class NoiseNet(nn.Module):
     hidden: tuple[int, ...] = (256, 256, 256)
     activation: str = "mish"
     time_embed_dim: int = 16
+    precision: str = "float32"
+    """Matmul precision of the main MLP (gpdp.nets.MLP.precision); the small step-embedding layers stay float32."""
 
     @nn.compact
     def __call__(self, obs, noisy_action, step):
         act = activation(self.activation)
+        dot = dot_general_for(self.precision)
         t = sinusoidal_embedding(step + 1, self.time_embed_dim)
         t = nn.Dense(self.time_embed_dim)(act(nn.Dense(2 * self.time_embed_dim)(t)))
         x = jnp.concatenate([obs, noisy_action, t], axis=-1)
         for w in self.hidden:
-            x = act(nn.Dense(w)(x))
-        return nn.Dense(self.action_dim)(x)
+            x = act(nn.Dense(w, dot_general=dot)(x))
+        return nn.Dense(self.action_dim, dot_general=dot)(x)
 
 
 EpsFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]  # (obs, a_i, step) -> eps

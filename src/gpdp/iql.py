@@ -30,10 +30,11 @@ class ValueNet(nn.Module):
 
     hidden: tuple[int, ...] = (256, 256, 256)
     activation: str = "mish"
+    precision: str = "float32"
 
     @nn.compact
     def __call__(self, obs):
-        return MLP(self.hidden, 1, self.activation)(obs)[..., 0]
+        return MLP(self.hidden, 1, self.activation, self.precision)(obs)[..., 0]
 
 
 class TwinQ(nn.Module):
@@ -42,10 +43,11 @@ class TwinQ(nn.Module):
 
     hidden: tuple[int, ...] = (256, 256, 256)
     activation: str = "mish"
+    precision: str = "float32"
 
     @nn.compact
     def __call__(self, obs, action):
-        return QEnsemble(tuple(self.hidden), 2, self.activation)(obs, action)
+        return QEnsemble(tuple(self.hidden), 2, self.activation, self.precision)(obs, action)
 
 
 class CriticParams(NamedTuple):

@@ -8,6 +8,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from gpdp.kernels import dot_general_for
+
 
 def _mish_parts(x: jax.Array):
     e = jnp.exp(jnp.minimum(x, 20.0))
@@ -71,21 +73,27 @@ class MLP(nn.Module):
     hidden: Sequence[int]
     out_dim: int
     activation: str = "relu"
+    precision: str = "float32"
+    """Matmul precision (gpdp.kernels.MATMUL_PRECISIONS): float32, or bfloat16 operands with float32
+    accumulation in the forward and backward products (parameters and everything else stay float32)."""
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = activation(self.activation)
+        dot = dot_general_for(self.precision)
         dt = COMPUTE_DTYPE[0]
-        if dt is not None:  # experimental (benchmarks/bf16_update.py): matmuls and activations in dt
+        if dt is not None:  # experimental (benchmarks/precision_update.py): matmuls and activations in dt
             x = x.astype(dt)
         for width in self.hidden:
-            x = act(nn.Dense(width, dtype=dt)(x))
-        out = nn.Dense(self.out_dim, dtype=dt)(x)
+            x = act(nn.Dense(width, dtype=dt, dot_general=dot)(x))
+        out = nn.Dense(self.out_dim, dtype=dt, dot_general=dot)(x)
         return out if dt is None else out.astype(jnp.float32)
 
 
-# The dtype MLPs compute in when traced (None: float32, the default and the only tested setting; parameters stay
-# float32 either way). A one-element list so a benchmark can set it before tracing; not a user option yet.
+# The dtype MLPs compute in when traced: every operation, not only the matmuls (None: float32, the default;
+# parameters stay float32 either way). XLA's route to bfloat16, measured slower than float32 on the CPU
+# (benchmarks/precision_update.py); a one-element list so that benchmark can set it before tracing. The
+# user option is MLP.precision.
 COMPUTE_DTYPE: list = [None]
 
 
@@ -95,13 +103,14 @@ class QEnsemble(nn.Module):
     hidden: Sequence[int]
     num: int = 2
     activation: str = "relu"
+    precision: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         ensemble = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True},
                            in_axes=None, out_axes=0, axis_size=self.num)
         x = jnp.concatenate([obs, action], axis=-1)
-        return ensemble(self.hidden, 1, self.activation)(x)[..., 0]
+        return ensemble(self.hidden, 1, self.activation, self.precision)(x)[..., 0]
 
 
 def sinusoidal_embedding(t: jax.Array, dim: int, max_period: float = 10000.0) -> jax.Array:

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 from gpdp.diffusion import SAMPLER_VARIANCES, SCHEDULES
 from gpdp.errors import CheckpointError, GPDPError
+from gpdp.kernels import MATMUL_PRECISIONS
 
 if TYPE_CHECKING:
     from gpdp.data import OfflineDataset
@@ -39,6 +40,9 @@ class DiffusionAgentConfig:
     """Discount gamma."""
     target_update_rate: float = 0.005
     """Polyak rate eta of the target critic."""
+    matmul_precision: str = "float32"
+    """Precision of the networks' matmuls in training and acting: float32, or bfloat16 (operands rounded to
+    bfloat16, float32 accumulation, float32 parameters; on AMX CPUs through gpdp.kernels)."""
     sampler_variance: str = "posterior"
     """Noise of each reverse step when acting: posterior (DDPM's posterior variance, what the Diffusion-QL code
     samples with; the recommended profile) or beta (Sigma_theta = beta_i, paper eq. 3); training is unaffected."""
@@ -47,6 +51,9 @@ class DiffusionAgentConfig:
         if self.sampler_variance not in SAMPLER_VARIANCES:
             raise GPDPError(f"unknown sampler variance {self.sampler_variance!r}; choose one of "
                             f"{', '.join(SAMPLER_VARIANCES)}")
+        if self.matmul_precision not in MATMUL_PRECISIONS:
+            raise GPDPError(f"unknown matmul precision {self.matmul_precision!r}; choose one of "
+                            f"{', '.join(MATMUL_PRECISIONS)}")
         if self.schedule not in SCHEDULES:
             raise GPDPError(f"unknown schedule {self.schedule!r}; choose one of {', '.join(SCHEDULES)}")
         if self.num_diffusion_steps < 1:
@@ -62,6 +69,8 @@ class DiffusionAgentConfig:
         if unknown:
             raise CheckpointError(f"checkpoint config has fields this gpdp does not know: {sorted(unknown)}")
         d = dict(d)
+        # agents saved before the option existed were trained with float32 matmuls, whatever the default is now
+        d.setdefault("matmul_precision", "float32")
         if "hidden" in d:
             d["hidden"] = tuple(d["hidden"])
         return cls(**d)

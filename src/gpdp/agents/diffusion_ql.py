@@ -83,8 +83,9 @@ class DQL:
     def __init__(self, config: DQLConfig, obs_dim: int, action_dim: int):
         self.config = config
         self.obs_dim, self.action_dim = obs_dim, action_dim
-        self.noise_net = NoiseNet(action_dim, tuple(config.hidden), config.activation, config.time_embed_dim)
-        self.q_net = TwinQ(tuple(config.hidden), config.activation)
+        self.noise_net = NoiseNet(action_dim, tuple(config.hidden), config.activation, config.time_embed_dim,
+                                  config.matmul_precision)
+        self.q_net = TwinQ(tuple(config.hidden), config.activation, config.matmul_precision)
         self.schedule = make_schedule(config.schedule, config.num_diffusion_steps, config.beta_min, config.beta_max)
         clip = [optax.clip_by_global_norm(config.grad_norm)] if config.grad_norm > 0 else []
         self.opt = optax.chain(*clip, optax.adam(config.learning_rate))

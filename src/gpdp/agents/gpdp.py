@@ -152,9 +152,10 @@ class GPDP:
     def __init__(self, config: GPDPConfig, obs_dim: int, action_dim: int):
         self.config = config
         self.obs_dim, self.action_dim = obs_dim, action_dim
-        self.noise_net = NoiseNet(action_dim, tuple(config.hidden), config.activation, config.time_embed_dim)
-        self.q_net = TwinQ(tuple(config.hidden), config.activation)
-        self.v_net = ValueNet(tuple(config.hidden), config.activation)
+        self.noise_net = NoiseNet(action_dim, tuple(config.hidden), config.activation, config.time_embed_dim,
+                                  config.matmul_precision)
+        self.q_net = TwinQ(tuple(config.hidden), config.activation, config.matmul_precision)
+        self.v_net = ValueNet(tuple(config.hidden), config.activation, config.matmul_precision)
         self.schedule: Schedule = make_schedule(config.schedule, config.num_diffusion_steps, config.beta_min,
                                                 config.beta_max)
         self.opt = optax.adam(config.learning_rate)

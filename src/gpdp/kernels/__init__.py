@@ -1,0 +1,198 @@
+"""bfloat16 matrix products for the training update: Intel AMX through an XLA FFI custom call, or XLA.
+
+`bf16_matmul(x, w)` rounds both operands to bfloat16 and multiplies them with float32 accumulation and a
+float32 result; its gradient does the same for the two backward products (dx = g w^T, dw = x^T g), so every
+matmul of a network's forward and backward pass reads bfloat16 while parameters, optimiser state and every
+other operation stay float32 (mixed precision as in Micikevicius et al. 2018, with bfloat16 instead of
+float16 so no loss scaling is needed).
+
+Where it runs:
+- x86-64 Linux CPU with AMX-BF16 (Intel Sapphire Rapids and later): `amx_matmul.cc`, compiled on first use
+  with the system C++ compiler against JAX's FFI headers into a cache folder (GPDP_KERNEL_CACHE, default
+  ~/.cache/gpdp/kernels), loaded and registered with XLA. XLA's own CPU dot does not use AMX: on the 2-core
+  development VM a 256^3 product ran at about 190 GFLOP/s in float32 under XLA and its bfloat16 dot only
+  paid in one of the three layouts a backward pass needs (benchmarks/precision_update.py).
+- GPU: XLA's native bfloat16 dot (preferred_element_type=float32).
+- any other CPU: the operands are rounded to bfloat16 and multiplied in float32 by XLA: the same numbers up
+  to summation order, no faster. `acceleration()` says which of the three is in use.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gpdp.errors import GPDPError
+
+MATMUL_PRECISIONS = ("float32", "bfloat16")
+_TARGET = "gpdp_amx_matmul"
+_SOURCE = Path(__file__).with_name("amx_matmul.cc")
+_lock = threading.Lock()
+_state: dict = {}
+
+
+def check_precision(precision: str) -> str:
+    if precision not in MATMUL_PRECISIONS:
+        raise GPDPError(f"unknown matmul precision {precision!r}; choose one of {', '.join(MATMUL_PRECISIONS)}")
+    return precision
+
+
+def cpu_has_amx() -> bool:
+    """Linux x86-64 with the AMX-BF16 and AVX512-BF16 flags in /proc/cpuinfo."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split("flags", 2)[1].split("\n", 1)[0].split()
+    except (OSError, IndexError):
+        return False
+    return {"amx_bf16", "amx_tile", "avx512_bf16", "avx512bw"} <= set(flags)
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("GPDP_KERNEL_CACHE") or Path.home() / ".cache" / "gpdp" / "kernels")
+
+
+def _compiler() -> str | None:
+    for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def build(verbose: bool = False) -> Path:
+    """Compile amx_matmul.cc (once per source, compiler and jaxlib version) and return the library's path.
+
+    The library is written to a temporary name and renamed, so an interrupted build leaves nothing half-written.
+    Raises GPDPError when there is no C++ compiler or the compiler fails."""
+    import jaxlib
+
+    cxx = _compiler()
+    if cxx is None:
+        raise GPDPError("bfloat16 matmuls on AMX need a C++ compiler (c++, g++ or clang++ on PATH, or CXX)")
+    include = jax.ffi.include_dir()
+    flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-mamx-tile", "-mamx-bf16", "-mavx512f", "-mavx512bw",
+             "-mavx512bf16", "-w"]
+    key = hashlib.sha256(_SOURCE.read_bytes() + " ".join([cxx, jaxlib.__version__, *flags]).encode()).hexdigest()
+    lib = _cache_dir() / f"libgpdp_amx_{key[:16]}.so"
+    if lib.exists():
+        return lib
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=lib.parent, suffix=".so.part")
+    os.close(fd)
+    try:
+        proc = subprocess.run([cxx, *flags, f"-I{include}", str(_SOURCE), "-o", tmp], capture_output=True,
+                              text=True)
+        if proc.returncode != 0:
+            raise GPDPError(f"compiling {_SOURCE.name} with {cxx} failed:\n{proc.stderr.strip()[-2000:]}")
+        os.replace(tmp, lib)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    if verbose:
+        print(f"built {lib}", file=sys.stderr)
+    return lib
+
+
+def _load_amx() -> bool:
+    """Build, load and register the AMX kernel once; False (and why, in _state) when it cannot run here."""
+    with _lock:
+        if "amx" in _state:
+            return _state["amx"]
+        ok, why = False, ""
+        if os.environ.get("GPDP_DISABLE_AMX"):
+            why = "GPDP_DISABLE_AMX is set"
+        elif not cpu_has_amx():
+            why = "this CPU has no AMX-BF16"
+        else:
+            try:
+                handle = ctypes.cdll.LoadLibrary(str(build()))
+                if handle.gpdp_amx_request() != 1:
+                    why = "Linux refused the AMX tile state (arch_prctl)"
+                else:
+                    jax.ffi.register_ffi_target(_TARGET, jax.ffi.pycapsule(handle.GpdpAmxMatmul), platform="cpu")
+                    _state["handle"] = handle
+                    ok = True
+            except (GPDPError, OSError) as e:
+                why = str(e).splitlines()[0]
+        _state["amx"], _state["why"] = ok, why
+        return ok
+
+
+def acceleration() -> str:
+    """How bfloat16 matmuls run in this process: 'amx', 'gpu' or 'emulated (reason)'."""
+    if jax.default_backend() != "cpu":
+        return "gpu"
+    if _load_amx():
+        return "amx"
+    return f"emulated ({_state['why']})"
+
+
+def status() -> str:
+    """What this process has used for bfloat16 matmuls so far, without building anything: 'amx',
+    'emulated (reason)' or 'unused' (for provenance records)."""
+    if "amx" not in _state:
+        return "gpu" if _state.get("gpu") else "unused"
+    return "amx" if _state["amx"] else f"emulated ({_state['why']})"
+
+
+def _product(a: jax.Array, b: jax.Array, trans_a: bool = False, trans_b: bool = False) -> jax.Array:
+    """bf16(op(a)) @ bf16(op(b)) in float32, op = transpose where asked; op(a): (M, K), op(b): (K, N).
+
+    The AMX kernel transposes while packing, so no transposed copy is made in XLA first."""
+    if jax.default_backend() == "cpu" and _load_amx():
+        m = a.shape[-1] if trans_a else a.shape[-2]
+        n = b.shape[-2] if trans_b else b.shape[-1]
+        call = jax.ffi.ffi_call(_TARGET, jax.ShapeDtypeStruct((m, n), jnp.float32), vmap_method="expand_dims")
+        return call(a, b, trans_a=np.int32(trans_a), trans_b=np.int32(trans_b))
+    a, b = (a.T if trans_a else a), (b.T if trans_b else b)
+    if jax.default_backend() == "cpu":  # no AMX here: XLA's dot on bfloat16-rounded operands
+        return jnp.dot(a.astype(jnp.bfloat16).astype(jnp.float32), b.astype(jnp.bfloat16).astype(jnp.float32))
+    _state["gpu"] = True
+    return jnp.dot(a.astype(jnp.bfloat16), b.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+
+
+@jax.custom_vjp
+def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x: (..., K), w: (K, N) float32 -> (..., N) float32 from bfloat16-rounded operands."""
+    lead = x.shape[:-1]
+    y = _product(x.reshape(-1, x.shape[-1]).astype(jnp.float32), w.astype(jnp.float32))
+    return y.reshape(*lead, w.shape[-1])
+
+
+def _fwd(x, w):
+    return bf16_matmul(x, w), (x, w)
+
+
+def _bwd(res, g):
+    x, w = res
+    x2, g2 = x.reshape(-1, x.shape[-1]).astype(jnp.float32), g.reshape(-1, g.shape[-1]).astype(jnp.float32)
+    dx = _product(g2, w.astype(jnp.float32), trans_b=True).reshape(x.shape).astype(x.dtype)
+    dw = _product(x2, g2, trans_a=True).astype(w.dtype)
+    return dx, dw
+
+
+bf16_matmul.defvjp(_fwd, _bwd)
+
+
+def bf16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """A `dot_general` for flax.linen.Dense (contracting lhs's last axis with rhs's first, no batch axes)."""
+    (lc, rc), (lb, rb) = dimension_numbers
+    if tuple(lc) != (lhs.ndim - 1,) or tuple(rc) != (0,) or lb or rb or rhs.ndim != 2:
+        raise ValueError(f"bf16_dot_general supports Dense's contraction only, got {dimension_numbers}")
+    return bf16_matmul(lhs, rhs)
+
+
+def dot_general_for(precision: str):
+    """The dot_general flax.linen.Dense should use for `precision` (None: flax's own, float32)."""
+    return None if check_precision(precision) == "float32" else bf16_dot_general

@@ -1,0 +1,157 @@
+"""bfloat16 matmuls (gpdp.kernels): the AMX kernel against XLA on the same bfloat16-rounded operands, its
+gradient, vmap, determinism, the emulated fallback, the build and the precision option of the agents."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gpdp import kernels
+from gpdp.errors import GPDPError
+
+HAS_AMX = kernels.cpu_has_amx() and kernels.acceleration() == "amx"
+
+
+def _bf(x):
+    return jnp.asarray(x, jnp.float32).astype(jnp.bfloat16).astype(jnp.float32)
+
+
+def _ref(a, b):
+    """The exact product of the rounded operands (float64 accumulation)."""
+    return np.asarray(_bf(a), np.float64) @ np.asarray(_bf(b), np.float64)
+
+
+SHAPES = [(256, 256, 256), (256, 39, 256), (256, 256, 1), (37, 50, 70), (1, 3, 1), (300, 17, 6), (64, 512, 96)]
+
+
+@pytest.mark.parametrize("m,k,n", SHAPES)
+def test_product_matches_rounded_operands(m, k, n):
+    rng = np.random.default_rng(m * 1000 + k + n)
+    a = rng.normal(size=(m, k)).astype(np.float32)
+    b = rng.normal(size=(k, n)).astype(np.float32)
+    out = np.asarray(jax.jit(kernels.bf16_matmul)(a, b), np.float64)
+    ref = _ref(a, b)
+    # only the float32 summation order differs from the exact product of the rounded operands
+    assert np.abs(out - ref).max() <= 2e-6 * np.sqrt(k) * np.abs(ref).max() + 1e-6
+    # and rounding the operands is what separates it from the float32 product (it is not a float32 matmul)
+    if k >= 16:
+        assert np.abs(out - a.astype(np.float64) @ b).max() > 1e-4
+
+
+@pytest.mark.parametrize("m,k,n", [(256, 256, 256), (37, 50, 70), (256, 23, 1)])
+def test_gradient_is_the_bf16_backward_products(m, k, n):
+    rng = np.random.default_rng(k)
+    x = jnp.asarray(rng.normal(size=(m, k)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(k, n)) / np.sqrt(k), jnp.float32)
+    g = jnp.asarray(rng.normal(size=(m, n)), jnp.float32)
+    _, vjp = jax.vjp(kernels.bf16_matmul, x, w)
+    dx, dw = vjp(g)
+    for got, ref in ((dx, _ref(g, w.T)), (dw, _ref(x.T, g))):
+        got = np.asarray(got, np.float64)
+        assert got.shape == ref.shape
+        assert np.abs(got - ref).max() <= 1e-5 * np.abs(ref).max() + 1e-6
+
+
+def test_vmap_over_an_ensemble_and_broadcast_inputs():
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(128, 40)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(2, 40, 24)), jnp.float32)
+    out = jax.jit(jax.vmap(kernels.bf16_matmul, (None, 0)))(x, w)
+    ref = np.stack([_ref(x, w[i]) for i in range(2)])
+    assert np.abs(np.asarray(out) - ref).max() < 1e-4
+    xs = jnp.stack([x, -x])
+    out = jax.jit(jax.vmap(kernels.bf16_matmul, (0, None)))(xs, w[0])
+    assert np.abs(np.asarray(out) - np.stack([_ref(x, w[0]), _ref(-x, w[0])])).max() < 1e-4
+    loss = lambda w: jnp.sum(jnp.tanh(jax.vmap(kernels.bf16_matmul, (None, 0))(x, w)))
+    gw = jax.jit(jax.grad(loss))(w)
+    gref = jax.grad(lambda w: jnp.sum(jnp.tanh(jnp.einsum("bk,ekn->ebn", x, w))))(w)
+    assert float(jnp.abs(gw - gref).max() / jnp.abs(gref).max()) < 0.05
+
+
+def test_leading_axes_and_deterministic():
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(4, 64, 33)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(33, 300)), jnp.float32)
+    f = jax.jit(kernels.bf16_matmul)
+    out = f(x, w)
+    assert out.shape == (4, 64, 300)
+    assert np.array_equal(np.asarray(out), np.asarray(f(x, w)))
+    assert np.abs(np.asarray(out).reshape(-1, 300) - _ref(x.reshape(-1, 33), w)).max() < 1e-4
+
+
+def test_dense_dot_general_rejects_other_contractions():
+    with pytest.raises(ValueError, match="Dense's contraction"):
+        kernels.bf16_dot_general(jnp.ones((2, 3)), jnp.ones((2, 3)), (((0,), (0,)), ((), ())))
+    with pytest.raises(GPDPError, match="unknown matmul precision"):
+        kernels.dot_general_for("float16")
+    assert kernels.dot_general_for("float32") is None
+
+
+@pytest.mark.skipif(not HAS_AMX, reason="needs a CPU with AMX-BF16")
+def test_emulated_fallback_gives_the_same_products(tmp_path):
+    """GPDP_DISABLE_AMX: XLA on the rounded operands; the same numbers as the kernel up to summation order."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(96, 70)).astype(np.float32)
+    b = rng.normal(size=(70, 40)).astype(np.float32)
+    np.save(tmp_path / "a.npy", a)
+    np.save(tmp_path / "b.npy", b)
+    code = ("import sys, json, numpy as np, jax; from gpdp import kernels; d = sys.argv[1];"
+            "out = kernels.bf16_matmul(np.load(d + '/a.npy'), np.load(d + '/b.npy'));"
+            "np.save(d + '/out.npy', np.asarray(out)); print(json.dumps(kernels.acceleration()))")
+    env = dict(os.environ, GPDP_DISABLE_AMX="1")
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout.strip().splitlines()[-1]).startswith("emulated (GPDP_DISABLE_AMX")
+    emulated = np.load(tmp_path / "out.npy")
+    amx = np.asarray(kernels.bf16_matmul(a, b))
+    assert np.abs(emulated - amx).max() < 1e-4
+
+
+def test_build_is_cached_and_needs_a_compiler(tmp_path, monkeypatch):
+    if kernels._compiler() is None:
+        pytest.skip("no C++ compiler")
+    monkeypatch.setenv("GPDP_KERNEL_CACHE", str(tmp_path / "cache"))
+    lib = kernels.build()
+    assert lib.exists() and lib.parent == tmp_path / "cache"
+    assert kernels.build() == lib  # cached: same file, not rebuilt
+    assert not list(lib.parent.glob("*.part"))
+    monkeypatch.setattr(kernels, "_compiler", lambda: None)
+    monkeypatch.setenv("GPDP_KERNEL_CACHE", str(tmp_path / "other"))
+    with pytest.raises(GPDPError, match="C\\+\\+ compiler"):
+        kernels.build()
+
+
+def test_agents_train_in_bfloat16_close_to_float32():
+    """A few updates of GPDP in each precision from the same start: finite and close losses; float32 is still
+    flax's own Dense (the precision option leaves it untouched)."""
+    from gpdp.agents.gpdp import GPDP, GPDPConfig
+    from gpdp.bench import _random_data
+    from gpdp.training import make_chunk_fn
+
+    data = _random_data(2000)
+    losses = {}
+    for precision in ("float32", "bfloat16"):
+        agent = GPDP(GPDPConfig(hidden=(64, 64), matmul_precision=precision), 17, 6)
+        state = agent.init(jax.random.PRNGKey(0))
+        chunk = make_chunk_fn(agent.update, 64, 20)
+        state, m = chunk(state, data, jax.random.PRNGKey(1), jnp.uint32(0))
+        losses[precision] = {k: float(np.mean(v)) for k, v in m.items()}
+        assert all(np.isfinite(v) for v in losses[precision].values())
+    for key in ("eps_loss", "v_loss", "q_loss"):
+        assert losses["bfloat16"][key] == pytest.approx(losses["float32"][key], rel=0.05)
+
+
+def test_old_configs_load_as_float32():
+    from gpdp.agents.gpdp import GPDPConfig
+
+    assert GPDPConfig.from_dict({"beta_min": 0.1}).matmul_precision == "float32"
+    assert GPDPConfig.from_dict({"matmul_precision": "bfloat16"}).matmul_precision == "bfloat16"
+    with pytest.raises(GPDPError, match="unknown matmul precision"):
+        GPDPConfig(matmul_precision="int8")
