@@ -155,3 +155,47 @@ def test_old_configs_load_as_float32():
     assert GPDPConfig.from_dict({"matmul_precision": "bfloat16"}).matmul_precision == "bfloat16"
     with pytest.raises(GPDPError, match="unknown matmul precision"):
         GPDPConfig(matmul_precision="int8")
+
+
+def test_bfloat16_gpdp_trains_resumes_identically_acts_and_records_its_route(tmp_path):
+    """The whole path in bfloat16: same seed, same parameters (a resumed run too), the saved agent acts in
+    bfloat16 and its history names the matmul route; a bad --matmul-precision is one clean error line."""
+    from conftest import make_dataset
+
+    from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy, train_gpdp
+    from gpdp.checkpoint import describe_checkpoint
+    from gpdp.cli import main
+
+    cfg = GPDPConfig(hidden=(32, 32, 32), gp_points=50, num_action_samples=4, gp_max_iter=50,
+                     matmul_precision="bfloat16")
+    ds = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    kw = dict(steps=300, updates_per_dispatch=50, log_every=100, checkpoint_every=100, progress=False)
+    train_gpdp(cfg, ds, tmp_path / "a", **kw)
+    assert not train_gpdp(cfg, ds, tmp_path / "b", stop_after=150, **kw)["done"]
+    train_gpdp(cfg, ds, tmp_path / "b", resume=True, **kw)
+    train_gpdp(GPDPConfig(**{**cfg.__dict__, "matmul_precision": "float32"}), ds, tmp_path / "f", **kw)
+    hashes = {k: [x for x in describe_checkpoint(tmp_path / k).splitlines() if x.startswith("params-hash:")]
+              for k in "abf"}
+    assert hashes["a"] == hashes["b"] and hashes["a"]
+    assert hashes["a"] != hashes["f"]  # the precision is not a no-op
+    meta = json.loads((tmp_path / "a" / "agent.json").read_text())
+    assert meta["config"]["matmul_precision"] == "bfloat16"
+    assert meta["run_history"]["started"]["bf16_matmul"] == kernels.acceleration()
+    pol = GPDPPolicy.load(tmp_path / "a", seed=1)
+    obs = np.random.default_rng(0).normal(size=(3, 17)).astype(np.float32)
+    act = pol.act(obs)
+    assert act.shape == (3, 6) and np.all(np.abs(act) <= 1)
+    np.testing.assert_array_equal(act, GPDPPolicy.load(tmp_path / "a", seed=1).act(obs))
+    ds.save(tmp_path / "ds.npz")
+    assert main(["train", "gpdp", "--dataset", str(tmp_path / "ds.npz"), "--out", str(tmp_path / "x"),
+                 "--matmul-precision", "float16", "--steps", "10"]) == 2
+    assert not (tmp_path / "x").exists()
+
+
+def test_bench_reports_both_precisions():
+    from gpdp.bench import run_bench
+
+    res = run_bench(quick=True, only=("gpdp_update_steps_per_s",))
+    assert res["gpdp_update_steps_per_s_float32"] > 0 and res["gpdp_update_steps_per_s_bfloat16"] > 0
+    assert res["gpdp_update_steps_per_s"] == res[f"gpdp_update_steps_per_s_{res['matmul_precision']}"]
+    assert res["machine"]["bf16_matmul"] == kernels.status()

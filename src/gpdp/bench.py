@@ -1,6 +1,8 @@
 """`gpdp bench`: throughput and latency of the hot paths, medians over repeats after compilation.
 
-Keys: gpdp_update_steps_per_s (batch 256, the paper's networks), gpdp_action_ms_1 / _10 (one guided
+Keys: gpdp_update_steps_per_s (batch 256, the paper's networks, Adam, matmuls in the default precision, named
+by `matmul_precision`) with gpdp_update_steps_per_s_float32 / _bfloat16 for each precision (the default's is
+the same measurement), the same three for dql_update_steps_per_s, gpdp_action_ms_1 / _10 (one guided
 action for 1 / 10 environments, numpy in and out, GP with 1000 points), gp_fit_s_1000 / gp_fit_s_5000
 (hyper-parameter fit + factorisation, 17-d states, 6 outputs), dql_update_steps_per_s,
 sgpr_fit_s_50000_m1000 (sparse GP, 50k states, 1000 inducing points, sigma_p^2 held at 4 as the recommended
@@ -112,25 +114,28 @@ def sgpr_fit_s(n: int, m: int, repeats: int) -> float:
 
 
 def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
+    from gpdp import kernels
+    from gpdp.agents.diffusion_ql import DQL, DQLConfig
     from gpdp.agents.gpdp import GPDP, GPDPConfig
 
-    want = (lambda k: not only or k in only)
+    want = (lambda k: not only or any(o == k or o.startswith(k + "_") for o in only))
     machine = {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                "jax_backend": jax.default_backend(), "jax": jax.__version__,
                "device": f"{len(jax.devices())} x {jax.devices()[0].device_kind}"}
     res: dict = {"quick": quick, "machine": machine}
     reps = 3 if quick else 7
-    if want("gpdp_update_steps_per_s"):
-        res["gpdp_update_steps_per_s"] = round(update_steps_per_s(GPDP(GPDPConfig(), 17, 6), 256,
-                                                                  100 if quick else 500, reps), 1)
-    if want("dql_update_steps_per_s"):
-        try:
-            from gpdp.agents.diffusion_ql import DQL, DQLConfig
-
-            res["dql_update_steps_per_s"] = round(update_steps_per_s(DQL(DQLConfig(), 17, 6), 256,
-                                                                     20 if quick else 100, reps), 1)
-        except ImportError:
-            pass
+    for key, agent_cls, config_cls, updates in (("gpdp_update_steps_per_s", GPDP, GPDPConfig, 100 if quick else 500),
+                                                ("dql_update_steps_per_s", DQL, DQLConfig, 20 if quick else 100)):
+        if not want(key):
+            continue
+        default = config_cls().matmul_precision
+        for precision in kernels.MATMUL_PRECISIONS:
+            agent = agent_cls(config_cls(matmul_precision=precision), 17, 6)
+            res[f"{key}_{precision}"] = round(update_steps_per_s(agent, 256, updates, reps), 1)
+        res[key] = res[f"{key}_{default}"]
+        res["matmul_precision"] = default
+    if any(k.endswith("_bfloat16") for k in res):
+        machine["bf16_matmul"] = kernels.status()  # what the bfloat16 measurements ran on
     if want("gpdp_action_ms_1"):
         res["gpdp_action_ms_1"] = round(gpdp_action_ms(1, calls=100 if quick else 500), 3)
     if want("gpdp_action_ms_10"):
@@ -153,10 +158,12 @@ def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
 def format_bench(res: dict) -> str:
     lines = ["| metric | value |", "|---|---:|"]
     for k, v in res.items():
-        if k in ("machine", "quick"):
+        if k in ("machine", "quick", "matmul_precision"):
             continue
         lines.append(f"| {k} | {'skipped (--quick)' if v is None else v} |")
     m = res["machine"]
     lines.append(f"\n{m['cpus']} CPUs, {m['processor']}, JAX {m['jax']} on {m['jax_backend']} ({m.get('device')})"
+                 + (f"; default matmul precision {res['matmul_precision']}" if "matmul_precision" in res else "")
+                 + (f", bfloat16 matmuls: {m['bf16_matmul']}" if "bf16_matmul" in m else "")
                  + (" (quick)" if res["quick"] else ""))
     return "\n".join(lines)

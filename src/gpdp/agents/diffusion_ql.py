@@ -31,6 +31,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from gpdp import kernels
 from gpdp.agents.base import DiffusionAgentConfig, agent_header, snapshot_saver
 from gpdp.checkpoint import load_params, save_params
 from gpdp.data import OfflineDataset
@@ -83,6 +84,7 @@ class DQL:
     def __init__(self, config: DQLConfig, obs_dim: int, action_dim: int):
         self.config = config
         self.obs_dim, self.action_dim = obs_dim, action_dim
+        kernels.prepare(config.matmul_precision)
         self.noise_net = NoiseNet(action_dim, tuple(config.hidden), config.activation, config.time_embed_dim,
                                   config.matmul_precision)
         self.q_net = TwinQ(tuple(config.hidden), config.activation, config.matmul_precision)

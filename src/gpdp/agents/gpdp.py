@@ -34,6 +34,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from gpdp import kernels
 from gpdp.agents.base import DiffusionAgentConfig, agent_header, snapshot_saver
 from gpdp.checkpoint import atomic_write, load_params, provenance, save_params
 from gpdp.data import OfflineDataset
@@ -152,6 +153,7 @@ class GPDP:
     def __init__(self, config: GPDPConfig, obs_dim: int, action_dim: int):
         self.config = config
         self.obs_dim, self.action_dim = obs_dim, action_dim
+        kernels.prepare(config.matmul_precision)
         self.noise_net = NoiseNet(action_dim, tuple(config.hidden), config.activation, config.time_embed_dim,
                                   config.matmul_precision)
         self.q_net = TwinQ(tuple(config.hidden), config.activation, config.matmul_precision)

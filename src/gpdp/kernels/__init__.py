@@ -27,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import warnings
 from pathlib import Path
 
 import jax
@@ -136,6 +137,19 @@ def acceleration() -> str:
     if _load_amx():
         return "amx"
     return f"emulated ({_state['why']})"
+
+
+def prepare(precision: str) -> str:
+    """Called by an agent built with `precision`: for bfloat16, builds and loads the kernel now (so that run
+    records name the route) and warns once when the products are only emulated. Returns acceleration()."""
+    if check_precision(precision) == "float32":
+        return "float32"
+    route = acceleration()
+    if route.startswith("emulated") and not _state.get("warned"):
+        _state["warned"] = True
+        warnings.warn(f"bfloat16 matmuls are emulated here, {route[10:-1]}: the numbers of an AMX run, but slower "
+                      "than float32", stacklevel=2)
+    return route
 
 
 def status() -> str:
