@@ -199,3 +199,28 @@ def test_bench_reports_both_precisions():
     assert res["gpdp_update_steps_per_s_float32"] > 0 and res["gpdp_update_steps_per_s_bfloat16"] > 0
     assert res["gpdp_update_steps_per_s"] == res[f"gpdp_update_steps_per_s_{res['matmul_precision']}"]
     assert res["machine"]["bf16_matmul"] == kernels.status()
+
+
+@pytest.mark.skipif(not HAS_AMX, reason="needs a CPU with AMX-BF16")
+def test_splitting_products_over_threads_changes_no_bit():
+    """The kernel shares each large product between two threads; with GPDP_AMX_THREADS=1 it uses one. Twenty
+    bfloat16 GPDP updates at the paper's sizes give bit-identical parameters either way."""
+    code = ("import hashlib, numpy as np, jax, jax.numpy as jnp\n"
+            "from gpdp.agents.gpdp import GPDP, GPDPConfig\n"
+            "from gpdp.bench import _random_data\n"
+            "from gpdp.training import make_chunk_fn\n"
+            "agent = GPDP(GPDPConfig(matmul_precision='bfloat16'), 17, 6)\n"
+            "state, _ = make_chunk_fn(agent.update, 256, 20)(agent.init(jax.random.PRNGKey(0)), "
+            "_random_data(3000), jax.random.PRNGKey(1), jnp.uint32(0))\n"
+            "print(hashlib.sha256(b''.join(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(state)))"
+            ".hexdigest())\n")
+    hashes = []
+    for threads in (None, "1"):
+        env = dict(os.environ)
+        env.pop("GPDP_AMX_THREADS", None)
+        if threads:
+            env["GPDP_AMX_THREADS"] = threads
+        proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+        hashes.append(proc.stdout.strip().splitlines()[-1])
+    assert hashes[0] == hashes[1] and len(hashes[0]) == 64

@@ -19,6 +19,7 @@
 
 #include <atomic>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
 #include <memory>
 #include <mutex>
@@ -73,10 +74,11 @@ inline int64_t BIndex(int64_t r, int64_t j, int64_t kt) {  // r = pair index l /
   return ((j >> 4) * kt + (r >> 4)) * 512 + (r & 15) * 32 + (j & 15) * 2;
 }
 
-// A (M x K float32, row stride K) -> Ap (Mp x Kp bfloat16, tiled), zero padding.
-void PackA(const float* a, int64_t m, int64_t k, uint16_t* ap, int64_t mp, int64_t kp) {
+// Rows i_begin .. i_end of A (M x K float32, row stride K) -> Ap (Mp x Kp bfloat16, tiled), zero padding.
+void PackA(const float* a, int64_t m, int64_t k, uint16_t* ap, int64_t mp, int64_t kp, int64_t i_begin,
+           int64_t i_end) {
   const int64_t kt = kp / 32;
-  for (int64_t i = 0; i < mp; ++i) {
+  for (int64_t i = i_begin; i < i_end; ++i) {
     const float* src = a + i * k;
     for (int64_t j = 0; j < kp; j += 16) {
       const __m512 v = i < m ? _mm512_maskz_loadu_ps(TailMask(k - j), src + j) : _mm512_setzero_ps();
@@ -169,10 +171,11 @@ inline void Transpose16(__m512 r[16], const TransposeIndex& ix) {
 }
 
 // A given transposed, At (K x M float32, row stride M) -> Ap (Mp x Kp bfloat16) = bf16(At^T), zero padding.
-void PackATransposed(const float* at, int64_t m, int64_t k, uint16_t* ap, int64_t mp, int64_t kp) {
+void PackATransposed(const float* at, int64_t m, int64_t k, uint16_t* ap, int64_t mp, int64_t kp,
+                     int64_t i_begin, int64_t i_end) {
   static const TransposeIndex ix;
   __m512 r[16];
-  for (int64_t i0 = 0; i0 < mp; i0 += 16) {
+  for (int64_t i0 = i_begin; i0 < i_end; i0 += 16) {
     const __mmask16 mask = TailMask(m - i0);
     for (int64_t l0 = 0; l0 < kp; l0 += 16) {
       for (int t = 0; t < 16; ++t) {
@@ -212,21 +215,24 @@ void PackBTransposed(const float* bt, int64_t k, int64_t n, uint16_t* bp, int64_
   }
 }
 
-// One product, split into units of kCols columns of C per batch item that the calling thread and one task on
-// XLA's intra-op thread pool claim from a counter. A is packed (for every batch item) before any unit starts;
-// each unit packs its own columns of B, multiplies and, when C is padded, copies its columns out. The work
-// of an element of C never depends on who computes it, so results do not depend on the split either.
-constexpr int64_t kCols = 64;
+// One product, split into work units that the calling thread and one task on XLA's intra-op thread pool
+// claim from counters: first the packing of A in blocks of kRows rows (for every batch item), then, once all
+// of A is packed, kCols columns of C per batch item, each unit packing its own columns of B, multiplying and,
+// when C is padded, copying its columns out. The helper is scheduled before any work so that its wake-up
+// overlaps the packing; if it starts late it finds fewer (or no) units left. The work of an element of C
+// never depends on who computes it, so results do not depend on the split either.
+constexpr int64_t kRows = 64;
+constexpr int64_t kCols = 32;
 
 struct Job {
   const float* pa;
   const float* pb;
   float* pc;
-  int64_t m, n, k, mp, np, kp, ba, bb, col_blocks, units;
+  int64_t m, n, k, mp, np, kp, ba, bb, row_blocks, col_blocks, a_units, units;
   bool trans_a, trans_b, direct;
   std::vector<uint16_t> ap, bp;
   std::vector<float> cp;
-  std::atomic<int64_t> next{0}, done{0};
+  std::atomic<int64_t> next_a{0}, done_a{0}, next{0}, done{0};
 };
 
 // Jobs (with their buffers) are reused: a job goes back to the pool when its last holder, the caller or a
@@ -250,36 +256,59 @@ std::shared_ptr<Job> AcquireJob() {
   });
 }
 
+void PackAUnit(Job& j, int64_t u) {
+  const int64_t t = u / j.row_blocks, i0 = (u % j.row_blocks) * kRows;
+  const int64_t rows = (i0 + kRows < j.mp ? i0 + kRows : j.mp) - i0;
+  const float* src = j.pa + t * j.m * j.k;
+  uint16_t* ap = j.ap.data() + t * j.mp * j.kp;
+  if (j.trans_a) {
+    PackATransposed(src, j.m, j.k, ap, j.mp, j.kp, i0, i0 + rows);
+  } else {
+    PackA(src, j.m, j.k, ap, j.mp, j.kp, i0, i0 + rows);
+  }
+}
+
+void ProductUnit(Job& j, int64_t u) {
+  const int64_t t = u / j.col_blocks, j0 = (u % j.col_blocks) * kCols;
+  const int64_t j1 = j0 + kCols < j.np ? j0 + kCols : j.np;
+  const uint16_t* ap = j.ap.data() + (j.ba > 1 ? t : 0) * j.mp * j.kp;
+  uint16_t* bp = j.bp.data() + t * j.kp * j.np;
+  const float* src = j.pb + (j.bb > 1 ? t : 0) * j.k * j.n;
+  if (j.trans_b) {
+    PackBTransposed(src, j.k, j.n, bp, j.kp, j.np, j0, j1);
+  } else {
+    PackB(src, j.k, j.n, bp, j.kp, j.np, j0, j1);
+  }
+  float* out = j.pc + t * j.m * j.n;
+  if (j.direct) {
+    TileProduct(ap, bp, out, j.mp, j.np, j.kp, j0, j1);
+  } else {
+    float* cp = j.cp.data() + t * j.mp * j.np;
+    TileProduct(ap, bp, cp, j.mp, j.np, j.kp, j0, j1);
+    const int64_t width = (j1 < j.n ? j1 : j.n) - j0;
+    if (width > 0) {
+      for (int64_t i = 0; i < j.m; ++i) std::memcpy(out + i * j.n + j0, cp + i * j.np + j0, sizeof(float) * width);
+    }
+  }
+}
+
 void RunUnits(Job& j) {
+  for (;;) {
+    const int64_t u = j.next_a.fetch_add(1, std::memory_order_relaxed);
+    if (u >= j.a_units) break;
+    PackAUnit(j, u);
+    j.done_a.fetch_add(1, std::memory_order_release);
+  }
   bool configured = false;
   for (;;) {
     const int64_t u = j.next.fetch_add(1, std::memory_order_relaxed);
     if (u >= j.units) break;
     if (!configured) {
+      while (j.done_a.load(std::memory_order_acquire) < j.a_units) _mm_pause();  // all of A packed
       LoadTileConfig();
       configured = true;
     }
-    const int64_t t = u / j.col_blocks, j0 = (u % j.col_blocks) * kCols;
-    const int64_t j1 = j0 + kCols < j.np ? j0 + kCols : j.np;
-    const uint16_t* ap = j.ap.data() + (j.ba > 1 ? t : 0) * j.mp * j.kp;
-    uint16_t* bp = j.bp.data() + t * j.kp * j.np;
-    const float* src = j.pb + (j.bb > 1 ? t : 0) * j.k * j.n;
-    if (j.trans_b) {
-      PackBTransposed(src, j.k, j.n, bp, j.kp, j.np, j0, j1);
-    } else {
-      PackB(src, j.k, j.n, bp, j.kp, j.np, j0, j1);
-    }
-    float* out = j.pc + t * j.m * j.n;
-    if (j.direct) {
-      TileProduct(ap, bp, out, j.mp, j.np, j.kp, j0, j1);
-    } else {
-      float* cp = j.cp.data() + t * j.mp * j.np;
-      TileProduct(ap, bp, cp, j.mp, j.np, j.kp, j0, j1);
-      const int64_t width = (j1 < j.n ? j1 : j.n) - j0;
-      if (width > 0) {
-        for (int64_t i = 0; i < j.m; ++i) std::memcpy(out + i * j.n + j0, cp + i * j.np + j0, sizeof(float) * width);
-      }
-    }
+    ProductUnit(j, u);
     j.done.fetch_add(1, std::memory_order_release);
   }
   if (configured) _tile_release();
@@ -318,24 +347,21 @@ ffi::Error MatmulImpl(ffi::ThreadPool thread_pool, ffi::AnyBuffer a, ffi::AnyBuf
   j.m = m, j.n = n, j.k = k, j.ba = ba, j.bb = bb;
   j.mp = RoundUp(m, 32), j.np = RoundUp(n, 32), j.kp = RoundUp(k > 0 ? k : 1, 32);
   j.trans_a = trans_a != 0, j.trans_b = trans_b != 0, j.direct = (j.mp == m && j.np == n);
+  j.row_blocks = (j.mp + kRows - 1) / kRows;
   j.col_blocks = (j.np + kCols - 1) / kCols;
+  j.a_units = ba * j.row_blocks;
   j.units = batch * j.col_blocks;
   j.ap.resize(ba * j.mp * j.kp);
   j.bp.resize(batch * j.kp * j.np);
   if (!j.direct) j.cp.resize(batch * j.mp * j.np);
-  for (int64_t t = 0; t < ba; ++t) {
-    const float* src = j.pa + t * m * k;
-    uint16_t* ap = j.ap.data() + t * j.mp * j.kp;
-    if (j.trans_a) {
-      PackATransposed(src, m, k, ap, j.mp, j.kp);
-    } else {
-      PackA(src, m, k, ap, j.mp, j.kp);
-    }
-  }
+  j.next_a.store(0, std::memory_order_relaxed);
+  j.done_a.store(0, std::memory_order_relaxed);
   j.next.store(0, std::memory_order_relaxed);
   j.done.store(0, std::memory_order_relaxed);
-  // a second thread only for products big enough to pay for waking it (about 4 us)
-  if (j.units > 1 && j.mp * j.np * j.kp >= (int64_t{1} << 21)) {
+  // a second thread only for products big enough to pay for waking it; GPDP_AMX_THREADS=1 keeps every
+  // product on the calling thread (for measurements)
+  static const bool helper = std::getenv("GPDP_AMX_THREADS") == nullptr || std::atoi(std::getenv("GPDP_AMX_THREADS")) > 1;
+  if (helper && j.units > 1 && j.mp * j.np * j.kp >= (int64_t{1} << 21)) {
     thread_pool.Schedule([job] { RunUnits(*job); });
   }
   RunUnits(j);
