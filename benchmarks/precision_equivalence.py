@@ -65,7 +65,10 @@ def main() -> int:
             if not (run / "agent.json").exists():
                 print(f"skipping {run}: not finished")
                 continue
+            final_step = json.loads((run / "agent.json").read_text())["trained_steps"]
             for snap in sorted((run / "snapshots").glob("step-*")):
+                if int(snap.name[5:]) == final_step:
+                    continue  # the same parameters as the final agent, which stands for it
                 print(f"evaluating {snap}", flush=True)
                 curves[precision].append(evaluate_run(snap, cache, dataset, args.env, args.episodes))
             print(f"evaluating {run}", flush=True)
@@ -74,7 +77,7 @@ def main() -> int:
             curves[precision].append(rec)
 
     def mean(recs, cond):
-        return statistics.mean(r["conditions"][cond]["mean_return"] for r in recs)
+        return statistics.mean(r["conditions"][cond]["average"] for r in recs)
 
     summary: dict = {}
     lines = ["# bfloat16 vs float32 matmuls: what GPDP learns", "",
@@ -84,13 +87,13 @@ def main() -> int:
              "| matmuls | seed | normal | shifted |", "|---|---:|---:|---:|"]
     for precision in PRECISIONS:
         for r in sorted(finals[precision], key=lambda r: r["seed"]):
-            lines.append(f"| {precision} | {r['seed']} | {r['conditions']['normal']['mean_return']:.1f} | "
-                         f"{r['conditions']['shifted']['mean_return']:.1f} |")
+            lines.append(f"| {precision} | {r['seed']} | {r['conditions']['normal']['average']:.1f} | "
+                         f"{r['conditions']['shifted']['average']:.1f} |")
     lines += ["", "| condition | float32 mean (seed range) | bfloat16 mean (seed range) | difference | "
               "within seed noise |", "|---|---:|---:|---:|---|"]
     if all(len(finals[p]) >= 2 for p in PRECISIONS):
         for cond in ("normal", "shifted"):
-            vals = {p: [r["conditions"][cond]["mean_return"] for r in finals[p]] for p in PRECISIONS}
+            vals = {p: [r["conditions"][cond]["average"] for r in finals[p]] for p in PRECISIONS}
             ranges = {p: max(v) - min(v) for p, v in vals.items()}
             diff = statistics.mean(vals["bfloat16"]) - statistics.mean(vals["float32"])
             noise = max(ranges.values())
@@ -101,6 +104,17 @@ def main() -> int:
                          f"{max(vals['float32']):.0f}) | {statistics.mean(vals['bfloat16']):.1f} "
                          f"({min(vals['bfloat16']):.0f}-{max(vals['bfloat16']):.0f}) | {diff:+.1f} | "
                          f"{'yes' if within else 'NO'} (largest seed range {noise:.0f}) |")
+    ref_dir = Path("results/walker2d-v5-hours/evals/curves")
+    refs = sorted(ref_dir.glob("gpdp-seed*-gpdp-step-0100000.json"))
+    if refs:
+        lines += ["", "The hours campaign's float32 GPDP runs (300k updates, commit 7ab2f3e) at the same 100k updates, "
+                  f"from their learning-curve evaluations (`{ref_dir}`, guidance refitted on the snapshot):", "",
+                  "| run | normal | shifted |", "|---|---:|---:|"]
+        for f in refs:
+            r = json.loads(f.read_text())
+            lines.append(f"| {r['run']} at {r['updates']} | {r['conditions']['normal']['average']:.1f} | "
+                         f"{r['conditions']['shifted']['average']:.1f} |")
+        summary["hours_float32_at_100k"] = [json.loads(f.read_text())["conditions"] for f in refs]
     lines += ["", "Seed noise: the larger of the two precisions' ranges over their training seeds; a difference of "
               "the means inside it is not evidence that the precision changed what GPDP learns. Learning curves: "
               "curves.png (every 25k updates, guidance refitted on each snapshot)."]
@@ -118,7 +132,7 @@ def main() -> int:
             for precision in PRECISIONS:
                 seeds = sorted({r["seed"] for r in curves[precision]})
                 for k, seed in enumerate(seeds):
-                    pts = sorted((r["updates"], r["conditions"][cond]["mean_return"]) for r in curves[precision]
+                    pts = sorted((r["updates"], r["conditions"][cond]["average"]) for r in curves[precision]
                                  if r["seed"] == seed)
                     ax.plot(*zip(*pts, strict=True), marker="o", color=colors[precision],
                             linestyle="-" if k == 0 else "--", label=f"{precision} seed {seed}")
