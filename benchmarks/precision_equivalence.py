@@ -115,6 +115,43 @@ def main() -> int:
             lines.append(f"| {r['run']} at {r['updates']} | {r['conditions']['normal']['average']:.1f} | "
                          f"{r['conditions']['shifted']['average']:.1f} |")
         summary["hours_float32_at_100k"] = [json.loads(f.read_text())["conditions"] for f in refs]
+    # Diffusion-QL: bfloat16 runs (train.sh bfloat16 SEEDS dql) against the campaign's float32 runs at 100k
+    dql_rows = []
+    for run in sorted(args.runs.glob("dql-bfloat16-seed*")):
+        if not (run / "agent.json").exists():
+            print(f"skipping {run}: not finished")
+            continue
+        seed = int(run.name.rpartition("seed")[2])
+        f = cache / f"{run.name}-final.json"
+        if f.exists():
+            rec = json.loads(f.read_text())
+        else:
+            from gpdp.agents.diffusion_ql import DQLPolicy
+            from gpdp.evaluate import evaluate
+
+            print(f"evaluating {run}", flush=True)
+            pol = DQLPolicy.load(run, seed=0)
+            rec = {"agent": str(run), "seed": seed, "matmul_precision": "bfloat16",
+                   "conditions": {c: {k: v for k, v in evaluate(pol, args.env, c, args.episodes, seed=0,
+                                                                progress=False).items() if k != "episodes"}
+                                  for c in ("normal", "shifted")}}
+            atomic_write_json(f, rec)
+        ref = ref_dir / f"dql-seed{seed}-d-ql-step-0100000.json"
+        ref_rec = json.loads(ref.read_text()) if ref.exists() else None
+        dql_rows.append((seed, rec, ref_rec))
+    if dql_rows:
+        lines += ["", "Diffusion-QL, 100k updates: bfloat16 (this folder) against the hours campaign's float32 run "
+                  "of the same seed at 100k (its learning-curve evaluation; constant learning rate, so the first 100k "
+                  "updates of the 150k run are a 100k run):", "",
+                  "| seed | float32 normal / shifted | bfloat16 normal / shifted |", "|---:|---:|---:|"]
+        for seed, rec, ref_rec in dql_rows:
+            f32 = "not evaluated"
+            if ref_rec:
+                f32 = " / ".join(f"{ref_rec['conditions'][c]['average']:.1f}" for c in ("normal", "shifted"))
+            lines.append(f"| {seed} | {f32} | {rec['conditions']['normal']['average']:.1f} / "
+                         f"{rec['conditions']['shifted']['average']:.1f} |")
+        summary["dql"] = [{"seed": s_, "bfloat16": r["conditions"], "float32": rr["conditions"] if rr else None}
+                          for s_, r, rr in dql_rows]
     lines += ["", "Seed noise: the larger of the two precisions' ranges over their training seeds; a difference of "
               "the means inside it is not evidence that the precision changed what GPDP learns. Learning curves: "
               "curves.png (every 25k updates, guidance refitted on each snapshot)."]

@@ -224,3 +224,18 @@ def test_splitting_products_over_threads_changes_no_bit():
         assert proc.returncode == 0, proc.stderr
         hashes.append(proc.stdout.strip().splitlines()[-1])
     assert hashes[0] == hashes[1] and len(hashes[0]) == 64
+
+
+def test_auto_precision_is_bfloat16_only_where_accelerated():
+    from gpdp.agents.gpdp import GPDP, GPDPConfig
+
+    assert GPDPConfig().matmul_precision == "auto"
+    expected = "bfloat16" if kernels.acceleration() in ("amx", "gpu") else "float32"
+    assert GPDP(GPDPConfig(hidden=(8,)), 17, 6).config.matmul_precision == expected
+    assert kernels.resolve_precision("float32") == "float32"
+    code = ("from gpdp.agents.gpdp import GPDP, GPDPConfig; "
+            "print(GPDP(GPDPConfig(hidden=(8,)), 17, 6).config.matmul_precision)")
+    env = dict(os.environ, GPDP_DISABLE_AMX="1", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "float32"  # emulated bfloat16 would be slower: not chosen

@@ -128,8 +128,8 @@ def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
                                                 ("dql_update_steps_per_s", DQL, DQLConfig, 20 if quick else 100)):
         if not want(key):
             continue
-        default = config_cls().matmul_precision
-        for precision in kernels.MATMUL_PRECISIONS:
+        default = config_cls().resolved().matmul_precision
+        for precision in ("float32", "bfloat16"):
             agent = agent_cls(config_cls(matmul_precision=precision), 17, 6)
             res[f"{key}_{precision}"] = round(update_steps_per_s(agent, 256, updates, reps), 1)
         res[key] = res[f"{key}_{default}"]

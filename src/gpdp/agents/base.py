@@ -40,9 +40,10 @@ class DiffusionAgentConfig:
     """Discount gamma."""
     target_update_rate: float = 0.005
     """Polyak rate eta of the target critic."""
-    matmul_precision: str = "float32"
-    """Precision of the networks' matmuls in training and acting: float32, or bfloat16 (operands rounded to
-    bfloat16, float32 accumulation, float32 parameters; on AMX CPUs through gpdp.kernels)."""
+    matmul_precision: str = "auto"
+    """Precision of the networks' matmuls in training and acting: float32, bfloat16 (operands rounded to
+    bfloat16, float32 accumulation, float32 parameters; on AMX CPUs through gpdp.kernels), or auto: bfloat16
+    where it is accelerated (AMX CPU, GPU), float32 elsewhere. A run records the precision it resolved to."""
     sampler_variance: str = "posterior"
     """Noise of each reverse step when acting: posterior (DDPM's posterior variance, what the Diffusion-QL code
     samples with; the recommended profile) or beta (Sigma_theta = beta_i, paper eq. 3); training is unaffected."""
@@ -60,6 +61,14 @@ class DiffusionAgentConfig:
             raise GPDPError("num_diffusion_steps must be >= 1")
         if self.batch_size < 1 or not self.hidden or min(self.hidden) < 1:
             raise GPDPError("batch_size and every hidden width must be >= 1")
+
+    def resolved(self):
+        """This config with `matmul_precision` 'auto' replaced by what it means on this machine."""
+        from dataclasses import replace
+
+        from gpdp.kernels import resolve_precision
+
+        return replace(self, matmul_precision=resolve_precision(self.matmul_precision))
 
     @classmethod
     def from_dict(cls, d: dict):

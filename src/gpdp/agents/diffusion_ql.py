@@ -82,6 +82,7 @@ class DQLState:
 
 class DQL:
     def __init__(self, config: DQLConfig, obs_dim: int, action_dim: int):
+        config = config.resolved()  # 'auto' precision -> what it is on this machine
         self.config = config
         self.obs_dim, self.action_dim = obs_dim, action_dim
         kernels.prepare(config.matmul_precision)
@@ -168,6 +169,7 @@ def train_dql(config: DQLConfig, dataset: OfflineDataset, out: str | Path, steps
               snapshot_every: int | None = None, profile: str | None = None) -> dict:
     obs_dim, action_dim = dataset.observations.shape[1], dataset.actions.shape[1]
     agent = DQL(config, obs_dim, action_dim)
+    config = agent.config  # the precision resolved, as the run records it
     upd = min(updates_per_dispatch, steps)
     log_every = max(upd, (log_every // upd) * upd)
     checkpoint_every = max(upd, (checkpoint_every // upd) * upd)

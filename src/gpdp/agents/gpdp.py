@@ -151,6 +151,7 @@ class GPDP:
     """Networks, schedule and the pure update for one configuration and environment."""
 
     def __init__(self, config: GPDPConfig, obs_dim: int, action_dim: int):
+        config = config.resolved()  # 'auto' precision -> what it is on this machine
         self.config = config
         self.obs_dim, self.action_dim = obs_dim, action_dim
         kernels.prepare(config.matmul_precision)
@@ -380,6 +381,7 @@ def train_gpdp(config: GPDPConfig, dataset: OfflineDataset, out: str | Path, ste
     """Train GPDP for `steps` updates into `out`, then fit its guidance; `profile` is recorded in the header."""
     obs_dim, action_dim = dataset.observations.shape[1], dataset.actions.shape[1]
     agent = GPDP(config, obs_dim, action_dim)
+    config = agent.config  # the precision resolved, as the run records it
     upd = min(updates_per_dispatch, steps)
     log_every = max(upd, (log_every // upd) * upd)
     checkpoint_every = max(upd, (checkpoint_every // upd) * upd)

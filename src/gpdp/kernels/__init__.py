@@ -11,7 +11,7 @@ Where it runs:
   with the system C++ compiler against JAX's FFI headers into a cache folder (GPDP_KERNEL_CACHE, default
   ~/.cache/gpdp/kernels), loaded and registered with XLA. XLA's own CPU dot does not use AMX: on the 2-core
   development VM a 256^3 product ran at about 190 GFLOP/s in float32 under XLA and its bfloat16 dot only
-  paid in one of the three layouts a backward pass needs (benchmarks/precision_update.py).
+  paid in one of the three layouts a backward pass needs (benchmarks/matmul_layouts.py).
 - GPU: XLA's native bfloat16 dot (preferred_element_type=float32).
 - any other CPU: the operands are rounded to bfloat16 and multiplied in float32 by XLA: the same numbers up
   to summation order, no faster. `acceleration()` says which of the three is in use.
@@ -36,7 +36,7 @@ import numpy as np
 
 from gpdp.errors import GPDPError
 
-MATMUL_PRECISIONS = ("float32", "bfloat16")
+MATMUL_PRECISIONS = ("auto", "float32", "bfloat16")
 _TARGET = "gpdp_amx_matmul"
 _SOURCE = Path(__file__).with_name("amx_matmul.cc")
 _lock = threading.Lock()
@@ -47,6 +47,17 @@ def check_precision(precision: str) -> str:
     if precision not in MATMUL_PRECISIONS:
         raise GPDPError(f"unknown matmul precision {precision!r}; choose one of {', '.join(MATMUL_PRECISIONS)}")
     return precision
+
+
+def resolve_precision(precision: str) -> str:
+    """'auto' -> 'bfloat16' where its products are accelerated (AMX, GPU), else 'float32'; others unchanged.
+
+    bfloat16 is the default where it runs faster because it measured 1.6x float32 on the AMX VM and learned
+    the same within seed noise (results/bench/precision/equivalence.md); where it would only be emulated it
+    is slower than float32, so auto keeps float32 there."""
+    if check_precision(precision) != "auto":
+        return precision
+    return "bfloat16" if acceleration() in ("amx", "gpu") else "float32"
 
 
 def cpu_has_amx() -> bool:
@@ -142,7 +153,7 @@ def acceleration() -> str:
 def prepare(precision: str) -> str:
     """Called by an agent built with `precision`: for bfloat16, builds and loads the kernel now (so that run
     records name the route) and warns once when the products are only emulated. Returns acceleration()."""
-    if check_precision(precision) == "float32":
+    if resolve_precision(precision) == "float32":
         return "float32"
     route = acceleration()
     if route.startswith("emulated") and not _state.get("warned"):
@@ -209,4 +220,4 @@ def bf16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_elem
 
 def dot_general_for(precision: str):
     """The dot_general flax.linen.Dense should use for `precision` (None: flax's own, float32)."""
-    return None if check_precision(precision) == "float32" else bf16_dot_general
+    return None if resolve_precision(precision) == "float32" else bf16_dot_general
