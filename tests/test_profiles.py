@@ -12,11 +12,11 @@ from gpdp.errors import GPDPError
 from gpdp.profiles import PROFILES, check_profile, config_for, profile_values
 
 PINNED = {
-    "paper": {"beta_min": 0.1, "gp_signal_variance": "fit", "gp_targets": "altered", "gp_candidate_variance": "beta",
+    "paper": {"alpha": "auto", "warmup_steps": 10_000, "reset_seeds": "protocol", "beta_min": 0.1, "gp_signal_variance": "fit", "gp_targets": "altered", "gp_candidate_variance": "beta",
               "gp_standardize": False,
               "guide_last_step": True, "clip_guided_mean": False, "guidance_variance": "beta",
               "sampler_variance": "beta", "episode_seeds": "protocol"},
-    "authors": {"beta_min": 1.0, "gp_signal_variance": "4", "gp_targets": "dataset", "gp_candidate_variance": "beta",
+    "authors": {"alpha": 0.2, "warmup_steps": 10_000, "reset_seeds": "authors", "beta_min": 1.0, "gp_signal_variance": "4", "gp_targets": "dataset", "gp_candidate_variance": "beta",
                 "gp_standardize": False,
                 "guide_last_step": False, "clip_guided_mean": True, "guidance_variance": "beta",
                 "sampler_variance": "beta", "episode_seeds": "authors"},
@@ -78,3 +78,16 @@ def test_cli_evaluate_profile_sampling_and_overrides():
     assert opts == {"sampler_variance": "beta"}
     with pytest.raises(GPDPError, match="gpdp:PATH policies only"):
         evaluation_settings(p.parse_args(["evaluate", "--policy", "sac-d:Walker2d-v5", "--guide-last-step", "1"]))
+
+
+def test_sac_defaults_are_the_recommended_profile_and_authors_resolves_into_the_config():
+    from gpdp.profiles import behaviour_options
+    from gpdp.sac import SACConfig
+
+    rec = behaviour_options(None)
+    assert rec == {"alpha": "auto", "warmup_steps": 10_000, "reset_seeds": "protocol"}
+    cfg = SACConfig()
+    assert cfg.alpha is None and cfg.warmup_steps == rec["warmup_steps"] and cfg.reset_seeds == rec["reset_seeds"]
+    # profile < single option
+    assert behaviour_options("authors", {"alpha": "auto", "reset_seeds": None}) == {
+        "alpha": "auto", "warmup_steps": 10_000, "reset_seeds": "authors"}

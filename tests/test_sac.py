@@ -125,3 +125,60 @@ def test_host_actor_matches_the_jitted_actor():
     noise = np.random.default_rng(1).normal(size=(5, 6)).astype(np.float32)
     expected = np.tanh(np.asarray(mean) + np.exp(np.asarray(log_std)) * noise)
     np.testing.assert_allclose(host_actor(host, obs, noise), expected, rtol=1e-5, atol=1e-6)
+
+
+def test_fixed_alpha_is_used_and_never_tuned():
+    """The authors' SAC (SAC/sac.py) fixes alpha = 0.2: the temperature must not move and must enter the loss."""
+    agent = SAC(SACConfig(hidden=(32, 32), alpha=0.2), 17, 6)
+    s0 = agent.init(jax.random.PRNGKey(0))
+    s1, metrics = agent.update(s0, _batch(), jax.random.PRNGKey(1))
+    assert float(metrics["alpha"]) == pytest.approx(0.2)
+    assert float(s1.log_alpha) == float(s0.log_alpha)
+    auto = SAC(SACConfig(hidden=(32, 32)), 17, 6)
+    _, m_auto = auto.update(s0, _batch(), jax.random.PRNGKey(1))
+    assert float(m_auto["alpha"]) == pytest.approx(1.0)  # init_temperature
+    # the actor loss depends on alpha: the same state and batch with alpha 0.2 vs 1.0 give other losses
+    assert float(metrics["actor_loss"]) != pytest.approx(float(m_auto["actor_loss"]))
+
+
+def test_authors_reset_seeds_start_every_training_episode_in_one_state(tmp_path):
+    from gpdp.sac import ReplayBuffer
+
+    firsts = {}
+    for rule in ("authors", "protocol"):
+        cfg = SACConfig(total_steps=400, warmup_steps=400, hidden=(16, 16), batch_size=16, eval_every=400,
+                        eval_episodes=1, checkpoint_every=400, reset_seeds=rule)
+        train_sac(cfg, tmp_path / rule, progress=False)
+        buf = ReplayBuffer(1000, 17, 6)
+        buf.load(tmp_path / rule / "replay.npz")
+        # random warm-up actions: Walker2d falls within ~20-60 steps, so 400 steps hold several episodes
+        starts = np.flatnonzero(np.r_[True, buf.terminations[: buf.size - 1] > 0])
+        assert len(starts) >= 3
+        firsts[rule] = buf.observations[starts]
+    a = firsts["authors"]
+    assert np.all(a == a[0])  # seed 0 + 2203 every time
+    assert len(np.unique(firsts["protocol"], axis=0)) == len(firsts["protocol"])
+    import gymnasium as gym
+
+    env = gym.make("Walker2d-v5")
+    np.testing.assert_array_equal(a[0], env.reset(seed=2203)[0].astype(np.float32))
+    env.close()
+    rows = (tmp_path / "authors" / "progress.csv").read_text().splitlines()
+    assert rows[0].endswith("eval_start_state_return") and len(rows) == 2
+    hist = json.loads((tmp_path / "authors" / "history.json").read_text())
+    assert hist["started"]["settings"]["reset_seeds"] == "authors"
+
+
+def test_bad_sac_settings_are_one_error_line_and_write_nothing(tmp_path, capsys):
+    from gpdp.cli import main
+
+    for bad in (["--alpha", "-1"], ["--alpha", "nan"], ["--reset-seeds", "other"], ["--warmup-steps", "-3"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["collect", "sac", "--out", str(tmp_path / "run"), "--steps", "100", *bad])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("gpdp: error:"), err
+        assert not (tmp_path / "run").exists()
+    with pytest.raises(GPDPError, match="unknown reset seeds"):
+        train_sac(SACConfig(reset_seeds="other"), tmp_path / "run2", progress=False)
+    assert not (tmp_path / "run2").exists()

@@ -156,8 +156,10 @@ def _bf16_matmul_status() -> str:
     return status()
 
 
-def record_run_start(out: Path | str, resumed: bool) -> dict[str, Any]:
+def record_run_start(out: Path | str, resumed: bool, settings: dict[str, Any] | None = None) -> dict[str, Any]:
     """Append this call's provenance to `out/history.json` ({"started": ..., "resumed": [...]}) and return it.
+
+    `settings` (the run's named choices, a profile's name among them) are kept with the call that made them.
 
     A long run is saved hours (and often several commits) after it started, so the agent's own
     `provenance` (taken at save time) does not say which code trained it; this history does.
@@ -166,10 +168,13 @@ def record_run_start(out: Path | str, resumed: bool) -> dict[str, Any]:
     history: dict[str, Any] = {}
     if resumed and path.exists():
         history = read_json(path, "run history")
+    entry = provenance()
+    if settings:
+        entry["settings"] = settings
     if "started" not in history:
-        history = {"started": provenance(), "resumed": []}
+        history = {"started": entry, "resumed": []}
     else:
-        history.setdefault("resumed", []).append(provenance())
+        history.setdefault("resumed", []).append(entry)
     atomic_write_json(path, history)
     return history
 

@@ -90,6 +90,41 @@ def _add_sampling_options(p: argparse.ArgumentParser) -> None:
                    help="Sigma_theta in eq. 6's weight: step (the noise the step adds) or beta (beta_i)")
 
 
+def _nonnegative_int(text: str) -> int:
+    if text.strip() == "0":
+        return 0
+    return _positive_int(text)
+
+
+def _alpha_arg(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a positive number, got {text!r}") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a positive number, got {text!r}")
+    return v
+
+
+def _reset_seeds_arg(text: str) -> str:
+    from gpdp.sac import RESET_SEEDS
+
+    if text not in RESET_SEEDS:
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(RESET_SEEDS)}, got {text!r}")
+    return text
+
+
+def _add_pipeline_profile(p: argparse.ArgumentParser) -> None:
+    from gpdp.profiles import PROFILES
+
+    p.add_argument("--profile", choices=tuple(PROFILES), default=None,
+                   help="named bundle of settings (src/gpdp/profiles.py); authors: the authors' pipeline (fixed "
+                        "alpha 0.2 for SAC, every episode reset with seed 2203); an option given beside it "
+                        "overrides that one setting (default: recommended)")
+
+
 def _bool_arg(text: str) -> bool:
     from gpdp.config import _bool
 
@@ -133,6 +168,11 @@ class Parser(argparse.ArgumentParser):
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
+
+    def error(self, message: str):
+        """A bad option is one line, like every other expected failure, and points at --help."""
+        print(f"gpdp: error: {self.prog}: {message} (see {self.prog} --help)", file=sys.stderr)
+        sys.exit(2)
 
 
 def _profile_fields() -> tuple[str, ...]:
@@ -198,7 +238,15 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--steps", type=_positive_int, default=1_000_000, help="environment steps")
     q.add_argument("--seed", type=int, default=0, help="training seed")
     q.add_argument("--out", type=Path, default=Path("runs/sac"), help="run folder")
-    q.add_argument("--warmup-steps", type=int, default=10_000, help="uniform-random steps before updates start")
+    _add_pipeline_profile(q)
+    q.add_argument("--alpha", type=_alpha_arg, default=None, metavar="auto|ALPHA",
+                   help="entropy weight: auto (tuned toward entropy -action_dim) or a fixed positive number "
+                        "(default: the --profile's; auto, or 0.2 with --profile authors)")
+    q.add_argument("--reset-seeds", type=_reset_seeds_arg, default=None, metavar="protocol|authors",
+                   help="how training episodes reset: protocol (each from its own seed) or authors (every one with "
+                        "seed + 2203, one start state) (default: the --profile's; protocol, or authors)")
+    q.add_argument("--warmup-steps", type=_nonnegative_int, default=None,
+                   help="uniform-random steps before updates start (default: the --profile's, 10000)")
     q.add_argument("--eval-every", type=_positive_int, default=20_000, help="evaluate every N steps")
     q.add_argument("--eval-episodes", type=_positive_int, default=5, help="episodes per periodic evaluation")
     q.add_argument("--checkpoint-every", type=_positive_int, default=50_000,
@@ -213,6 +261,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--size", type=_positive_int, default=1_000_000, help="transitions in total (half per source)")
     q.add_argument("--seed", type=int, default=0, help="dataset seed")
     q.add_argument("--num-envs", type=_positive_int, default=16, help="parallel environments per half")
+    _add_pipeline_profile(q)
+    q.add_argument("--reset-seeds", type=_reset_seeds_arg, default=None, metavar="protocol|authors",
+                   help="how episodes reset: protocol (episode e of each half with a seed derived from (seed, half, "
+                        "e)) or authors (every episode with seed + 2203, one start state, as the authors' "
+                        "dataset_creation_walker2d.py) (default: the --profile's; protocol, or authors)")
     q.add_argument("--out", type=Path, default=Path("data/walker2d-medium-expert.npz"),
                    help="output .npz file (with --format minari: the Minari dataset id)")
     q.add_argument("--format", choices=("npz", "minari"), default="npz", help="output format")
@@ -423,12 +476,18 @@ def cmd_collect(args) -> int:
         from gpdp.xla import prefer_single_threaded_matmuls
 
         prefer_single_threaded_matmuls()  # ~10 % faster SAC updates, same numbers (gpdp/xla.py)
+        from gpdp.profiles import behaviour_options
         from gpdp.sac import SACConfig, train_sac
 
-        cfg = SACConfig(env_id=args.env, total_steps=args.steps, seed=args.seed, warmup_steps=args.warmup_steps,
+        settings = behaviour_options(args.profile, {"alpha": args.alpha, "reset_seeds": args.reset_seeds,
+                                                    "warmup_steps": args.warmup_steps})
+        alpha = None if settings["alpha"] == "auto" else float(settings["alpha"])
+        cfg = SACConfig(env_id=args.env, total_steps=args.steps, seed=args.seed, alpha=alpha,
+                        reset_seeds=settings["reset_seeds"], warmup_steps=int(settings["warmup_steps"]),
                         eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                         checkpoint_every=args.checkpoint_every)
-        res = train_sac(cfg, args.out, resume=args.resume, force=args.force, progress=False if args.quiet else None)
+        res = train_sac(cfg, args.out, resume=args.resume, force=args.force, progress=False if args.quiet else None,
+                        profile=args.profile)
         print(json.dumps(res))
         if res["interrupted"] and not res["done"]:
             print(f"interrupted at step {res['step']}; resume with --resume (from the last checkpoint)",

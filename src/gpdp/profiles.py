@@ -13,6 +13,8 @@ beside `--profile` overrides that one setting. The name is recorded in checkpoin
   (results/walker2d-v5-hours/ablation.md); the README says why each differs from the paper.
 
 Settings by where they act:
+  behaviour agent: alpha, warmup_steps, reset_seeds (`gpdp collect sac`)
+  dataset:         reset_seeds (`gpdp collect dataset`)
   training:        beta_min
   guidance fit:    gp_signal_variance, gp_targets, gp_candidate_variance, gp_standardize
                    (refit with `--refit-guidance`)
@@ -28,10 +30,15 @@ from typing import Any
 from gpdp.errors import GPDPError
 
 EVALUATION_SETTINGS = ("episode_seeds",)
+BEHAVIOUR_SETTINGS = ("alpha", "warmup_steps", "reset_seeds")
+DATASET_SETTINGS = ("reset_seeds",)
 GP_FIT_SETTINGS = ("gp_signal_variance", "gp_targets", "gp_candidate_variance", "gp_standardize")
 
 PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
     "paper": {
+        "alpha": ("auto", "paper sec. 4 names SAC only; Haarnoja et al. 2018's automatic entropy tuning"),
+        "warmup_steps": (10_000, "paper: not given; the usual MuJoCo SAC setting (Haarnoja et al. 2018)"),
+        "reset_seeds": ("protocol", "paper: not given; one reset seed per training and dataset episode"),
         "beta_min": (0.1, "paper sec. 4: VP-SDE with beta_min = 0.1, beta_max = 10, N = 5"),
         "gp_signal_variance": ("fit", "paper eq. 10: omega = {sigma_n, sigma_p, l} minimise the NLL"),
         "gp_targets": ("altered", "paper eq. 11: argmax-Q of M unguided samples (altered observations)"),
@@ -44,6 +51,10 @@ PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
         "episode_seeds": ("protocol", "paper sec. 4: 10 evaluation episodes (our protocol: one reset seed each)"),
     },
     "authors": {
+        "alpha": (0.2, "authors' SAC/sac.py: automatic entropy tuning off, fixed alpha = 0.2"),
+        "warmup_steps": (10_000, "authors' off_policy_training_walker2d.py: 10,000 uniformly random start steps"),
+        "reset_seeds": ("authors", "authors' off_policy_training_walker2d.py and dataset_creation_walker2d.py: "
+                                   "module-level seed = 2203 in every env.reset, one start state for all episodes"),
         "beta_min": (1.0, "authors' code: beta_min = 1 in the diffusion schedule (PROTOCOL.md sec. 3)"),
         "gp_signal_variance": ("4", "authors' code: sigma_p fixed at 2, not fitted (PROTOCOL.md sec. 5)"),
         "gp_targets": ("dataset", "authors' code: the relabelling call is commented out, so the GP regresses "
@@ -58,6 +69,11 @@ PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
         "episode_seeds": ("authors", "authors' code: env.reset(seed=2203) for every episode (PROTOCOL.md sec. 1)"),
     },
     "recommended": {
+        "alpha": ("auto", "Haarnoja et al. 2018: automatic tuning toward entropy -action_dim; the shipped "
+                          "sac-s/sac-d:Walker2d-v5 were trained so"),
+        "warmup_steps": (10_000, "Haarnoja et al. 2018's MuJoCo setting, also the authors'"),
+        "reset_seeds": ("protocol", "every episode from its own start state, so the agent and the dataset cover "
+                                    "the start distribution the tests draw from"),
         "beta_min": (0.1, "the paper's schedule (sec. 4); every agent we trained uses it"),
         "gp_signal_variance": ("4", "ablation.md: the fitted sigma_p^2 (0.43) lies below most beta_i, so eq. 15's "
                                     "fall-back fails; fixed at the authors' 4: 3968.9 vs 3331.7 normal (beta noise)"),
@@ -98,6 +114,15 @@ def config_for(cls, profile: str, explicit: dict[str, Any] | None = None, **fixe
     values.update(fixed)
     values.update(explicit or {})
     return cls(**values)
+
+
+def behaviour_options(profile: str | None, explicit: dict[str, Any] | None = None,
+                      keys: tuple[str, ...] = BEHAVIOUR_SETTINGS) -> dict[str, Any]:
+    """The behaviour-agent (or, with keys=DATASET_SETTINGS, dataset) settings of a profile (default: the
+    recommended one), overridden by the explicit options that were given (not None)."""
+    values = {k: v for k, v in profile_values(profile or DEFAULT_PROFILE).items() if k in keys}
+    values.update({k: v for k, v in (explicit or {}).items() if v is not None and k in keys})
+    return values
 
 
 def evaluation_options(profile: str, explicit: dict[str, Any] | None = None) -> dict[str, Any]:

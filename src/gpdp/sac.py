@@ -80,7 +80,14 @@ class SACConfig:
     target_entropy: float | None = None
     """Target entropy for the temperature; None means -action_dim."""
     init_temperature: float = 1.0
-    """Initial entropy temperature alpha."""
+    """Initial entropy temperature alpha (automatic tuning only)."""
+    alpha: float | None = None
+    """Fixed entropy weight alpha; None tunes it automatically toward `target_entropy` (the authors' SAC fixes
+    0.2: `--profile authors`)."""
+    reset_seeds: str = "protocol"
+    """How training episodes reset: protocol (episode e with a seed derived from (seed, e), so every episode
+    starts from its own state) or authors (every episode with seed + 2203, one start state, as the authors'
+    training loop does)."""
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many steps."""
     eval_episodes: int = 5
@@ -172,6 +179,7 @@ class SAC:
     """Networks, optimiser and the pure update/act functions for one configuration."""
 
     def __init__(self, config: SACConfig, obs_dim: int, action_dim: int):
+        check_sac_config(config)
         self.config = config
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.actor_net = Actor(tuple(config.hidden), action_dim)
@@ -200,7 +208,8 @@ class SAC:
     def _update(self, state: SACState, batch: Batch, key) -> tuple[SACState, dict]:
         cfg = self.config
         k_next, k_pi = jax.random.split(key)
-        alpha = jnp.exp(state.log_alpha)
+        fixed = cfg.alpha is not None
+        alpha = jnp.asarray(cfg.alpha, jnp.float32) if fixed else jnp.exp(state.log_alpha)
 
         # critic: soft Bellman target with a terminal mask (truncation is not termination)
         mean, log_std = self.actor_net.apply({"params": state.actor}, batch.next_observations)
@@ -236,9 +245,12 @@ class SAC:
         def alpha_loss(la):
             return -la * entropy_gap
 
-        t_loss, t_grad = jax.value_and_grad(alpha_loss)(state.log_alpha)
-        t_upd, alpha_opt = self.opt.update(t_grad, state.alpha_opt, state.log_alpha)
-        log_alpha = optax.apply_updates(state.log_alpha, t_upd)
+        if fixed:  # no temperature step: log_alpha and its optimiser state stay as initialised
+            log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
+        else:
+            t_loss, t_grad = jax.value_and_grad(alpha_loss)(state.log_alpha)
+            t_upd, alpha_opt = self.opt.update(t_grad, state.alpha_opt, state.log_alpha)
+            log_alpha = optax.apply_updates(state.log_alpha, t_upd)
 
         target = optax.incremental_update(critic, state.target_critic, cfg.polyak)
         new = SACState(actor=actor, critic=critic, target_critic=target, log_alpha=log_alpha,
@@ -373,16 +385,35 @@ class _Loop:
     episode_length: int = 0
 
 
-def _episode_seed(seed: int, episode: int) -> int:
+RESET_SEEDS = ("protocol", "authors")
+AUTHORS_RESET_SEED = 2203  # off_policy_training_walker2d.py: module-level seed = 2203 reaches every env.reset
+
+
+def check_sac_config(config: SACConfig) -> None:
+    """Reject settings that would train something else than asked, before anything is written."""
+    if config.reset_seeds not in RESET_SEEDS:
+        raise GPDPError(f"unknown reset seeds {config.reset_seeds!r}; choose one of {', '.join(RESET_SEEDS)}")
+    if config.alpha is not None and not (np.isfinite(config.alpha) and config.alpha > 0):
+        raise GPDPError(f"--alpha must be 'auto' or a positive number, got {config.alpha}")
+    if config.warmup_steps < 0:
+        raise GPDPError(f"--warmup-steps must be 0 or more, got {config.warmup_steps}")
+
+
+def _episode_seed(seed: int, episode: int, reset_seeds: str = "protocol") -> int:
+    if reset_seeds == "authors":
+        return seed + AUTHORS_RESET_SEED
     return int(np.random.SeedSequence([seed, 1, episode]).generate_state(1)[0])
 
 
 def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: bool = False,
-              progress: bool | None = None, stop_after: int | None = None) -> dict:
+              progress: bool | None = None, stop_after: int | None = None, profile: str | None = None) -> dict:
     """Train SAC online; checkpoints into `out` and resumes exactly from the last checkpoint.
 
     `stop_after` stops the process after that many steps of this call (for tests of resume).
-    Returns a summary dict. Writes: config.json, progress.csv, state.msgpack + replay.npz + loop.json
+    Each periodic evaluation runs the deterministic policy twice: `eval_episodes` episodes from their own start
+    states (the protocol's rule, seeds 10000 + step + ...) and one episode from the single start state that
+    `reset_seeds="authors"` trains on (seed + 2203), the authors' test condition.
+    `profile` (a name) is only recorded in history.json. Returns a summary dict. Writes: config.json, progress.csv, state.msgpack + replay.npz + loop.json
     (the resumable checkpoint) and policy.msgpack/policy.json (the actor alone, for evaluation).
     """
     from tqdm.auto import tqdm
@@ -390,6 +421,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     from gpdp.evaluate import evaluate
 
     out = Path(out)
+    check_sac_config(config)
     ckpt_file = out / "loop.json"
     if out.exists() and any(out.iterdir()) and not resume:
         if not force:
@@ -417,8 +449,10 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     config_dict = asdict(config)
     if resume and ckpt_file.exists():
         saved_cfg = read_json(out / "config.json", "run config")
-        diff = {k: (saved_cfg.get(k), v) for k, v in json.loads(json.dumps(config_dict)).items()
-                if k != "total_steps" and saved_cfg.get(k) != v}
+        # a run saved before a field existed was trained with that field's default
+        defaults = json.loads(json.dumps(asdict(SACConfig())))
+        diff = {k: (saved_cfg.get(k, defaults[k]), v) for k, v in json.loads(json.dumps(config_dict)).items()
+                if k != "total_steps" and saved_cfg.get(k, defaults[k]) != v}
         if diff:
             raise CheckpointError(f"cannot resume {out}: configuration differs ({diff}) (saved, requested)")
         meta = read_json(ckpt_file, "loop state")
@@ -439,7 +473,10 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     else:
         atomic_write_json(out / "config.json", {**config_dict, "obs_dim": obs_dim, "action_dim": action_dim})
         atomic_write_bytes(out / "progress.csv", b"")
-    history = record_run_start(out, resumed=loop.step > 0)
+    history = record_run_start(out, resumed=loop.step > 0,
+                               settings={"alpha": "auto" if config.alpha is None else config.alpha,
+                                         "reset_seeds": config.reset_seeds, "warmup_steps": config.warmup_steps,
+                                         "profile": profile})
 
     def checkpoint():
         sd = serialization.to_state_dict(state)
@@ -452,11 +489,15 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
         save_policy(out, state.actor, config, obs_dim, action_dim, low, high, loop.step, history)
 
     fields = ["step", "episode", "eval_return_mean", "eval_return_std", "eval_return_max", "train_return_mean",
-              "critic_loss", "actor_loss", "alpha", "q_mean", "entropy", "steps_per_s", "elapsed_s"]
+              "critic_loss", "actor_loss", "alpha", "q_mean", "entropy", "steps_per_s", "elapsed_s",
+              "eval_start_state_return"]
     progress_path = out / "progress.csv"
     if progress_path.stat().st_size == 0:
         with open(progress_path, "w", newline="") as f:
             csv.writer(f).writerow(fields)
+    else:  # a run started before a column existed keeps its header
+        with open(progress_path, newline="") as f:
+            fields = next(csv.reader(f), fields)
 
     interrupted = {"flag": False}
 
@@ -465,7 +506,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
 
     old_term = signal.signal(signal.SIGTERM, _sigterm)
 
-    obs, _ = env.reset(seed=_episode_seed(config.seed, loop.episode))
+    obs, _ = env.reset(seed=_episode_seed(config.seed, loop.episode, config.reset_seeds))
     act_params = state.actor
     next_checkpoint = (loop.step // config.checkpoint_every + 1) * config.checkpoint_every
     next_eval = (loop.step // config.eval_every + 1) * config.eval_every
@@ -503,7 +544,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
                 recent_returns.append(loop.episode_return)
                 loop.episode += 1
                 loop.episode_return, loop.episode_length = 0.0, 0
-                obs, _ = env.reset(seed=_episode_seed(config.seed, loop.episode))
+                obs, _ = env.reset(seed=_episode_seed(config.seed, loop.episode, config.reset_seeds))
                 # a new episode starts with the current actor, so a run resumed from a checkpoint (taken at
                 # episode ends) acts exactly as the uninterrupted run
                 act_params = state.actor
@@ -514,6 +555,8 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
                 policy = SACPolicy(state.actor, obs_dim, action_dim, config.hidden, low, high, deterministic=True)
                 rec = evaluate(policy, config.env_id, "normal", config.eval_episodes, seed=10_000 + loop.step,
                                progress=False)
+                one = (evaluate(policy, config.env_id, "normal", 1, seed=config.seed, progress=False,
+                                episode_seeds="authors") if "eval_start_state_return" in fields else None)
                 now = time.perf_counter()
                 sps = (loop.step - step_mark) / max(now - t_mark, 1e-9)
                 t_mark, step_mark = now, loop.step
@@ -522,6 +565,8 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
                        float(np.mean(recent_returns)) if recent_returns else "",
                        m.get("critic_loss", ""), m.get("actor_loss", ""), m.get("alpha", ""), m.get("q_mean", ""),
                        m.get("entropy", ""), round(sps, 1), round(now - t0, 1)]
+                if one is not None:
+                    row.append(one["average"])
                 with open(progress_path, "a", newline="") as f:
                     csv.writer(f).writerow(row)
                 recent_returns = []
