@@ -84,3 +84,45 @@ def test_dataset_does_not_depend_on_the_number_of_parallel_envs(small):
     policy, ds = small
     other = collect_dataset(policy, size=3000, seed=7, num_envs=3, progress=False)
     assert other.content_hash() == ds.content_hash()
+
+
+def test_authors_reset_seeds_start_every_episode_in_one_state(tiny_sac_dir, tmp_path, capsys):
+    """dataset_creation_walker2d.py resets every episode with seed 2203: all first observations are one."""
+    out = tmp_path / "a.npz"
+    assert main(["collect", "dataset", "--policy", str(tiny_sac_dir), "--size", "1200", "--num-envs", "2",
+                 "--reset-seeds", "authors", "--out", str(out), "--quiet"]) == 0
+    ds = OfflineDataset.load(out)
+    firsts = np.stack([ep.observations[0] for ep in ds.episodes()])
+    assert len(firsts) >= 4 and np.all(firsts == firsts[0])
+    import gymnasium as gym
+
+    env = gym.make("Walker2d-v5")
+    np.testing.assert_array_equal(firsts[0], env.reset(seed=2203)[0].astype(np.float32))
+    env.close()
+    assert ds.metadata["reset_seeds"] == "authors"
+    capsys.readouterr()
+    assert main(["dataset", "info", str(out)]) == 0
+    assert "reset seeds: authors" in capsys.readouterr().out
+    # the profile sets the rule too, and the medium half's deterministic prefix is one rollout repeated
+    prof = tmp_path / "p.npz"
+    assert main(["collect", "dataset", "--policy", str(tiny_sac_dir), "--size", "1200", "--num-envs", "2",
+                 "--profile", "authors", "--out", str(prof), "--quiet"]) == 0
+    assert OfflineDataset.load(prof).content_hash() == ds.content_hash()
+    med = [ep for ep in ds.episodes() if ds.sources[ep.start] == MEDIUM]
+    k = min(min(ds.metadata["medium_switch_steps"][:2]), len(med[0]), len(med[1]))
+    np.testing.assert_array_equal(med[0].observations[:k], med[1].observations[:k])
+    # protocol (the default): first observations differ
+    proto = collect_dataset(load_behaviour_policy(str(tiny_sac_dir)), size=1200, seed=0, num_envs=2, progress=False)
+    pf = np.stack([ep.observations[0] for ep in proto.episodes()])
+    assert len(np.unique(pf, axis=0)) == len(pf)
+
+
+def test_bad_reset_seeds_is_one_error_line_and_writes_nothing(tiny_sac_dir, tmp_path, capsys):
+    out = tmp_path / "x.npz"
+    with pytest.raises(SystemExit) as exc:
+        main(["collect", "dataset", "--policy", str(tiny_sac_dir), "--size", "100", "--reset-seeds", "other",
+              "--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("gpdp: error:") and "--reset-seeds" in err[0]
+    assert not out.exists()

@@ -12,11 +12,13 @@ from gpdp.errors import GPDPError
 from gpdp.profiles import PROFILES, check_profile, config_for, profile_values
 
 PINNED = {
-    "paper": {"alpha": "auto", "warmup_steps": 10_000, "reset_seeds": "protocol", "beta_min": 0.1, "gp_signal_variance": "fit", "gp_targets": "altered", "gp_candidate_variance": "beta",
+    "paper": {"alpha": "auto", "warmup_steps": 10_000, "reset_seeds": "protocol",
+              "beta_min": 0.1, "gp_signal_variance": "fit", "gp_targets": "altered", "gp_candidate_variance": "beta",
               "gp_standardize": False,
               "guide_last_step": True, "clip_guided_mean": False, "guidance_variance": "beta",
               "sampler_variance": "beta", "episode_seeds": "protocol"},
-    "authors": {"alpha": 0.2, "warmup_steps": 10_000, "reset_seeds": "authors", "beta_min": 1.0, "gp_signal_variance": "4", "gp_targets": "dataset", "gp_candidate_variance": "beta",
+    "authors": {"alpha": 0.2, "warmup_steps": 10_000, "reset_seeds": "authors",
+                "beta_min": 1.0, "gp_signal_variance": "4", "gp_targets": "dataset", "gp_candidate_variance": "beta",
                 "gp_standardize": False,
                 "guide_last_step": False, "clip_guided_mean": True, "guidance_variance": "beta",
                 "sampler_variance": "beta", "episode_seeds": "authors"},

@@ -47,7 +47,17 @@ class _Slot:
     truncs: list
 
 
-def episode_reset_seed(seed: int, half: int, episode: int) -> int:
+RESET_SEEDS = ("protocol", "authors")
+AUTHORS_RESET_SEED = 2203  # dataset_creation_walker2d.py: module-level seed = 2203 in every env.reset
+
+
+def episode_reset_seed(seed: int, half: int, episode: int, reset_seeds: str = "protocol") -> int:
+    """Reset seed of episode `episode` of half `half`: derived from (seed, half, episode), or with
+    reset_seeds="authors" seed + 2203 for every episode (one start state, as the authors' collection)."""
+    if reset_seeds == "authors":
+        return seed + AUTHORS_RESET_SEED
+    if reset_seeds != "protocol":
+        raise GPDPError(f"unknown reset seeds {reset_seeds!r}; choose one of {', '.join(RESET_SEEDS)}")
     return int(np.random.SeedSequence([seed, 10 + half, episode]).generate_state(1)[0])
 
 
@@ -97,7 +107,7 @@ def load_behaviour_policy(spec: str) -> BehaviourPolicy:
 
 
 def _rollout_half(policy: BehaviourPolicy, env_id: str, half: int, target: int, seed: int, num_envs: int,
-                  bar=None) -> list[dict]:
+                  bar=None, reset_seeds: str = "protocol") -> list[dict]:
     envs = [make_env(env_id) for _ in range(num_envs)]
     key = expert_key(seed)
     finished: dict[int, dict] = {}
@@ -111,7 +121,7 @@ def _rollout_half(policy: BehaviourPolicy, env_id: str, half: int, target: int, 
         nonlocal next_episode
         e = next_episode
         next_episode += 1
-        o, _ = envs[i].reset(seed=episode_reset_seed(seed, half, e))
+        o, _ = envs[i].reset(seed=episode_reset_seed(seed, half, e, reset_seeds))
         rng = medium_rng(seed, e) if half == MEDIUM else None
         switch = int(rng.integers(*SWITCH_RANGE)) if rng is not None else -1
         slots[i] = _Slot(e, 0, switch, rng, [], [], [], [], [], [])
@@ -185,13 +195,18 @@ def _rollout_half(policy: BehaviourPolicy, env_id: str, half: int, target: int, 
 
 
 def collect_dataset(policy: BehaviourPolicy, size: int, seed: int, env_id: str | None = None,
-                    num_envs: int = 16, progress: bool | None = None) -> OfflineDataset:
-    """Roll out the medium-expert dataset: size // 2 expert transitions, then size - size // 2 medium ones."""
+                    num_envs: int = 16, progress: bool | None = None, reset_seeds: str = "protocol") -> OfflineDataset:
+    """Roll out the medium-expert dataset: size // 2 expert transitions, then size - size // 2 medium ones.
+
+    reset_seeds: "protocol" (every episode from its own start state) or "authors" (every episode reset with
+    seed + 2203, so all start in one state; the medium half's deterministic prefix is then one rollout)."""
     from tqdm.auto import tqdm
 
     env_id = env_id or policy.meta["env_id"]
     if size < 2:
         raise GPDPError("dataset size must be at least 2")
+    if reset_seeds not in RESET_SEEDS:
+        raise GPDPError(f"unknown reset seeds {reset_seeds!r}; choose one of {', '.join(RESET_SEEDS)}")
     probe = make_env(env_id)
     obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
     probe.close()
@@ -205,7 +220,7 @@ def collect_dataset(policy: BehaviourPolicy, size: int, seed: int, env_id: str |
     t0 = time.perf_counter()
     with tqdm(total=size, desc="collect", unit="tr", disable=(None if progress is None else not progress)) as bar:
         for half in (EXPERT, MEDIUM):
-            episodes = _rollout_half(policy, env_id, half, targets[half], seed, num_envs, bar)
+            episodes = _rollout_half(policy, env_id, half, targets[half], seed, num_envs, bar, reset_seeds)
             for ep in episodes:
                 n = len(ep["rewards"])
                 parts["observations"].append(np.asarray(ep["observations"], np.float32))
@@ -226,6 +241,7 @@ def collect_dataset(policy: BehaviourPolicy, size: int, seed: int, env_id: str |
         "action_high": policy.high.tolist(),
         "made_by": "gpdp collect dataset (medium-expert recipe, PROTOCOL.md section 2)",
         "seed": seed,
+        "reset_seeds": reset_seeds,
         "size": size,
         "num_envs": num_envs,
         "source_names": SOURCE_NAMES,
@@ -239,13 +255,15 @@ def collect_dataset(policy: BehaviourPolicy, size: int, seed: int, env_id: str |
 def collect_dataset_cli(args) -> int:
     from gpdp.checkpoint import check_output
     from gpdp.data import format_summary
+    from gpdp.profiles import DATASET_SETTINGS, behaviour_options
 
+    reset_seeds = behaviour_options(args.profile, {"reset_seeds": args.reset_seeds}, DATASET_SETTINGS)["reset_seeds"]
     policy = load_behaviour_policy(args.policy)
     if args.format == "npz":
         check_output(args.out, args.force)
     t0 = time.perf_counter()
     ds = collect_dataset(policy, args.size, args.seed, env_id=args.env, num_envs=args.num_envs,
-                         progress=False if args.quiet else None)
+                         progress=False if args.quiet else None, reset_seeds=reset_seeds)
     elapsed = time.perf_counter() - t0
     if args.format == "npz":
         ds.save(args.out, force=args.force)

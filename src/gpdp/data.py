@@ -423,6 +423,9 @@ class OfflineDataset:
                              "length": int(lengths[int(np.argmax(rets))])},
             "hash": self.content_hash(),
         }
+        if "reset_seeds" in self.metadata or str(self.metadata.get("made_by", "")).startswith("gpdp collect dataset"):
+            # datasets collected before the option existed used the protocol rule
+            out["reset_seeds"] = self.metadata.get("reset_seeds", "protocol")
         ep_src = self.episode_sources()
         if ep_src is not None:
             names = self.metadata.get("source_names") or {}
@@ -488,5 +491,9 @@ def format_summary(s: dict[str, Any]) -> str:
     for name, p in (s.get("per_source") or {}).items():
         lines.append(f"source {name}: {p['transitions']} transitions, {p['episodes']} episodes, "
                      f"returns {fmt(p['returns'])}")
+    if "reset_seeds" in s:
+        rule = s["reset_seeds"]
+        lines.append(f"reset seeds: {rule} (" + ("every episode reset with seed + 2203: one start state)"
+                                               if rule == "authors" else "every episode from its own reset seed)"))
     lines.append(f"hash: {s['hash']}")
     return "\n".join(lines)

@@ -413,7 +413,8 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     Each periodic evaluation runs the deterministic policy twice: `eval_episodes` episodes from their own start
     states (the protocol's rule, seeds 10000 + step + ...) and one episode from the single start state that
     `reset_seeds="authors"` trains on (seed + 2203), the authors' test condition.
-    `profile` (a name) is only recorded in history.json. Returns a summary dict. Writes: config.json, progress.csv, state.msgpack + replay.npz + loop.json
+    `profile` (a name) is only recorded in history.json. Returns a summary dict. Writes: config.json,
+    progress.csv, state.msgpack + replay.npz + loop.json
     (the resumable checkpoint) and policy.msgpack/policy.json (the actor alone, for evaluation).
     """
     from tqdm.auto import tqdm
