@@ -7,7 +7,7 @@ refitted on it with the run's own settings, as `gpdp reproduce` does for its cur
 in OUT/evals/, so a stopped run continues. Writes OUT/equivalence.json, OUT/equivalence.md and
 OUT/curves.png (normal and shifted return against updates, both precisions side by side).
 
-    python benchmarks/precision_equivalence.py [--runs results/bench/precision/runs]
+    python experiments/precision_equivalence.py [--runs results/bench/precision/runs]
         [--dataset results/walker2d-v5-hours/dataset.npz] [--out results/bench/precision]
 """
 
@@ -81,7 +81,7 @@ def main() -> int:
 
     summary: dict = {}
     lines = ["# bfloat16 vs float32 matmuls: what GPDP learns", "",
-             f"`python benchmarks/precision_equivalence.py` over `{args.runs}` (GPDP, recommended profile, 100k "
+             f"`python experiments/precision_equivalence.py` over `{args.runs}` (GPDP, recommended profile, 100k "
              "updates on the hours dataset, trained by `results/bench/precision/train.sh`); the final agents with "
              f"their guidance, {args.episodes} episodes per condition with the protocol's episode seeds.", "",
              "| matmuls | seed | normal | shifted |", "|---|---:|---:|---:|"]

@@ -1,6 +1,6 @@
 """Markdown table of `gpdp evaluate --out` records (one row per record), with the options that made each.
 
-    python benchmarks/ablation_table.py results/walker2d-v5-hours/extra/*.json
+    python experiments/ablation_table.py results/walker2d-v5-hours/extra/*.json
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 recommended profile is chosen by (stated before the numbers were seen: the highest mean over seeds of
 normal + shifted average return, among the rows measured on every seed).
 
-    python benchmarks/ablation_seeds.py results/walker2d-v5-hours/ablation results/walker2d-v5-hours/ablation-seed1 \
+    python experiments/ablation_seeds.py results/walker2d-v5-hours/ablation results/walker2d-v5-hours/ablation-seed1 \
         results/walker2d-v5-hours/ablation-seed2 > results/walker2d-v5-hours/ablation-seeds.md
 """
 
@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from sampler_ablation import CORE  # noqa: E402  (run from the repository root: benchmarks/ is on sys.path)
+from sampler_ablation import CORE  # noqa: E402  (run from the repository root: experiments/ is on sys.path)
 
 
 def main(dirs: list[Path]) -> None:

@@ -4,7 +4,7 @@ to its prior sigma_p^2 (0: on the data, 1: far from it), the guidance weight bet
 last reverse step, and how far the guided action is from the GP mean and from an unguided sample.
 Summaries per phase (before, during and after the actuator failure of the shifted condition).
 
-    python benchmarks/guidance_diagnostics.py results/walker2d-v5-hours/runs/gpdp-seed0 --episodes 3 \
+    python experiments/guidance_diagnostics.py results/walker2d-v5-hours/runs/gpdp-seed0 --episodes 3 \
         --out results/walker2d-v5-hours/guidance_diagnostics.json
 """
 

@@ -7,7 +7,7 @@ protocol (10 episodes per condition, run seed 0) and written to OUT/<variant>.js
 so an interrupted run resumes. The GP variants are refitted into OUT/guidance/<name>/ (a copy of the agent
 with another guidance.npz). Then OUT/ablation.md tabulates every record.
 
-    python benchmarks/sampler_ablation.py results/walker2d-v5-hours/runs/gpdp-seed0 \
+    python experiments/sampler_ablation.py results/walker2d-v5-hours/runs/gpdp-seed0 \
         --dataset results/walker2d-v5-hours/dataset.npz --out results/walker2d-v5-hours/ablation
 """
 

@@ -14,7 +14,7 @@ The unguided diffusion policy of each seed is evaluated under the same four cond
 Records go to OUT/<variant>-seed<S>.json (kept: an interrupted run resumes); the refitted agents to
 OUT/guidance/ (not committed: the script rebuilds them); OUT/gp_scale.md is the table.
 
-    python benchmarks/gp_scale.py --runs results/walker2d-v5-hours/runs --seeds 0,1,2 \
+    python experiments/gp_scale.py --runs results/walker2d-v5-hours/runs --seeds 0,1,2 \
         --dataset results/walker2d-v5-hours/dataset.npz --out results/gp-scale
 """
 

@@ -6,13 +6,13 @@ the dataset, and runs `gpdp reproduce --evaluate-only --profile PROFILE` there: 
 seeds, with the profile's sampler and episode seeds for every policy. Training-time settings of a profile (the
 authors' beta_min = 1) are not applied: those need their own training runs, and the report says so.
 
-    python benchmarks/profile_claims.py results/walker2d-v5-hours --profile paper \
+    python experiments/profile_claims.py results/walker2d-v5-hours --profile paper \
         --out results/walker2d-v5-hours/profiles/paper --seeds 0,1,2
 
 `--gpdp-run gpdp-authors` takes the GPDP agents from runs/gpdp-authors-seed<S> instead (trained with the
 profile's training settings, e.g. `--beta-min 1`), so the profile is judged on networks it trained:
 
-    python benchmarks/profile_claims.py results/walker2d-v5-hours --profile authors --gpdp-run gpdp-authors \
+    python experiments/profile_claims.py results/walker2d-v5-hours --profile authors --gpdp-run gpdp-authors \
         --out results/walker2d-v5-hours/profiles/authors-trained --seeds 0
 """
 
