@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from gpdp.envs import ActuatorFailureConfig, env_spec, make_env
-from gpdp.evaluate import RandomPolicy, episode_seed, evaluate
+from gpdp.evaluation import RandomPolicy, episode_seed, evaluate
 
 
 def bare_loop(env_id: str, episodes: int, seed: int) -> float:

@@ -16,7 +16,7 @@ import time
 
 
 def ours(steps: int) -> float:
-    from gpdp.sac import SACConfig, train_sac
+    from gpdp.agents.sac import SACConfig, train_sac
 
     cfg = SACConfig(total_steps=10_000 + 1000 + steps, eval_every=10**9, checkpoint_every=10**9)
     with tempfile.TemporaryDirectory() as d:

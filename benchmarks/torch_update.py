@@ -1,7 +1,7 @@
 """The GPDP and Diffusion-QL updates in PyTorch eager mode beside ours, timed interleaved in one process.
 
-The same networks as gpdp (paper section 3 / PROTOCOL.md: 3 x 256 Mish MLPs, the 16-wide sinusoidal step
-embedding through 32 -> 16, twin Q, V), batch 256, Adam 3e-4, the same losses (eq. 4; IQL eqs. 13-14 with
+The same networks as gpdp (paper section 3 / docs/protocol.md: 3 x 256 Mish MLPs, the 16-wide sinusoidal step
+embedding through 32 -> 16, twin Q, V), batch 256, Adam 3e-4, the same losses (eq. 4; IQL eqs. 12-13 with
 expectile 0.7; Diffusion-QL's BC + normalised Q through the 5-step chain, grad-norm clip 5, EMA actor), on
 random data of Walker2d's shape (17-d states, 6-d actions). PyTorch runs as its users write it: modules,
 torch.optim.Adam (foreach), eager; `torch-bf16` is the same code under torch.autocast("cpu", bfloat16)

@@ -32,7 +32,7 @@ from gpdp.agents.gpdp import GPDPPolicy, refit_guidance
 from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, provenance
 from gpdp.data import OfflineDataset
 from gpdp.envs import ActuatorFailureConfig
-from gpdp.evaluate import evaluate
+from gpdp.evaluation import evaluate
 
 # variant -> guidance options (None: the run's committed guidance file, the recommended exact GP on one episode)
 VARIANTS = {

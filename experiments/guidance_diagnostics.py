@@ -17,7 +17,7 @@ import numpy as np
 from gpdp.agents.gpdp import GPDPPolicy, Guidance, guidance_weight
 from gpdp.checkpoint import atomic_write_json
 from gpdp.envs import ActuatorFailureConfig, make_env
-from gpdp.evaluate import episode_seed
+from gpdp.evaluation import episode_seed
 
 
 def run(path: str, episodes: int, mode: str | None, variance: str = "beta", env_id: str = "Walker2d-v5") -> dict:

@@ -24,7 +24,7 @@ PRECISIONS = ("float32", "bfloat16")
 def evaluate_run(path: Path, cache: Path, dataset, env_id: str, episodes: int) -> dict:
     from gpdp.agents.gpdp import GPDPPolicy, refit_guidance
     from gpdp.checkpoint import atomic_write_json, read_json
-    from gpdp.evaluate import evaluate
+    from gpdp.evaluation import evaluate
 
     if path.parent.name == "snapshots":
         f = cache / f"{path.parent.parent.name}-{path.name}.json"
@@ -127,7 +127,7 @@ def main() -> int:
             rec = json.loads(f.read_text())
         else:
             from gpdp.agents.diffusion_ql import DQLPolicy
-            from gpdp.evaluate import evaluate
+            from gpdp.evaluation import evaluate
 
             print(f"evaluating {run}", flush=True)
             pol = DQLPolicy.load(run, seed=0)

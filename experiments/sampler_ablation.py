@@ -1,6 +1,6 @@
 """Evaluation-time ablation of GPDP's sampler and GP settings on one trained agent (the networks are not retrained).
 
-Every difference between our guided sampler and the authors' code (PROTOCOL.md sections 3-5), alone and
+Every difference between our guided sampler and the authors' code (docs/protocol.md), alone and
 combined, under both samplers: last-step guidance, the GP's signal variance (fitted or fixed at 4), the GP's
 targets and inputs, per-step clipping, which variance enters eq. 6's weight. Each variant is evaluated with the
 protocol (10 episodes per condition, run seed 0) and written to OUT/<variant>.json; existing records are kept,
@@ -22,7 +22,7 @@ from pathlib import Path
 from gpdp.agents.gpdp import GPDPPolicy, refit_guidance
 from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, provenance
 from gpdp.data import OfflineDataset
-from gpdp.evaluate import evaluate
+from gpdp.evaluation import evaluate
 
 # GP fits: name -> guidance options (refitted on the trained networks); "as-trained" is the run's own file
 # (gp_candidate_variance: the noise of eq. 11's candidates; "as-trained" drew them with beta_i)
@@ -31,7 +31,7 @@ GP_FITS = {
     "sp4": {"gp_signal_variance": "4", "gp_candidate_variance": "beta"},
     "sp4-post": {"gp_signal_variance": "4", "gp_candidate_variance": "posterior"},
     "post": {"gp_signal_variance": "fit", "gp_candidate_variance": "posterior"},
-    # what session 2's fit did (sigma_p^2 fitted, candidates with beta_i): "as-trained" for a run whose own
+    # what the fit of commit 58ccd13 (2026-12-14) did (sigma_p^2 fitted, candidates with beta_i): "as-trained" for a run whose own
     # guidance file has since been refitted (--as-trained-fit fit-beta)
     "fit-beta": {"gp_signal_variance": "fit", "gp_candidate_variance": "beta"},
     # eq. 9 on raw states, sigma_p fitted, altered targets

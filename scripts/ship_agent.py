@@ -69,7 +69,7 @@ def main() -> int:
         "training_seed": header.get("seed"),
         "dataset_hash": header.get("dataset_hash"),
         "dataset_recipe": f"gpdp collect dataset --policy {header['env_id']} --size 1000000 --seed 0 "
-                          "(the shipped SAC agent's medium-expert recipe, PROTOCOL.md section 2)",
+                          "(the shipped SAC agent's medium-expert recipe, docs/protocol.md)",
         "params_hash": params_hash(params),
         "evaluation_record": {"results": str(args.results), "algorithm": algo, "training_seed": header.get("seed")},
         "evaluation_episode_seeds": evaluation["conditions"]["normal"].get("episode_seeds", "protocol"),

@@ -11,8 +11,8 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def tiny_sac_dir(tmp_path_factory):
     """An untrained (randomly initialised) SAC actor for Walker2d-v5 saved as a policy checkpoint."""
+    from gpdp.agents.sac import SAC, SACConfig, save_policy
     from gpdp.envs import env_spec
-    from gpdp.sac import SAC, SACConfig, save_policy
 
     es = env_spec("Walker2d-v5")
     cfg = SACConfig(hidden=(32, 32))

@@ -14,7 +14,7 @@ def test_vp_schedule_matches_closed_form():
     np.testing.assert_allclose(np.asarray(s.alphas), alphas, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(s.betas), 1 - np.array(alphas), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(s.alpha_bars), np.cumprod(alphas), rtol=1e-6)
-    assert 0.19 < float(s.betas[0]) < 0.2 and 0.83 < float(s.betas[-1]) < 0.84  # PROTOCOL.md: 0.2 .. 0.84
+    assert 0.19 < float(s.betas[0]) < 0.2 and 0.83 < float(s.betas[-1]) < 0.84  # docs/protocol.md: 0.2 .. 0.84
 
 
 def test_other_schedules_and_bad_name():

@@ -116,7 +116,7 @@ def trained(tmp_path_factory):
 
 
 def test_tiny_end_to_end_under_a_minute(trained):
-    from gpdp.evaluate import evaluate
+    from gpdp.evaluation import evaluate
 
     ds, out, res, elapsed = trained
     assert res["done"] and res["guidance"]["points"] == 40

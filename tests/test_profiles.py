@@ -83,8 +83,8 @@ def test_cli_evaluate_profile_sampling_and_overrides():
 
 
 def test_sac_defaults_are_the_recommended_profile_and_authors_resolves_into_the_config():
+    from gpdp.agents.sac import SACConfig
     from gpdp.profiles import behaviour_options
-    from gpdp.sac import SACConfig
 
     rec = behaviour_options(None)
     assert rec == {"alpha": "auto", "warmup_steps": 10_000, "reset_seeds": "protocol"}

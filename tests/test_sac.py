@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from gpdp.agents.sac import SAC, Batch, SACConfig, SACPolicy, sample_action, train_sac
 from gpdp.checkpoint import describe_checkpoint, params_hash
 from gpdp.errors import CheckpointError, GPDPError
-from gpdp.sac import SAC, Batch, SACConfig, SACPolicy, sample_action, train_sac
 
 
 def _batch(n=32, obs_dim=17, act_dim=6, seed=0):
@@ -85,7 +85,7 @@ def test_resume_is_bit_identical(tmp_path):
     ha = [ln for ln in describe_checkpoint(tmp_path / "a").splitlines() if ln.startswith("params-hash:")]
     hb = [ln for ln in describe_checkpoint(tmp_path / "b").splitlines() if ln.startswith("params-hash:")]
     assert ha == hb and len(ha) == 1
-    from gpdp.sac import ReplayBuffer
+    from gpdp.agents.sac import ReplayBuffer
 
     ra, rb = ReplayBuffer(10_000, 17, 6), ReplayBuffer(10_000, 17, 6)
     ra.load(tmp_path / "a" / "replay.npz")
@@ -113,7 +113,7 @@ def test_params_hash_is_order_independent_and_sensitive():
 
 def test_host_actor_matches_the_jitted_actor():
     """Training acts with the numpy actor (it overlaps the update); it must be the same function."""
-    from gpdp.sac import host_actor
+    from gpdp.agents.sac import host_actor
 
     agent = SAC(SACConfig(hidden=(64, 32)), 17, 6)
     params = agent.init(jax.random.PRNGKey(3)).actor
@@ -142,7 +142,7 @@ def test_fixed_alpha_is_used_and_never_tuned():
 
 
 def test_authors_reset_seeds_start_every_training_episode_in_one_state(tmp_path):
-    from gpdp.sac import ReplayBuffer
+    from gpdp.agents.sac import ReplayBuffer
 
     firsts = {}
     for rule in ("authors", "protocol"):

@@ -335,23 +335,27 @@ def _describe_shipped(rec: dict) -> list[str]:
     return lines
 
 
+# kind -> a function from a saved config dict to the config dict the agent loads with (missing fields at their
+# defaults). Agents register themselves where they live (gpdp.agents), so this layer imports none of them.
+_CONFIG_LOADERS: dict[str, Callable[[dict], dict]] = {}
+
+
+def register_config_loader(kind: str, loader: Callable[[dict], dict]) -> None:
+    """Let `describe_checkpoint` show a `kind` checkpoint's config as the agent resolves it."""
+    _CONFIG_LOADERS[kind] = loader
+
+
 def _effective_config(meta: dict) -> dict:
-    """A diffusion agent's config with the fields its gpdp did not yet have at their defaults (as it loads)."""
-    from dataclasses import asdict
-
+    """A checkpoint's config with the fields its gpdp did not yet have at their defaults (as it loads); the raw
+    saved config for a kind that registered no loader."""
     cfg = meta.get("config") or {}
+    loader = _CONFIG_LOADERS.get(meta.get("kind"))
+    if loader is None:
+        return cfg
     try:
-        if meta.get("kind") == "gpdp":
-            from gpdp.agents.gpdp import GPDPConfig
-
-            return asdict(GPDPConfig.from_dict(cfg))
-        if meta.get("kind") == "dql":
-            from gpdp.agents.diffusion_ql import DQLConfig
-
-            return asdict(DQLConfig.from_dict(cfg))
+        return loader(cfg)
     except (CheckpointError, TypeError):
-        pass
-    return cfg
+        return cfg
 
 
 def _leaves(tree: Any) -> list:

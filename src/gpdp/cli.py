@@ -33,7 +33,7 @@ def _positive_int(text: str) -> int:
 
 
 def _add_shift_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("shifted condition (actuator failure, PROTOCOL.md section 1)")
+    g = p.add_argument_group("shifted condition (actuator failure, docs/protocol.md)")
     g.add_argument("--shift-joints", type=_int_list, default=None, metavar="I,J,K",
                    help="action indices that fail (default: the environment's, gpdp.envs.DEFAULT_FAILED_JOINTS: "
                         "Walker2d 3,4,5 = the left leg, Hopper 1,2, HalfCheetah 3,4,5, Ant 0,1)")
@@ -109,7 +109,7 @@ def _alpha_arg(text: str) -> float | str:
 
 
 def _reset_seeds_arg(text: str) -> str:
-    from gpdp.sac import RESET_SEEDS
+    from gpdp.agents.sac import RESET_SEEDS
 
     if text not in RESET_SEEDS:
         raise argparse.ArgumentTypeError(f"expected one of {', '.join(RESET_SEEDS)}, got {text!r}")
@@ -254,7 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     q.add_argument("--force", action="store_true", help="start over even if --out holds a run")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
-    q = csub.add_parser("dataset", help="roll out the medium-expert dataset (PROTOCOL.md section 2)")
+    q = csub.add_parser("dataset", help="roll out the medium-expert dataset (docs/protocol.md)")
     q.add_argument("--policy", default="Walker2d-v5",
                    help="SAC behaviour policy: an env id (the shipped agent) or a SAC checkpoint folder")
     q.add_argument("--env", default=None, help="environment id (default: the policy's)")
@@ -407,7 +407,7 @@ def _warn_if_guidance_differs(policy, profile: str | None, spec: str) -> None:
 
 def cmd_evaluate(args) -> int:
     from gpdp.checkpoint import atomic_write_json, check_output
-    from gpdp.evaluate import evaluate, evaluation_record, format_table
+    from gpdp.evaluation import evaluate, evaluation_record, format_table
     from gpdp.policies import load_policy
 
     if args.out is not None:
@@ -476,8 +476,8 @@ def cmd_collect(args) -> int:
         from gpdp.xla import prefer_single_threaded_matmuls
 
         prefer_single_threaded_matmuls()  # ~10 % faster SAC updates, same numbers (gpdp/xla.py)
+        from gpdp.agents.sac import SACConfig, train_sac
         from gpdp.profiles import behaviour_options
-        from gpdp.sac import SACConfig, train_sac
 
         settings = behaviour_options(args.profile, {"alpha": args.alpha, "reset_seeds": args.reset_seeds,
                                                     "warmup_steps": args.warmup_steps})
@@ -592,6 +592,7 @@ def cmd_render(args) -> int:
 
 
 def cmd_info(args) -> int:
+    import gpdp.agents  # noqa: F401  (registers the agent kinds, so configs print as they load)
     from gpdp.checkpoint import describe_checkpoint
     from gpdp.policies import KINDS, resolve_agent_path
 

@@ -1,4 +1,4 @@
-"""The medium-expert dataset of PROTOCOL.md section 2, rolled out from a trained SAC agent.
+"""The medium-expert dataset of docs/protocol.md, rolled out from a trained SAC agent.
 
 - expert half: whole episodes of the stochastic SAC policy (SAC-S);
 - medium half: the deterministic policy (SAC-D) acts until a switch step drawn uniformly in
@@ -23,10 +23,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gpdp.agents.sac import Actor, sample_action, to_env
 from gpdp.data import OfflineDataset
 from gpdp.envs import make_env
 from gpdp.errors import GPDPError
-from gpdp.sac import Actor, sample_action, to_env
 
 EXPERT, MEDIUM = 0, 1
 SOURCE_NAMES = ["expert", "medium"]
@@ -239,7 +239,7 @@ def collect_dataset(policy: BehaviourPolicy, size: int, seed: int, env_id: str |
         "action_dim": int(act_dim),
         "action_low": policy.low.tolist(),
         "action_high": policy.high.tolist(),
-        "made_by": "gpdp collect dataset (medium-expert recipe, PROTOCOL.md section 2)",
+        "made_by": "gpdp collect dataset (medium-expert recipe, docs/protocol.md)",
         "seed": seed,
         "reset_seeds": reset_seeds,
         "size": size,

@@ -147,7 +147,7 @@ def check_sampler_variance(variance: str) -> str:
 def step_variances(schedule: Schedule, variance: str = "beta") -> jax.Array:
     """Variance of the noise added by reverse step i (index i - 1), (N,); index 0 adds none.
 
-    beta: Sigma_theta = beta_i I (paper eqs. 2-3, PROTOCOL.md). posterior: DDPM's posterior variance
+    beta: Sigma_theta = beta_i I (paper eqs. 2-3, docs/protocol.md). posterior: DDPM's posterior variance
     beta_i (1 - alpha_bar_{i-1}) / (1 - alpha_bar_i) (Ho et al. 2020, what the Diffusion-QL code samples
     with). The two agree as N grows; at N = 5 the posterior one is much smaller (0.16 vs 0.46 at i = 2).
     """

@@ -1,6 +1,6 @@
 """Environments: `make_env` for any continuous-control Gymnasium task and the actuator-failure shift.
 
-The shifted condition of PROTOCOL.md section 1: on Walker2d the actions of joints 3, 4, 5 (the left
+The shifted condition of docs/protocol.md: on Walker2d the actions of joints 3, 4, 5 (the left
 thigh, leg and foot) are forced to 0 for every step t with 300 < t < 400 (t counts environment steps
 from 0 within the episode, so steps 301..399, 99 steps), and the episode ignores `terminated` and runs
 until the time limit truncates it.
@@ -48,7 +48,7 @@ class ActuatorFailureConfig:
 # The actuators that fail by default in each supported MuJoCo task (Gymnasium v5 action orders): one limb, so
 # the walker must recover on it afterwards. Walker2d's is the protocol's; the others are ours.
 DEFAULT_FAILED_JOINTS: dict[str, tuple[tuple[int, ...], str]] = {
-    "Walker2d": ((3, 4, 5), "left thigh, leg and foot (PROTOCOL.md section 1)"),
+    "Walker2d": ((3, 4, 5), "left thigh, leg and foot (docs/protocol.md)"),
     "Hopper": ((1, 2), "leg and foot"),
     "HalfCheetah": ((3, 4, 5), "front thigh, shin and foot"),
     "Ant": ((0, 1), "hip and ankle of one leg"),

@@ -1,7 +1,7 @@
-"""Implicit Q-Learning critic (Kostrikov et al. 2022) as pure functions (paper eqs. 13-14).
+"""Implicit Q-Learning critic (Kostrikov et al. 2022) as pure functions (paper eqs. 12-13).
 
-    L_V(psi) = E[ L2^tau( min_k Qhat_k(s, a) - V_psi(s) ) ],  L2^tau(u) = |tau - 1(u < 0)| u^2   (eq. 14)
-    L_Q(phi) = E[ (r + gamma (1 - terminated) V_psi(s') - Q_phi(s, a))^2 ]  for each twin Q    (eq. 13)
+    L_V(psi) = E[ L2^tau( min_k Qhat_k(s, a) - V_psi(s) ) ],  L2^tau(u) = |tau - 1(u < 0)| u^2   (eq. 13)
+    L_Q(phi) = E[ (r + gamma (1 - terminated) V_psi(s') - Q_phi(s, a))^2 ]  for each twin Q    (eq. 12)
 
 with Qhat a Polyak-averaged copy of Q. The terminal mask is applied (the public code omitted it), and
 time-limit truncation is not termination.
@@ -20,7 +20,7 @@ from gpdp.nets import MLP, QEnsemble
 
 
 def expectile_loss(diff: jax.Array, expectile: float) -> jax.Array:
-    """Mean of |tau - 1(u < 0)| u^2 over u = diff (eq. 14); at tau = 0.5 it is half the MSE."""
+    """Mean of |tau - 1(u < 0)| u^2 over u = diff (eq. 13); at tau = 0.5 it is half the MSE."""
     weight = jnp.where(diff < 0, 1.0 - expectile, expectile)
     return jnp.mean(weight * diff**2)
 
@@ -68,7 +68,7 @@ def q_loss(q_params, q_net: TwinQ, obs, actions, target: jax.Array):
 
 
 def bellman_target(v_net: ValueNet, v_params, rewards, next_obs, terminations, discount: float) -> jax.Array:
-    """r + gamma (1 - terminated) V(s'), eq. 13's Q-bar (no gradient)."""
+    """r + gamma (1 - terminated) V(s'), eq. 12's Q-bar (no gradient)."""
     v_next = v_net.apply({"params": v_params}, next_obs)
     return jax.lax.stop_gradient(rewards + discount * (1.0 - terminations) * v_next)
 

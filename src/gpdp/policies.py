@@ -76,11 +76,11 @@ def load_policy(spec: str, env_id: str, seed: int = 0, guidance: bool = True, **
     kind, path = parse_spec(spec)
     es = env_spec(env_id)
     if kind == "random":
-        from gpdp.evaluate import RandomPolicy
+        from gpdp.evaluation import RandomPolicy
 
         return RandomPolicy(es.action_low, es.action_high, seed)
     if kind in ("sac-s", "sac-d"):
-        from gpdp.sac import SACPolicy
+        from gpdp.agents.sac import SACPolicy
 
         policy = SACPolicy.load(resolve_sac_path(path), deterministic=(kind == "sac-d"), seed=seed)
     elif kind in ("gpdp", "diffusion"):

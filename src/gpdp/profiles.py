@@ -5,8 +5,8 @@ command-line boundary (`gpdp train | evaluate | reproduce --profile NAME`), into
 the evaluation options; the code below sees only those values, never a profile's name. A single option given
 beside `--profile` overrides that one setting. The name is recorded in checkpoints and results records.
 
-- `paper`: what the paper's text specifies (arXiv 2506.13111, eqs. 1-15 and section 4).
-- `authors`: what the public code (GitHub AmornyosH/GPDP_IEEE_SSP_2025, read for PROTOCOL.md) does. Two of its
+- `paper`: what the paper's text specifies (arXiv 2506.13111, eqs. 1-14 and section 4).
+- `authors`: what the public code (GitHub AmornyosH/GPDP_IEEE_SSP_2025, read for docs/protocol.md) does. Two of its
   training defects, no terminal mask in the Bellman target and a "target" critic that is the online one, are
   not part of it: they stay behind their own flags (`--terminal-mask false`, `--target-network false`).
 - `recommended`: the library's defaults, chosen by measurement on the trained Walker2d agents
@@ -55,18 +55,18 @@ PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
         "warmup_steps": (10_000, "authors' off_policy_training_walker2d.py: 10,000 uniformly random start steps"),
         "reset_seeds": ("authors", "authors' off_policy_training_walker2d.py and dataset_creation_walker2d.py: "
                                    "module-level seed = 2203 in every env.reset, one start state for all episodes"),
-        "beta_min": (1.0, "authors' code: beta_min = 1 in the diffusion schedule (PROTOCOL.md sec. 3)"),
-        "gp_signal_variance": ("4", "authors' code: sigma_p fixed at 2, not fitted (PROTOCOL.md sec. 5)"),
+        "beta_min": (1.0, "authors' code: beta_min = 1 in the diffusion schedule (docs/protocol.md)"),
+        "gp_signal_variance": ("4", "authors' code: sigma_p fixed at 2, not fitted (docs/protocol.md)"),
         "gp_targets": ("dataset", "authors' code: the relabelling call is commented out, so the GP regresses "
-                                  "the best episode's raw actions (PROTOCOL.md sec. 5)"),
+                                  "the best episode's raw actions (docs/protocol.md)"),
         "gp_candidate_variance": ("beta", "authors' code: its only sampler uses beta_i (the relabelling that would "
                                           "use it is commented out)"),
-        "gp_standardize": (False, "authors' code: the GP's inputs are the raw states (PROTOCOL.md sec. 5)"),
-        "guide_last_step": (False, "authors' code: Sigma_dp = 0 on the noise-free last step (PROTOCOL.md sec. 3)"),
+        "gp_standardize": (False, "authors' code: the GP's inputs are the raw states (docs/protocol.md)"),
+        "guide_last_step": (False, "authors' code: Sigma_dp = 0 on the noise-free last step (docs/protocol.md)"),
         "clip_guided_mean": (True, "authors' code: clips the GP mean and each guided mean to [-1, 1]"),
         "guidance_variance": ("beta", "authors' code: Sigma_dp = beta_i, its sampler's own noise"),
-        "sampler_variance": ("beta", "authors' code: samples GPDP and its D-QL with beta_i (PROTOCOL.md sec. 3)"),
-        "episode_seeds": ("authors", "authors' code: env.reset(seed=2203) for every episode (PROTOCOL.md sec. 1)"),
+        "sampler_variance": ("beta", "authors' code: samples GPDP and its D-QL with beta_i (docs/protocol.md)"),
+        "episode_seeds": ("authors", "authors' code: env.reset(seed=2203) for every episode (docs/protocol.md)"),
     },
     "recommended": {
         "alpha": ("auto", "Haarnoja et al. 2018: automatic tuning toward entropy -action_dim; the shipped "
@@ -75,7 +75,7 @@ PROFILES: dict[str, dict[str, tuple[Any, str]]] = {
         "reset_seeds": ("protocol", "every episode from its own start state, so the agent and the dataset cover "
                                     "the start distribution the tests draw from"),
         "beta_min": (0.1, "the paper's schedule (sec. 4); every agent we trained uses it"),
-        "gp_signal_variance": ("4", "ablation.md: the fitted sigma_p^2 (0.43) lies below most beta_i, so eq. 15's "
+        "gp_signal_variance": ("4", "ablation.md: the fitted sigma_p^2 (0.43) lies below most beta_i, so eq. 14's "
                                     "fall-back fails; fixed at the authors' 4: 3968.9 vs 3331.7 normal (beta noise)"),
         "gp_targets": ("altered", "paper eq. 11"),
         "gp_candidate_variance": ("beta", "ablation-seeds.md: diverse beta_i candidates give the argmax-Q more to "

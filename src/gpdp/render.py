@@ -61,7 +61,7 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
     from tqdm.auto import tqdm
 
     from gpdp.envs import ActuatorFailure, ActuatorFailureConfig
-    from gpdp.evaluate import episode_seed
+    from gpdp.evaluation import episode_seed
 
     suffix = out.suffix.lower()
     if suffix not in (".gif", ".mp4"):

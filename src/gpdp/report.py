@@ -14,7 +14,7 @@ import numpy as np
 
 from gpdp.envs import ActuatorFailureConfig
 
-PAPER_TABLE1 = {  # PROTOCOL.md section 4 (Walker2d, 10 episodes)
+PAPER_TABLE1 = {  # docs/protocol.md (Walker2d, 10 episodes)
     "SAC-S": {"normal": (4580.59, 5170.57), "shifted": (1899.57, 2518.87)},
     "SAC-D": {"normal": (5367.99, 5367.99), "shifted": (1982.94, 1982.94)},
     "D-QL": {"normal": (5325.85, 5362.50), "shifted": (1763.53, 1893.16)},

@@ -61,11 +61,11 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     training elsewhere, e.g. by a campaign script, are left out of the table and named in the log)."""
     from gpdp.agents.diffusion_ql import DQLConfig, DQLPolicy, train_dql
     from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy, train_gpdp
+    from gpdp.agents.sac import SACPolicy
     from gpdp.collect import collect_dataset, load_behaviour_policy
     from gpdp.data import OfflineDataset
     from gpdp.policies import resolve_sac_path
     from gpdp.profiles import config_for, evaluation_options, sampler_options
-    from gpdp.sac import SACPolicy
 
     try:
         import matplotlib  # noqa: F401
@@ -187,7 +187,7 @@ def evaluation_cached(f: Path, algo: str, seed: int | None, make, env_id: str, e
                       progress: bool | None, log, message: str) -> dict:
     """The record of `make(0)` evaluated under both conditions with the protocol, read from `f` if it is there."""
     from gpdp.checkpoint import read_json
-    from gpdp.evaluate import evaluate
+    from gpdp.evaluation import evaluate
 
     if f.exists():
         return read_json(f, "evaluation record")
@@ -218,9 +218,9 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
     """Evaluate the shipped agents with the protocol and write the report (the `shipped` preset)."""
     from gpdp.agents.diffusion_ql import DQLConfig, DQLPolicy
     from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy
+    from gpdp.agents.sac import SACPolicy
     from gpdp.checkpoint import read_json
     from gpdp.profiles import evaluation_options, sampler_options
-    from gpdp.sac import SACPolicy
 
     dirs = _shipped_dirs(env_id)
     plan_file = out / "plan.json"
@@ -297,7 +297,7 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
     from gpdp.agents.diffusion_ql import DQLPolicy
     from gpdp.agents.gpdp import GPDPPolicy, refit_guidance
     from gpdp.checkpoint import read_json
-    from gpdp.evaluate import evaluate
+    from gpdp.evaluation import evaluate
 
     cache.mkdir(parents=True, exist_ok=True)
     points: list[dict] = []

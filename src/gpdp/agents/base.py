@@ -16,7 +16,7 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class DiffusionAgentConfig:
-    """Noise schedule, networks and optimisation common to every diffusion agent (PROTOCOL.md section 3)."""
+    """Noise schedule, networks and optimisation common to every diffusion agent (docs/protocol.md)."""
 
     num_diffusion_steps: int = 5
     """N, reverse-process steps."""

@@ -21,7 +21,7 @@ walker2d-medium-expert (`gn = 5.0`, its hyper-parameter table).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +33,7 @@ from flax import struct
 
 from gpdp import kernels
 from gpdp.agents.base import DiffusionAgentConfig, agent_header, snapshot_saver
-from gpdp.checkpoint import load_params, save_params
+from gpdp.checkpoint import load_params, register_config_loader, save_params
 from gpdp.data import OfflineDataset
 from gpdp.diffusion import NoiseNet, epsilon_loss, make_schedule, sample
 from gpdp.errors import CheckpointError, GPDPError
@@ -67,6 +67,9 @@ class DQLConfig(DiffusionAgentConfig):
         super().__post_init__()
         if self.selection not in SELECTIONS:
             raise GPDPError(f"unknown selection {self.selection!r}; choose one of {', '.join(SELECTIONS)}")
+
+
+register_config_loader(KIND, lambda saved: asdict(DQLConfig.from_dict(saved)))
 
 
 @struct.dataclass

@@ -2,8 +2,8 @@
 
 Training (`update`, one jitted function for all networks):
   1. diffusion policy: epsilon loss on dataset actions (eq. 4), behaviour cloning;
-  2. IQL value: expectile regression of min target-Q(s, a) on V(s) (eq. 14);
-  3. IQL critic: twin Q toward r + gamma (1 - terminated) V(s') (eq. 13), with the V just updated;
+  2. IQL value: expectile regression of min target-Q(s, a) on V(s) (eq. 13);
+  3. IQL critic: twin Q toward r + gamma (1 - terminated) V(s') (eq. 12), with the V just updated;
   4. target critic: Polyak step, rate `target_update_rate` (eta).
 The policy never sees Q during training: policy improvement comes from the guidance.
 
@@ -16,7 +16,7 @@ Acting (`GPDPPolicy.act`): the reverse process of eq. 6, where every step's mean
     mu_theta - Sigma_theta Sigma_omega^-1 (mu_theta - mu_omega),  Sigma_theta = beta_i I,
     Sigma_omega = max(GP variance, beta_i) I  (the clamp keeps the step from overshooting mu_omega),
 i.e. mu = (1 - w) mu_theta + w mu_omega with w = beta_i / max(var, beta_i). Far from the GP's data
-mu_omega -> 0 and var -> sigma_p^2, so w -> beta_i / sigma_p^2 (PROTOCOL.md section 3): the policy is
+mu_omega -> 0 and var -> sigma_p^2, so w -> beta_i / sigma_p^2 (docs/protocol.md): the policy is
 pulled toward the zero action with that weight. `guidance_mode="confidence"` multiplies w by the GP's
 confidence 1 - var / sigma_p^2, which makes the far-field fall-back to the plain diffusion policy exact.
 """
@@ -36,7 +36,7 @@ from flax import struct
 
 from gpdp import kernels
 from gpdp.agents.base import DiffusionAgentConfig, agent_header, snapshot_saver
-from gpdp.checkpoint import atomic_write, load_params, provenance, save_params
+from gpdp.checkpoint import atomic_write, load_params, provenance, register_config_loader, save_params
 from gpdp.data import OfflineDataset
 from gpdp.diffusion import NoiseNet, Schedule, epsilon_loss, make_schedule, sample, step_variances
 from gpdp.errors import CheckpointError, GPDPError
@@ -52,7 +52,7 @@ GP_TARGETS = ("altered", "dataset")
 
 @dataclass(frozen=True)
 class GPDPConfig(DiffusionAgentConfig):
-    """GPDP hyper-parameters; defaults are the paper's (PROTOCOL.md section 3)."""
+    """GPDP hyper-parameters; defaults are the paper's (docs/protocol.md)."""
 
     expectile: float = 0.7
     """IQL expectile tau."""
@@ -90,7 +90,7 @@ class GPDPConfig(DiffusionAgentConfig):
     """Sigma_theta in eq. 6's weight: step (the variance of the noise the step adds, beta_i or the posterior
     one, per sampler_variance) or beta (beta_i whatever the sampler adds)."""
     terminal_mask: bool = True
-    """Mask terminal transitions in the IQL target (eq. 13); false reproduces a defect of the authors' code."""
+    """Mask terminal transitions in the IQL target (eq. 12); false reproduces a defect of the authors' code."""
     target_network: bool = True
     """Separate Polyak target critic; false uses the online critic (a defect of the authors' code)."""
 
@@ -126,6 +126,8 @@ class GPDPConfig(DiffusionAgentConfig):
             raise GPDPError(f"gp signal variance must be 'fit' or a positive number, got {self.gp_signal_variance!r}")
         return value
 
+
+register_config_loader(KIND, lambda saved: asdict(GPDPConfig.from_dict(saved)))
 
 # Options that act only after training (the GP fit and the guided sampler): a run may be resumed with others.
 GUIDANCE_FIELDS = ("gp_points", "gp_episodes", "gp_inducing", "num_action_samples", "gp_targets", "gp_ard",
@@ -187,7 +189,7 @@ class GPDP:
         upd, noise_opt = self.opt.update(g, state.noise_opt, state.noise)
         noise = optax.apply_updates(state.noise, upd)
 
-        # 2. value by expectile regression on the target critic, eq. 14
+        # 2. value by expectile regression on the target critic, eq. 13
         target_params = state.target_q if cfg.target_network else state.q
         q_target_sa = self.q_net.apply({"params": target_params}, batch.observations, batch.actions).min(axis=0)
 
@@ -199,7 +201,7 @@ class GPDP:
         upd, v_opt = self.opt.update(g, state.v_opt, state.v)
         v_params = optax.apply_updates(state.v, upd)
 
-        # 3. twin Q toward r + gamma (1 - terminated) V(s'), eq. 13
+        # 3. twin Q toward r + gamma (1 - terminated) V(s'), eq. 12
         terminations = batch.terminations if cfg.terminal_mask else jnp.zeros_like(batch.terminations)
         target = bellman_target(self.v_net, v_params, batch.rewards, batch.next_observations, terminations,
                                 cfg.discount)

@@ -1,4 +1,4 @@
-"""The evaluation protocol of PROTOCOL.md section 1, and the results record.
+"""The evaluation protocol of docs/protocol.md, and the results record.
 
 All episodes of a condition step together: one batched `policy.act(observations)` call per time step
 on the observations of every episode (finished episodes keep their last observation, so the batch

@@ -419,7 +419,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     """
     from tqdm.auto import tqdm
 
-    from gpdp.evaluate import evaluate
+    from gpdp.evaluation import evaluate
 
     out = Path(out)
     check_sac_config(config)

@@ -5,7 +5,7 @@ import pytest
 
 from gpdp.cli import main
 from gpdp.envs import env_spec
-from gpdp.evaluate import RandomPolicy, episode_seed, evaluate
+from gpdp.evaluation import RandomPolicy, episode_seed, evaluate
 
 
 @pytest.fixture(scope="module")

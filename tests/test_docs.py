@@ -1,0 +1,90 @@
+"""The front page and the docs as a user meets them: short, links that resolve, the Python example runs."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def fenced_blocks(text: str, lang: str) -> list[str]:
+    return re.findall(rf"^```{lang}\n(.*?)^```", text, flags=re.S | re.M)
+
+
+def tracked_text_files() -> list[Path]:
+    try:
+        out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    files = []
+    for name in out.splitlines():
+        p = ROOT / name
+        if name.startswith("tests/") or not p.is_file():
+            continue
+        try:
+            files.append((p, p.read_text(encoding="utf-8")))
+        except UnicodeDecodeError:
+            continue  # binary
+    return files
+
+
+def test_readme_is_a_front_page_whose_first_command_is_the_main_job():
+    text = README.read_text()
+    assert len(text.splitlines()) <= 160
+    blocks = fenced_blocks(text, "bash")
+    assert blocks[0].strip().endswith("gpdp reproduce")
+    assert blocks[1].strip().endswith("python -m pytest")
+
+
+def test_every_relative_link_in_readme_and_docs_resolves():
+    pages = [README, *sorted((ROOT / "docs").glob("*.md"))]
+    assert len(pages) >= 5
+    checked = 0
+    for page in pages:
+        for target in LINK.findall(page.read_text()):
+            if re.match(r"^[a-z]+://|^mailto:|^#", target):
+                continue
+            path = target.split("#")[0]
+            assert (page.parent / path).exists(), f"{page.relative_to(ROOT)} links to missing {target}"
+            assert "../shared" not in target, f"{page.relative_to(ROOT)} links outside the repository: {target}"
+            checked += 1
+    assert checked >= 10
+
+
+def test_no_tracked_file_tells_history_by_who_worked_when_or_links_the_workshop():
+    word = re.compile(r"\bsessions?\b", re.I)
+    bad = [f"{p.relative_to(ROOT)}: {m.group(0)}" for p, text in tracked_text_files() for m in [word.search(text)] if m]
+    assert not bad, bad
+    bad = [str(p.relative_to(ROOT)) for p, text in tracked_text_files() if "../shared" in text]
+    assert not bad, bad
+
+
+# The README's example at test size: each substitution must apply, so an edited example fails here loudly.
+SMALL = [("steps=1_000_000", "steps=1_500"), ("size=1_000_000", "size=3_000"),
+         ('"runs/gpdp-hopper", steps=100_000', '"runs/gpdp-hopper", steps=100'),
+         ('"runs/dql-hopper", steps=100_000', '"runs/dql-hopper", steps=100'), ("episodes=10", "episodes=1")]
+
+
+@pytest.mark.slow
+def test_the_readme_python_example_runs_as_written(tmp_path):
+    (example,) = fenced_blocks(README.read_text(), "python")
+    for old, new in SMALL:
+        assert example.count(old) == 1, old
+        example = example.replace(old, new)
+    script = tmp_path / "example.py"
+    script.write_text(example)
+    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = [ln for ln in proc.stdout.splitlines() if ln.split(" ")[0].endswith("-hopper")]
+    assert [ln.split(" ")[0] for ln in lines] == ["gpdp:runs/gpdp-hopper", "dql:runs/dql-hopper",
+                                                  "sac-d:runs/sac-hopper"]
+    for ln in lines:  # two finite returns each
+        assert all(float(x) == float(x) for x in ln.split(" ")[1:3])
+    assert (tmp_path / "hopper.npz").exists() and (tmp_path / "runs" / "gpdp-hopper" / "agent.json").exists()
