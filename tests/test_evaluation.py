@@ -107,3 +107,31 @@ def test_deterministic_policy_repeats_one_rollout_under_authors_seeds(capsys, tm
                  "--out", str(tmp_path / "q.json"), "--quiet"]) == 0
     protocol = json.loads((tmp_path / "q.json").read_text())["conditions"]["normal"]["episodes"]
     assert protocol[0]["return"] != protocol[1]["return"]
+
+
+def test_evaluate_infers_the_environment_from_the_checkpoint(tmp_path, capsys):
+    """`gpdp evaluate --policy sac-d:RUN` acts in the task RUN was trained for, without --env."""
+    import json
+
+    import jax
+
+    from gpdp.agents.sac import SAC, SACConfig, save_policy
+    from gpdp.cli import main
+    from gpdp.envs import env_spec
+
+    es = env_spec("Hopper-v5")
+    cfg = SACConfig(env_id="Hopper-v5", hidden=(16, 16))
+    state = SAC(cfg, es.obs_dim, es.action_dim).init(jax.random.PRNGKey(0))
+    run = tmp_path / "hopper-sac"
+    save_policy(run, state.actor, cfg, es.obs_dim, es.action_dim, es.action_low, es.action_high, step=0)
+    out = tmp_path / "r.json"
+    assert main(["evaluate", "--policy", f"sac-d:{run}", "--condition", "shifted", "--episodes", "1", "--quiet",
+                 "--out", str(out)]) == 0
+    rec = json.loads(out.read_text())
+    assert rec["env_id"] == "Hopper-v5"
+    assert rec["conditions"]["shifted"]["shift"]["joints"] == [1, 2]  # Hopper's default failing joints
+    # a recipe name with no shipped agent is one error line naming what is shipped
+    capsys.readouterr()
+    assert main(["evaluate", "--policy", "sac-d:Walker2d-v5@nosuchrecipe", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("gpdp: error:") and "sac-d:Walker2d-v5" in err

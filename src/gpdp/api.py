@@ -138,31 +138,15 @@ def load_policy(spec: str, env_id: str | None = None, seed: int = 0, guidance: b
     returns actions (batch, action_dim) in the environment's bounds; it also carries `.env_id`.
     """
     from gpdp.policies import load_policy as _load
-    from gpdp.policies import parse_spec, resolve_agent_path
+    from gpdp.policies import trained_env_id
 
-    kind, path = parse_spec(spec)
     if env_id is None:
-        if kind == "random":
+        env_id = trained_env_id(spec)
+        if env_id is None:
             raise GPDPError("the random policy needs env_id")
-        env_id = _trained_env(resolve_agent_path(kind, path))
     policy = _load(spec, env_id, seed=seed, guidance=guidance, **options)
     policy.env_id = env_id
     return policy
-
-
-def _trained_env(folder: Path) -> str:
-    import json
-
-    for name in ("agent.json", "policy.json"):
-        header = folder / name
-        if header.exists():
-            try:
-                env_id = json.loads(header.read_text()).get("env_id")
-            except (OSError, ValueError):
-                raise GPDPError(f"cannot read {header}: pass env_id explicitly") from None
-            if env_id:
-                return env_id
-    raise GPDPError(f"{folder} does not say which environment it was trained for: pass env_id")
 
 
 def evaluate(policy, env_id: str | None = None, condition: str = "normal", episodes: int = 10, seed: int = 0,

@@ -192,10 +192,14 @@ def build_parser() -> argparse.ArgumentParser:
                        "stepped together with one batched policy call per time step; prints a table and "
                        "writes a JSON record.")
     p.add_argument("--policy", default="random",
-                   help="KIND or KIND:PATH: random, sac-s:PATH, sac-d:PATH (PATH may be an env id for the "
-                   "shipped agent, e.g. sac-d:Walker2d-v5), gpdp:PATH, diffusion:PATH (GPDP without guidance), "
-                   "dql:PATH")
-    p.add_argument("--env", default="Walker2d-v5", help="Gymnasium environment id")
+                   help="KIND or KIND:PATH: random, sac-s:PATH, sac-d:PATH, gpdp:PATH, diffusion:PATH (GPDP "
+                   "without guidance), dql:PATH. PATH is a checkpoint folder or the env id of an agent shipped "
+                   "with the package (sac-d:Walker2d-v5); ENV@RECIPE names one shipped beside ours that was made by "
+                   "another recipe: sac-s:Walker2d-v5@authors, sac-d:Walker2d-v5@authors (SAC trained as the "
+                   "paper's authors did: gpdp collect sac --profile authors)")
+    p.add_argument("--env", default=None,
+                   help="Gymnasium environment id (default: the one the policy was trained for; Walker2d-v5 for "
+                        "random)")
     p.add_argument("--condition", choices=("normal", "shifted", "both"), default="both",
                    help="normal environment, actuator failure, or both")
     p.add_argument("--episodes", type=_positive_int, default=10, help="evaluation episodes per condition")
@@ -331,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     # render -------------------------------------------------------------------------------------------
     p = sub.add_parser("render", help="render one episode to a GIF or MP4 with the failure window marked")
     p.add_argument("--policy", required=True, help="KIND:PATH as for evaluate")
-    p.add_argument("--env", default="Walker2d-v5", help="Gymnasium environment id")
+    p.add_argument("--env", default=None, help="Gymnasium environment id (default: the policy's)")
     p.add_argument("--condition", choices=("normal", "shifted"), default="shifted", help="condition")
     p.add_argument("--seed", type=int, default=0, help="run seed (episode 0 of evaluate with this seed)")
     p.add_argument("--out", type=Path, default=Path("walker.gif"), help="output .gif or .mp4")
@@ -413,6 +417,7 @@ def cmd_evaluate(args) -> int:
     if args.out is not None:
         check_output(args.out, args.force)
     options, evaluation = evaluation_settings(args)
+    args.env = _policy_env(args)
     policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance, **options)
     _warn_if_guidance_differs(policy, args.profile, args.policy)
     conditions = ("normal", "shifted") if args.condition == "both" else (args.condition,)
@@ -437,6 +442,13 @@ def cmd_evaluate(args) -> int:
         atomic_write_json(args.out, record)
         print(f"wrote {args.out}")
     return 0
+
+
+def _policy_env(args) -> str:
+    """--env, or the environment the policy was trained for."""
+    from gpdp.policies import trained_env_id
+
+    return args.env or trained_env_id(args.policy) or "Walker2d-v5"
 
 
 def _load_any_dataset(path: str):
@@ -581,6 +593,7 @@ def cmd_render(args) -> int:
 
     ensure_headless_gl()  # before anything imports mujoco: it picks its GL back-end once, at import
     check_output(args.out, args.force)
+    args.env = _policy_env(args)
     policy = load_policy(args.policy, args.env, seed=args.seed, guidance=not args.no_guidance,
                          **_sampler_variance_option(args))
     shift = _shift_from_args(args) if args.condition == "shifted" else None

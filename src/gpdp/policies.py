@@ -5,6 +5,10 @@ environment (`sac-d:Walker2d-v5`, `gpdp:Walker2d-v5`, ...): the SAC behaviour ag
 trained GPDP agent with its guidance (`gpdp`; `diffusion` is the same networks without guidance) and the
 trained Diffusion-QL agent (`dql`). A folder that exists wins over a shipped agent of the same name.
 Each shipped folder holds a `shipped.json` naming the run, command, commit and dataset it came from.
+
+`ENV@RECIPE` names an agent shipped for ENV that was made by another recipe than ours, kept beside ours in
+`assets/ENV/<folder>-RECIPE/`: `sac-d:Walker2d-v5@authors` is the SAC agent trained as the paper's authors
+trained theirs (`gpdp collect sac --profile authors`: fixed alpha 0.2, every episode from one start state).
 """
 
 from __future__ import annotations
@@ -27,6 +31,11 @@ def shipped_agent_dir(env_id: str, kind: str = "sac-d") -> Path | None:
     folder, header = SHIPPED[kind]
     if not env_id or "/" in env_id or "\\" in env_id:
         return None
+    env_id, _, recipe = env_id.partition("@")
+    if recipe:
+        if not recipe.isidentifier():
+            return None
+        folder = f"{folder}-{recipe}"
     path = Path(str(resources.files("gpdp") / "assets" / env_id / folder))
     return path if (path / header).exists() else None
 
@@ -34,7 +43,14 @@ def shipped_agent_dir(env_id: str, kind: str = "sac-d") -> Path | None:
 def shipped_env_ids(kind: str) -> list[str]:
     """Environments with a shipped agent of `kind`."""
     root = Path(str(resources.files("gpdp") / "assets"))
-    return sorted(d.name for d in root.iterdir() if d.is_dir() and shipped_agent_dir(d.name, kind) is not None)
+    folder = SHIPPED[kind][0]
+    names = []
+    for d in sorted(p for p in root.iterdir() if p.is_dir()):
+        if shipped_agent_dir(d.name, kind) is not None:
+            names.append(d.name)
+        names += [f"{d.name}@{v.name[len(folder) + 1:]}" for v in sorted(d.glob(f"{folder}-*"))
+                  if shipped_agent_dir(f"{d.name}@{v.name[len(folder) + 1:]}", kind) is not None]
+    return names
 
 
 def resolve_agent_path(kind: str, path: str) -> Path:
@@ -67,6 +83,24 @@ def parse_spec(spec: str) -> tuple[str, str | None]:
     if not path:
         raise GPDPError(f"policy {kind!r} needs a checkpoint: {kind}:PATH")
     return kind, path
+
+
+def trained_env_id(spec: str) -> str | None:
+    """The environment the policy a spec names was trained for (from its checkpoint header); None for random."""
+    import json
+
+    kind, path = parse_spec(spec)
+    if kind == "random":
+        return None
+    folder = resolve_agent_path(kind, path)
+    header = folder / SHIPPED[kind][1]
+    try:
+        env_id = json.loads(header.read_text()).get("env_id")
+    except (OSError, ValueError):
+        raise GPDPError(f"cannot read {header}: is {folder} a complete {kind} checkpoint?") from None
+    if not env_id:
+        raise GPDPError(f"{header} does not say which environment it was trained for: pass --env")
+    return env_id
 
 
 def load_policy(spec: str, env_id: str, seed: int = 0, guidance: bool = True, **options):
