@@ -199,6 +199,9 @@ def plot_learning_curve(progress_csv, path, title: str = "SAC on Walker2d-v5") -
     train = [(int(r["step"]), float(r["train_return_mean"])) for r in rows if r.get("train_return_mean")]
     if train:
         ax.plot(*zip(*train, strict=True), lw=0.8, alpha=0.7, label="training episodes (stochastic), mean")
+    one = [(int(r["step"]), float(r["eval_start_state_return"])) for r in rows if r.get("eval_start_state_return")]
+    if one:  # runs since the authors' profile existed also evaluate from the single start state seed + 2203
+        ax.plot(*zip(*one, strict=True), lw=0.9, ls="--", label="deterministic policy, one start state (seed + 2203)")
     ax.set_xlabel("environment steps")
     ax.set_ylabel("return")
     ax.set_title(title)

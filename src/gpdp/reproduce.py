@@ -65,7 +65,7 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     from gpdp.collect import collect_dataset, load_behaviour_policy
     from gpdp.data import OfflineDataset
     from gpdp.policies import resolve_sac_path
-    from gpdp.profiles import config_for, evaluation_options, sampler_options
+    from gpdp.profiles import DATASET_SETTINGS, behaviour_options, config_for, evaluation_options, sampler_options
 
     try:
         import matplotlib  # noqa: F401
@@ -104,9 +104,11 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     # 1. dataset
     ds_path = out / "dataset.npz"
     if not ds_path.exists():
-        log(f"[1/4] collecting the dataset ({preset.dataset_size} transitions) from {sac_dir}")
+        reset_seeds = behaviour_options(profile, keys=DATASET_SETTINGS)["reset_seeds"]
+        log(f"[1/4] collecting the dataset ({preset.dataset_size} transitions, {reset_seeds} reset seeds) from "
+            f"{sac_dir}")
         ds = collect_dataset(load_behaviour_policy(str(sac_dir)), preset.dataset_size, seed=0, env_id=env_id,
-                             progress=progress)
+                             progress=progress, reset_seeds=reset_seeds)
         ds.save(ds_path)
     else:
         log(f"[1/4] reusing {ds_path}")
