@@ -46,8 +46,9 @@ PRESETS = {
     "quick": Preset("quick", "smoke-scale demonstration (about 10 minutes on 2 CPU cores); its numbers say the "
                     "pipeline works, not how the algorithms compare", dataset_size=100_000, gpdp_steps=10_000,
                     dql_steps=2_000, seeds=(0, 1)),
-    "hours": Preset("hours", "about two hours on 2 CPU cores: the full 1e6 dataset, 300k GPDP and 150k D-QL updates "
-                    "(D-QL's update is 2.4x slower), one seed", dataset_size=1_000_000, gpdp_steps=300_000,
+    "hours": Preset("hours", "the full 1e6 dataset, 300k GPDP and 150k D-QL updates per training seed (about 1 h "
+                    "GPDP + 45 min D-QL per seed on 2 CPU cores; D-QL's update is 2.4x slower); seed 0 unless "
+                    "--seeds", dataset_size=1_000_000, gpdp_steps=300_000,
                     dql_steps=150_000, seeds=(0,)),
     "paper": Preset("paper", "the paper's protocol: 1e6 transitions, 2e6 gradient steps per agent",
                     dataset_size=1_000_000, gpdp_steps=2_000_000, dql_steps=2_000_000, seeds=(0,)),
@@ -92,7 +93,8 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
         # a plan written before profiles existed trained what the recommended profile trains
         # preset fields added since the plan was written take their values from this preset (the old code had
         # no such setting, which is what the field's default means)
-        old_preset = {**plan["preset"], **old["preset"], "seeds": None}
+        # the description is text, not a setting: a reworded preset still matches its old plans
+        old_preset = {**plan["preset"], **old["preset"], "seeds": None, "description": plan["preset"]["description"]}
         same = {**old, "profile": old.get("profile", "recommended"), "preset": old_preset}
         new = json.loads(json.dumps({**plan, "preset": {**plan["preset"], "seeds": None}}))
         if same != new:
