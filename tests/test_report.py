@@ -95,3 +95,48 @@ def test_recovery_table_splits_the_shifted_episode_at_the_failure_window():
     recs = {"A": [{"conditions": {"shifted": {"episodes": [{"rewards": walk}, {"rewards": fall}]}}}]}
     row = recovery_markdown(recs).splitlines()[2]
     assert row == "| A | 1204 | 99 | 1200 | 2400 | 1/2 |"
+
+
+def test_dql_selection_on_test_picks_the_best_normal_snapshot_per_seed(tmp_path, monkeypatch):
+    """The authors' D-QL column: per seed the checkpoint with the best normal average on the test episodes."""
+    import json
+
+    from gpdp import reproduce as rp
+
+    runs = tmp_path / "runs"
+    for seed in (0, 1):
+        (runs / f"dql-seed{seed}").mkdir(parents=True)
+        (runs / f"dql-seed{seed}" / "agent.json").write_text(json.dumps({"trained_steps": 150_000}))
+
+    def rec(seed, normal, shifted):
+        return {"algorithm": "D-QL", "training_seed": seed,
+                "conditions": {"normal": {"average": normal}, "shifted": {"average": shifted}}}
+
+    final = [rec(0, 4000.0, 1500.0), rec(1, 4100.0, 1600.0)]
+    points = [{"algorithm": "D-QL", "run": "dql-seed0", "updates": 50_000, **rec(0, 4200.0, 1300.0)},
+              {"algorithm": "D-QL", "run": "dql-seed0", "updates": 100_000, **rec(0, 4150.0, 1900.0)},
+              {"algorithm": "D-QL", "run": "dql-seed1", "updates": 50_000, **rec(1, 3000.0, 2000.0)},
+              {"algorithm": "GPDP", "run": "gpdp-seed1", "updates": 50_000, **rec(1, 9999.0, 9999.0)}]
+    evaluated = []
+
+    def fake_eval(f, algo, seed, make, *args):
+        evaluated.append((f.name, seed))
+        return rec(seed, 4200.0, 1300.0)
+
+    monkeypatch.setattr(rp, "evaluation_cached", fake_eval)
+    chosen = rp.select_on_test(final, points, runs, "Walker2d-v5", 10, "protocol", tmp_path, False, print, {})
+    assert [c["updates"] for c in chosen] == [50_000, 150_000]  # seed 0: the 50k snapshot; seed 1: its final agent
+    assert evaluated == [("dql-selected-seed0-step-50000.json", 0)]  # only a snapshot needs its full evaluation
+    assert all(c["algorithm"] == "D-QL (selected on test)" for c in chosen)
+    assert chosen[1]["conditions"]["shifted"]["average"] == 1600.0
+
+
+def test_dql_selection_on_test_is_refused_for_the_shipped_preset(tmp_path):
+    import pytest
+
+    from gpdp.errors import GPDPError
+    from gpdp.reproduce import PRESETS, reproduce
+
+    with pytest.raises(GPDPError, match="snapshots"):
+        reproduce(PRESETS["shipped"], tmp_path / "out", dql_select_on_test=True)
+    assert not (tmp_path / "out").exists()

@@ -330,6 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="delete --out and redo every step")
     p.add_argument("--evaluate-only", action="store_true",
                    help="train nothing: evaluate and report the runs that have finished (and their snapshots)")
+    p.add_argument("--dql-select-on-test", action="store_true",
+                   help="add a column 'D-QL (selected on test)': per seed the D-QL snapshot with the best normal "
+                        "return on the test episodes, as the authors' code selects its D-QL (selection on the test "
+                        "set: labelled, and no baseline of the claims)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     # render -------------------------------------------------------------------------------------------
@@ -581,7 +585,8 @@ def cmd_reproduce(args) -> int:
         ensure_headless_gl()  # the shipped preset renders a GIF: pick the GL back-end before mujoco is imported
     out = args.out or Path("runs") / "reproduce" / f"{args.env.lower()}-{preset.name}"
     res = reproduce(preset, out, env_id=args.env, behaviour=args.behaviour, force=args.force,
-                    progress=False if args.quiet else None, profile=args.profile, evaluate_only=args.evaluate_only)
+                    progress=False if args.quiet else None, profile=args.profile, evaluate_only=args.evaluate_only,
+                    dql_select_on_test=args.dql_select_on_test)
     print(f"wrote {res['table']} and {res['results']}")
     return 0
 

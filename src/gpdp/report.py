@@ -20,7 +20,10 @@ PAPER_TABLE1 = {  # docs/protocol.md (Walker2d, 10 episodes)
     "D-QL": {"normal": (5325.85, 5362.50), "shifted": (1763.53, 1893.16)},
     "GPDP": {"normal": (5301.57, 5367.99), "shifted": (2357.63, 4225.14)},
 }
-ALGORITHMS = ("SAC-S", "SAC-D", "D-QL", "GPDP", "Diffusion (no guidance)")
+# "D-QL (selected on test)": the authors' model selection (the snapshot with the best normal return on the test
+# episodes), shown beside D-QL only when asked for; it is no baseline of the claims: it has seen the test set
+DQL_SELECTED = "D-QL (selected on test)"
+ALGORITHMS = ("SAC-S", "SAC-D", "D-QL", DQL_SELECTED, "GPDP", "Diffusion (no guidance)")
 BASELINES = ("SAC-S", "SAC-D", "D-QL")
 
 

@@ -57,9 +57,12 @@ PRESETS = {
 
 def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour: str | None = None,
               force: bool = False, progress: bool | None = None, log=print, profile: str = "recommended",
-              evaluate_only: bool = False, curves: bool = True) -> dict:
+              evaluate_only: bool = False, curves: bool = True, dql_select_on_test: bool = False) -> dict:
     """`evaluate_only`: train nothing; evaluate and report the runs that have finished (the seeds still
-    training elsewhere, e.g. by a campaign script, are left out of the table and named in the log)."""
+    training elsewhere, e.g. by a campaign script, are left out of the table and named in the log).
+    `dql_select_on_test`: add the column "D-QL (selected on test)", per training seed the snapshot (or final
+    agent) with the best normal average on the test episodes themselves, as the authors' code selects its
+    D-QL checkpoint; it is labelled as such and takes no part in the claims."""
     from gpdp.agents.diffusion_ql import DQLConfig, DQLPolicy, train_dql
     from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy, train_gpdp
     from gpdp.agents.sac import SACPolicy
@@ -75,6 +78,8 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     out = Path(out)
     if preset.shipped and behaviour is not None:
         raise GPDPError("the shipped preset evaluates the shipped agents; --behaviour is for the training presets")
+    if preset.shipped and dql_select_on_test:
+        raise GPDPError("--dql-select-on-test picks among a training run's snapshots; the shipped preset has none")
     if preset.shipped:
         _shipped_dirs(env_id)  # fail before touching --out when there is nothing to evaluate
     if force and out.exists():
@@ -171,8 +176,21 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     points = learning_curves(runs, ds, env_id, preset.episodes, episode_seeds, evals / "curves", progress,
                              log) if curves else []
 
-    # a profile's training settings act only on agents trained with it: name any the agents here lack
     notes = []
+    if dql_select_on_test:
+        from gpdp.report import DQL_SELECTED
+
+        chosen = select_on_test(records.get("D-QL", []), points, runs, env_id, preset.episodes, episode_seeds,
+                                evals, progress, log, dql_sampling)
+        if chosen:
+            records[DQL_SELECTED] = chosen
+            notes.append(f"{DQL_SELECTED}: per training seed the snapshot with the best normal average on these "
+                         "same test episodes (" + ", ".join(f"seed {r['training_seed']}: {r['updates']} updates"
+                                                           for r in chosen) +
+                         "), the authors' model selection; selection on the test set, so not a fair baseline and "
+                         "not one of the claims' baselines")
+
+    # a profile's training settings act only on agents trained with it: name any the agents here lack
     for name, cls in (("gpdp", GPDPConfig), ("dql", DQLConfig)):
         for seed in finished[name]:
             trained = cls.from_dict(json.loads((runs / f"{name}-seed{seed}" / "agent.json").read_text())["config"])
@@ -185,6 +203,37 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     log("[4/4] writing the table, statistics and figures")
     summary = write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, points, notes)
     return summary
+
+
+def select_on_test(final: list[dict], points: list[dict], runs: Path, env_id: str, episodes: int,
+                   episode_seeds: str, evals: Path, progress, log, sampling: dict) -> list[dict]:
+    """Per D-QL training seed, the full record of the snapshot (or final agent) with the highest normal average
+    on the test episodes: the authors' selection of their D-QL checkpoint (evaluated every 10 epochs on the
+    same seeds, the best kept)."""
+    from gpdp.agents.diffusion_ql import DQLPolicy
+    from gpdp.checkpoint import read_json
+
+    out = []
+    for rec in final:
+        seed = rec["training_seed"]
+        run = runs / f"dql-seed{seed}"
+        trained = read_json(run / "agent.json", "D-QL checkpoint").get("trained_steps")
+        best = (rec["conditions"]["normal"]["average"], trained, None)
+        for p in points:
+            if p["algorithm"] == "D-QL" and p["run"] == run.name and p["updates"] != trained:
+                best = max(best, (p["conditions"]["normal"]["average"], p["updates"], p["updates"]),
+                           key=lambda b: b[0])
+        _, updates, snap = best
+        if snap is None:
+            chosen = dict(rec)
+        else:
+            d = run / "snapshots" / f"step-{snap}"
+            chosen = evaluation_cached(evals / f"dql-selected-seed{seed}-step-{snap}.json", "D-QL", seed,
+                                       lambda s, d=d: DQLPolicy.load(d, seed=s, **sampling), env_id, episodes,
+                                       episode_seeds, progress, log,
+                                       f"[3/4] evaluating D-QL seed {seed} at {snap} updates (selected on test)")
+        out.append({**chosen, "algorithm": "D-QL (selected on test)", "updates": updates})
+    return out
 
 
 def evaluation_cached(f: Path, algo: str, seed: int | None, make, env_id: str, episodes: int, episode_seeds: str,
