@@ -419,12 +419,15 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
     scale = scale or (f"preset `{preset.name}`: {preset.dataset_size} transitions, GPDP {preset.gpdp_steps} and D-QL "
              f"{preset.dql_steps} updates, training seeds {', '.join(map(str, preset.seeds))}, "
              f"{preset.episodes} evaluation episodes per condition, profile `{profile}`")
-    md = [f"# Walker2d reproduction ({preset.name})", "",
+    paper = env_id.split("-")[0] == "Walker2d"  # the paper's Table 1 is Walker2d's only
+    if not paper:
+        cells = cells.replace(" (paper)", "")
+    md = [f"# {env_id.split('-')[0]} reproduction ({preset.name})", "",
           f"{preset.description}.", "", f"Scale: {scale}.", "",
           f"Machine: {prov['machine']['cpus']} CPUs ({prov['machine']['processor']}); commit {prov['git_commit']}; "
           f"wall time {elapsed / 60:.1f} min (this call; reused steps not counted).", "",
           *[f"Note: {n}." for n in (notes or [])], *([""] if notes else []),
-          cells, "", table1_markdown(agg), "", poi_title, "",
+          cells, "", table1_markdown(agg, with_paper=paper), "", poi_title, "",
           poi_markdown(run_avgs), "", "Claims of the paper at this scale:", ""]
     for c in checked:
         md.append(f"- {'HOLDS' if c['holds'] else 'DOES NOT HOLD'}: {c['claim']} ({c['detail']})")
