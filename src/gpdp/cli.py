@@ -1,4 +1,4 @@
-"""The `gpdp` command: evaluate | dataset | collect | train | info | bench | reproduce | render.
+"""The `gpdp` command: evaluate | dataset | collect | train | info | bench | reproduce | render | sweep.
 
 Every expected failure (bad input, missing file, existing output) prints one line, `gpdp: error: ...`,
 and exits with status 2; Ctrl-C exits with 130 after the last checkpoint has been kept.
@@ -328,6 +328,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train nothing: evaluate and report the runs that have finished (and their snapshots)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
+    # sweep --------------------------------------------------------------------------------------------
+    p = sub.add_parser("sweep", help="run a campaign (tasks x algorithms x profiles x seeds) from a TOML file",
+                       description="Expand a sweep file (docs/sweeps.md) into its behaviour agents, datasets and "
+                       "training runs, run the unfinished ones (here, one after another, or as Ray tasks with "
+                       "--ray), then write each task's table as `gpdp reproduce --evaluate-only` does. Finished "
+                       "steps are skipped and interrupted runs resume from their checkpoints.")
+    p.add_argument("file", type=Path, help="the sweep file (.toml)")
+    p.add_argument("--ray", default=None, metavar="auto|ADDRESS",
+                   help="run every step as a Ray task: auto (the cluster of RAY_ADDRESS or of `ray start` on this "
+                        "machine, else a new local one) or the head's ADDRESS (HOST:6379); outputs must be on a "
+                        "filesystem every worker reaches (needs pip install 'gpdp[ray]')")
+    p.add_argument("--dry-run", action="store_true", help="list the expanded steps and their commands; run nothing")
+    p.add_argument("--quiet", action="store_true", help="only the final lines")
+
     # render -------------------------------------------------------------------------------------------
     p = sub.add_parser("render", help="render one episode to a GIF or MP4 with the failure window marked")
     p.add_argument("--policy", required=True, help="KIND:PATH as for evaluate")
@@ -603,14 +617,30 @@ def cmd_info(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from gpdp.sweep import sweep_main
+
+    sweep_main(args.file, ray_address=args.ray, dry_run=args.dry_run, quiet=args.quiet)
+    return 0
+
+
+HANDLERS = {"evaluate": cmd_evaluate, "dataset": cmd_dataset, "collect": cmd_collect, "info": cmd_info,
+            "train": cmd_train, "bench": cmd_bench, "reproduce": cmd_reproduce, "render": cmd_render,
+            "sweep": cmd_sweep}
+
+
+def run_command(argv: list[str]) -> int:
+    """One `gpdp` command in this process, its errors raised rather than printed (`gpdp sweep` runs its steps
+    so); returns the command's exit status."""
+    return HANDLERS[(args := build_parser().parse_args(argv)).command](args)
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"evaluate": cmd_evaluate, "dataset": cmd_dataset, "collect": cmd_collect, "info": cmd_info,
-                "train": cmd_train, "bench": cmd_bench, "reproduce": cmd_reproduce, "render": cmd_render}
     try:
-        return handlers[args.command](args)
+        return HANDLERS[args.command](args)
     except GPDPError as exc:
         print(f"gpdp: error: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,816 @@
+"""`gpdp sweep FILE`: a campaign (tasks x algorithms x profiles x training seeds) from one TOML file.
+
+The file names a grid (docs/sweeps.md has every key). It expands into steps with stable output paths:
+
+  behaviour  TASK/sac/                      the SAC behaviour agent, when the sweep trains it (`gpdp collect sac`)
+  dataset    TASK/dataset.npz               the task's offline dataset, built once (`gpdp collect dataset`)
+  run        TASK/runs/<name>-seed<N>/      one training run (`gpdp train gpdp|dql`); <name> is the algorithm,
+                                            with `-<profile>` unless the profile is `recommended`, or the block's
+                                            `name`; so the plain runs are the layout `gpdp reproduce` reads
+
+Every step is skipped when its output is finished (a run: `agent.json` for the requested updates) and otherwise
+resumes from its own checkpoint, so calling `gpdp sweep FILE` again continues where it stopped. The steps run
+one after another here, or as Ray tasks with `--ray auto|ADDRESS` (Ray schedules them, retries a task whose
+worker died, and the retry resumes from the step's checkpoint; every worker must reach the output folders).
+Each step runs in the calling process (a Ray worker's), through the same entry points as the commands, so a
+sweep trains exactly what the commands would. At the end, `gpdp reproduce --evaluate-only` writes each task's
+table from its finished plain runs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import os
+import socket
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gpdp.errors import GPDPError
+
+ALGORITHMS = ("gpdp", "dql")
+DEFAULT_UPDATES_PER_DISPATCH = {"gpdp": 500, "dql": 100}  # those of `gpdp reproduce` and the campaigns
+# environment variables that change how a step computes: a Ray worker gets the driver's values
+WORKER_ENV_PREFIXES = ("XLA_", "JAX_", "GPDP_", "TF_CPP_MIN_LOG_LEVEL", "MUJOCO_GL")
+
+
+def _sac():
+    """The SAC module; the one place this file reaches into it (it trains the behaviour agents)."""
+    from gpdp import sac
+
+    return sac
+
+
+# ---------------------------------------------------------------------------------------------------
+# The expanded sweep
+
+
+@dataclass(frozen=True)
+class BehaviourStep:
+    """Train a task's SAC behaviour agent, as `gpdp collect sac` does."""
+
+    name: str
+    """Label in progress lines and Ray task names."""
+    task: str
+    """Gymnasium environment id."""
+    out: Path
+    """Checkpoint folder (TASK/sac)."""
+    steps: int
+    """Environment steps."""
+    seed: int
+    """Training seed."""
+    profile: str | None
+    """Profile of the behaviour settings (alpha, warmup_steps, reset_seeds); None: recommended."""
+    alpha: float | str | None
+    """Entropy weight, 'auto', or None for the profile's."""
+    reset_seeds: str | None
+    """How training episodes reset (protocol|authors), or None for the profile's."""
+    warmup_steps: int | None
+    """Uniform-random steps before updates, or None for the profile's."""
+    eval_every: int
+    """Periodic evaluation every N steps."""
+    eval_episodes: int
+    """Episodes per periodic evaluation."""
+    checkpoint_every: int
+    """Checkpoint at the first episode end after every N steps."""
+    config: tuple[tuple[str, Any], ...]
+    """Other SACConfig fields (hidden, batch_size, ...)."""
+    num_cpus: float
+    """CPUs the step asks Ray for."""
+    num_gpus: float
+    """GPUs the step asks Ray for."""
+    needs: tuple[str, ...] = ()
+    """Names of the steps that must finish first."""
+
+
+@dataclass(frozen=True)
+class DatasetStep:
+    """Roll out a task's medium-expert dataset, as `gpdp collect dataset` does."""
+
+    name: str
+    """Label in progress lines and Ray task names."""
+    task: str
+    """Gymnasium environment id."""
+    out: Path
+    """The dataset file (TASK/dataset.npz)."""
+    policy: str
+    """Behaviour agent: a SAC checkpoint folder, or the env id for the shipped agent."""
+    size: int
+    """Transitions in total."""
+    seed: int
+    """Dataset seed."""
+    reset_seeds: str
+    """How episodes reset: protocol or authors."""
+    num_envs: int
+    """Parallel environments per half."""
+    num_cpus: float
+    """CPUs the step asks Ray for."""
+    num_gpus: float
+    """GPUs the step asks Ray for."""
+    needs: tuple[str, ...] = ()
+    """Names of the steps that must finish first (the behaviour agent when the sweep trains it)."""
+
+
+@dataclass(frozen=True)
+class RunStep:
+    """One training run, as `gpdp train ALGORITHM --resume` does."""
+
+    name: str
+    """Label in progress lines and Ray task names."""
+    task: str
+    """Gymnasium environment id."""
+    algorithm: str
+    """gpdp or dql."""
+    profile: str
+    """Profile the run is trained with."""
+    seed: int
+    """Training seed."""
+    steps: int
+    """Gradient updates."""
+    out: Path
+    """Run folder (TASK/runs/<name>-seed<N>)."""
+    dataset: Path
+    """The task's dataset file."""
+    updates_per_dispatch: int
+    """Updates per jitted call."""
+    checkpoint_every: int
+    """Checkpoint every N updates (what a retried or resumed run continues from)."""
+    log_every: int
+    """progress.csv row every N updates."""
+    snapshot_every: int | None
+    """Keep the acting parameters every N updates (learning curves), or None."""
+    options: tuple[tuple[str, Any], ...]
+    """Agent settings given beside the profile (`gpdp train` options), as (field, value)."""
+    num_cpus: float
+    """CPUs the run asks Ray for."""
+    num_gpus: float
+    """GPUs the run asks Ray for."""
+    needs: tuple[str, ...] = ()
+    """Names of the steps that must finish first (the task's dataset)."""
+
+
+Step = BehaviourStep | DatasetStep | RunStep
+
+
+@dataclass(frozen=True)
+class Task:
+    """One task of the sweep and where its outputs go."""
+
+    env_id: str
+    """Gymnasium environment id."""
+    out: Path
+    """The task's folder: sac/, dataset.npz, runs/, and the table."""
+    behaviour: str
+    """The behaviour agent the dataset is rolled out with: a SAC checkpoint folder or the env id (shipped)."""
+    dataset_size: int
+    """Transitions of the dataset (the table's scale line)."""
+
+
+@dataclass(frozen=True)
+class Report:
+    """The tables written at the end (`gpdp reproduce --evaluate-only` per task)."""
+
+    tables: bool = True
+    """Write them at all."""
+    episodes: int = 10
+    """Evaluation episodes per condition."""
+    curves: bool = True
+    """Also evaluate the runs' snapshots for the learning curves."""
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A parsed sweep file: its tasks and the steps, in an order that respects every `needs`."""
+
+    source: Path
+    """The sweep file."""
+    tasks: tuple[Task, ...]
+    """The tasks, in the file's order."""
+    steps: tuple[Step, ...]
+    """Behaviour agents, datasets, then runs."""
+    report: Report
+    """The tables at the end."""
+    retries: int
+    """How often Ray retries a step whose worker died (or that was stopped by SIGTERM)."""
+
+
+# ---------------------------------------------------------------------------------------------------
+# Parsing and validation: every problem is a GPDPError naming the key
+
+
+TOP_KEYS = ("out", "tasks", "retries", "behaviour", "dataset", "task", "runs", "report")
+BEHAVIOUR_KEYS = ("agent", "steps", "seed", "profile", "alpha", "reset_seeds", "warmup_steps", "eval_every",
+                  "eval_episodes", "checkpoint_every", "config", "num_cpus", "num_gpus")
+DATASET_KEYS = ("size", "seed", "reset_seeds", "num_envs", "num_cpus", "num_gpus")
+TASK_KEYS = ("out", "behaviour", "dataset")
+RUNS_KEYS = ("algorithms", "seeds", "profiles", "steps", "tasks", "name", "options", "updates_per_dispatch",
+             "checkpoint_every", "log_every", "snapshot_every", "num_cpus", "num_gpus")
+REPORT_KEYS = ("tables", "episodes", "curves")
+BEHAVIOUR_OWN_FIELDS = ("env_id", "total_steps", "seed", "alpha", "reset_seeds", "warmup_steps", "eval_every",
+                        "eval_episodes", "checkpoint_every")
+
+
+class _Where:
+    """Names the place of a value in the file for error messages: `sweep.toml: [runs][1] steps`."""
+
+    def __init__(self, file: str, table: str = ""):
+        self.file, self.table = file, table
+
+    def at(self, table: str) -> _Where:
+        return _Where(self.file, self.table + table)
+
+    def error(self, key: str, message: str) -> GPDPError:
+        place = f"{self.table} {key}".strip() if key else self.table
+        return GPDPError(f"{self.file}: {place}: {message}")
+
+
+def _check_keys(table: Any, known: tuple[str, ...], where: _Where) -> dict:
+    if not isinstance(table, dict):
+        raise where.error("", f"expected a table, got {table!r}")
+    unknown = [k for k in table if k not in known]
+    if unknown:
+        raise where.error(unknown[0], f"unknown key (known: {', '.join(known)})")
+    return table
+
+
+def _int(value: Any, key: str, where: _Where, minimum: int = 1) -> int:
+    if isinstance(value, float) and value.is_integer():  # 1e6 in TOML is a float
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise where.error(key, f"expected an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _number(value: Any, key: str, where: _Where) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
+        raise where.error(key, f"expected a number >= 0, got {value!r}")
+    return float(value)
+
+
+def _str(value: Any, key: str, where: _Where, choices: tuple[str, ...] | None = None) -> str:
+    if not isinstance(value, str) or not value:
+        raise where.error(key, f"expected a string, got {value!r}")
+    if choices is not None and value not in choices:
+        raise where.error(key, f"unknown value {value!r}; choose one of {', '.join(choices)}")
+    return value
+
+
+def _list(value: Any, key: str, where: _Where, item) -> tuple:
+    if not isinstance(value, list) or not value:
+        raise where.error(key, f"expected a non-empty list, got {value!r}")
+    items = tuple(item(v, key, where) for v in value)
+    if len(set(items)) != len(items):
+        raise where.error(key, f"lists {items} twice")
+    return items
+
+
+def _per_algorithm(value: Any, key: str, where: _Where, algorithms: tuple[str, ...], check) -> dict[str, Any]:
+    """`KEY = V` (every algorithm of the block) or `KEY = {gpdp = V, dql = W}`."""
+    if not isinstance(value, dict):
+        return {a: check(value, key, where) for a in algorithms}
+    missing = [a for a in algorithms if a not in value]
+    extra = [a for a in value if a not in algorithms]
+    if missing or extra:
+        raise where.error(key, f"expected a value for each of {', '.join(algorithms)}"
+                          + (f" (missing {', '.join(missing)})" if missing else f" ({extra[0]!r} is not one)"))
+    return {a: check(value[a], f"{key}.{a}", where) for a in algorithms}
+
+
+def _task_id(value: Any, key: str, where: _Where) -> str:
+    import gymnasium
+
+    task = _str(value, key, where)
+    if task not in gymnasium.registry:
+        raise where.error(key, f"unknown task {task!r} (not a registered Gymnasium environment id)")
+    return task
+
+
+def _profile(value: Any, key: str, where: _Where) -> str:
+    from gpdp.profiles import PROFILES
+
+    return _str(value, key, where, tuple(PROFILES))
+
+
+def _algorithm(value: Any, key: str, where: _Where) -> str:
+    return _str(value, key, where, ALGORITHMS)
+
+
+def _seed(value: Any, key: str, where: _Where) -> int:
+    return _int(value, key, where, minimum=0)
+
+
+def _option_value(value: Any, key: str, where: _Where) -> str:
+    """A `gpdp train` option's value as its command line takes it."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list) and value and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+        return ",".join(map(str, value))
+    if isinstance(value, int | float | str):
+        return str(value)
+    raise where.error(key, f"expected a number, string, boolean or list of integers, got {value!r}")
+
+
+def agent_config_class(algorithm: str):
+    if algorithm == "gpdp":
+        from gpdp.agents.gpdp import GPDPConfig
+
+        return GPDPConfig
+    from gpdp.agents.diffusion_ql import DQLConfig
+
+    return DQLConfig
+
+
+def _options(value: Any, where: _Where, algorithms: tuple[str, ...]) -> tuple[tuple[str, Any], ...]:
+    """Agent settings beside the profile: each must be a field of one of the block's algorithms."""
+    where = where.at("[options]")
+    if not isinstance(value, dict):
+        raise where.error("", f"expected a table of agent settings, got {value!r}")
+    fields = {a: {f.name for f in dataclasses.fields(agent_config_class(a))} for a in algorithms}
+    for key, v in value.items():
+        if not any(key in names for names in fields.values()):
+            raise where.error(key, f"not a setting of {' or '.join(algorithms)} (the fields of GPDPConfig / "
+                              "DQLConfig, as `gpdp train ALGORITHM --help` lists them with - for _)")
+        _option_value(v, key, where)
+    return tuple(value.items())
+
+
+def _merged(defaults: dict, override: Any, where: _Where, known: tuple[str, ...]) -> dict:
+    return {**defaults, **_check_keys(override, known, where)}
+
+
+def _behaviour(spec: dict, task: str, out: Path, where: _Where) -> BehaviourStep | str:
+    """A BehaviourStep when the sweep trains the agent, else the agent's folder (or the env id: shipped)."""
+    from gpdp.policies import shipped_agent_dir
+
+    agent = _str(spec.get("agent", "shipped"), "agent", where)
+    if agent != "train":
+        extra = [k for k in spec if k not in ("agent", "num_cpus", "num_gpus")]
+        if extra:
+            raise where.error(extra[0], f"only applies with agent = 'train' (agent is {agent!r})")
+        if agent == "shipped":
+            if shipped_agent_dir(task) is None:
+                raise where.error("agent", f"no SAC agent is shipped for {task}; use agent = 'train' or the path "
+                                  "of a SAC checkpoint folder")
+            return task
+        return str(Path(agent).absolute())
+    sac = _sac()
+    own = {f.name for f in dataclasses.fields(sac.SACConfig)} - set(BEHAVIOUR_OWN_FIELDS)
+    config = spec.get("config", {})
+    if not isinstance(config, dict):
+        raise where.error("config", f"expected a table of SACConfig fields, got {config!r}")
+    for key, v in config.items():
+        if key not in own:
+            raise where.at("[config]").error(key, f"not a SACConfig setting (known: {', '.join(sorted(own))})")
+        if isinstance(v, list):
+            config[key] = tuple(v)
+    alpha = spec.get("alpha")
+    if alpha is not None and alpha != "auto":
+        _number(alpha, "alpha", where)
+    reset = spec.get("reset_seeds")
+    return BehaviourStep(
+        name=f"{task} behaviour", task=task, out=out / "sac", steps=_int(spec.get("steps", 1_000_000), "steps", where),
+        seed=_seed(spec.get("seed", 0), "seed", where),
+        profile=None if spec.get("profile") is None else _profile(spec["profile"], "profile", where),
+        alpha=alpha, reset_seeds=None if reset is None else _str(reset, "reset_seeds", where, sac.RESET_SEEDS),
+        warmup_steps=None if spec.get("warmup_steps") is None else _int(spec["warmup_steps"], "warmup_steps",
+                                                                         where, 0),
+        eval_every=_int(spec.get("eval_every", 20_000), "eval_every", where),
+        eval_episodes=_int(spec.get("eval_episodes", 5), "eval_episodes", where),
+        checkpoint_every=_int(spec.get("checkpoint_every", 50_000), "checkpoint_every", where),
+        config=tuple(config.items()), num_cpus=_number(spec.get("num_cpus", 1), "num_cpus", where),
+        num_gpus=_number(spec.get("num_gpus", 0), "num_gpus", where))
+
+
+def _dataset(spec: dict, task: str, out: Path, policy: str, needs: tuple[str, ...], where: _Where) -> DatasetStep:
+    reset = _str(spec.get("reset_seeds", "protocol"), "reset_seeds", where, _sac().RESET_SEEDS)
+    return DatasetStep(name=f"{task} dataset", task=task, out=out / "dataset.npz", policy=policy,
+                       size=_int(spec.get("size", 1_000_000), "size", where),
+                       seed=_seed(spec.get("seed", 0), "seed", where), reset_seeds=reset,
+                       num_envs=_int(spec.get("num_envs", 16), "num_envs", where),
+                       num_cpus=_number(spec.get("num_cpus", 1), "num_cpus", where),
+                       num_gpus=_number(spec.get("num_gpus", 0), "num_gpus", where), needs=needs)
+
+
+def run_stem(algorithm: str, profile: str, name: str | None) -> str:
+    """The run folder's name before `-seed<N>`: the recommended profile keeps the plain `gpdp` / `dql`."""
+    if name:
+        return name
+    return algorithm if profile == "recommended" else f"{algorithm}-{profile}"
+
+
+def _runs(block: Any, index: int, tasks: dict[str, Task], where: _Where) -> list[RunStep]:
+    where = where.at(f"[runs][{index}]")
+    block = _check_keys(block, RUNS_KEYS, where)
+    for key in ("algorithms", "seeds", "steps"):
+        if key not in block:
+            raise where.error(key, "missing (every [[runs]] block names algorithms, seeds and steps)")
+    algorithms = _list(block["algorithms"], "algorithms", where, _algorithm)
+    seeds = _list(block["seeds"], "seeds", where, _seed)
+    profiles = _list(block.get("profiles", ["recommended"]), "profiles", where, _profile)
+    names = _list(block.get("tasks", list(tasks)), "tasks", where, _str)
+    for t in names:
+        if t not in tasks:
+            raise where.error("tasks", f"{t!r} is not one of the sweep's tasks ({', '.join(tasks)})")
+    name = block.get("name")
+    if name is not None:
+        name = _str(name, "name", where)
+        if "/" in name or len(algorithms) * len(profiles) > 1:
+            raise where.error("name", "names the runs of one algorithm and one profile (a folder name, no /)")
+    steps = _per_algorithm(block["steps"], "steps", where, algorithms, _int)
+    upd = _per_algorithm(block.get("updates_per_dispatch", {a: DEFAULT_UPDATES_PER_DISPATCH[a] for a in algorithms}),
+                         "updates_per_dispatch", where, algorithms, _int)
+    ckpt = _per_algorithm(block.get("checkpoint_every", 50_000), "checkpoint_every", where, algorithms, _int)
+    log_every = _per_algorithm(block.get("log_every", 5_000), "log_every", where, algorithms, _int)
+    snap = block.get("snapshot_every")
+    snap = {a: None for a in algorithms} if snap is None else _per_algorithm(snap, "snapshot_every", where,
+                                                                            algorithms, _int)
+    options = _options(block.get("options", {}), where, algorithms)
+    cpus = _number(block.get("num_cpus", 1), "num_cpus", where)
+    gpus = _number(block.get("num_gpus", 0), "num_gpus", where)
+    runs = []
+    for t in names:
+        task = tasks[t]
+        for algo in algorithms:
+            own = {f.name for f in dataclasses.fields(agent_config_class(algo))}
+            for profile in profiles:
+                for seed in seeds:
+                    out = task.out / "runs" / f"{run_stem(algo, profile, name)}-seed{seed}"
+                    runs.append(RunStep(
+                        name=f"{t} {out.name}", task=t, algorithm=algo, profile=profile, seed=seed, steps=steps[algo],
+                        out=out, dataset=task.out / "dataset.npz",
+                        updates_per_dispatch=min(upd[algo], steps[algo]),
+                        checkpoint_every=ckpt[algo], log_every=log_every[algo], snapshot_every=snap[algo],
+                        options=tuple((k, v) for k, v in options if k in own), num_cpus=cpus, num_gpus=gpus,
+                        needs=(f"{t} dataset",)))
+    return runs
+
+
+def parse_sweep(text: str, source: Path) -> Sweep:
+    """The Sweep a TOML text describes; relative paths are relative to the current directory."""
+    where = _Where(source.name)
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise GPDPError(f"{source.name}: not valid TOML: {exc}") from None
+    _check_keys(raw, TOP_KEYS, where)
+    if "tasks" not in raw:
+        raise where.error("tasks", "missing (the list of Gymnasium environment ids)")
+    if not raw.get("runs"):
+        raise where.error("runs", "missing: at least one [[runs]] block (algorithms, seeds, steps)")
+    task_ids = _list(raw["tasks"], "tasks", where, _task_id)
+    per_task = _check_keys(raw.get("task", {}), task_ids, where.at("[task]"))
+    behaviour_defaults = _check_keys(raw.get("behaviour", {}), BEHAVIOUR_KEYS, where.at("[behaviour]"))
+    dataset_defaults = _check_keys(raw.get("dataset", {}), DATASET_KEYS, where.at("[dataset]"))
+    root = raw.get("out")
+    tasks: dict[str, Task] = {}
+    shared: list[Step] = []
+    datasets: list[Step] = []
+    for t in task_ids:
+        w = where.at(f"[task.{t}]")
+        own = _check_keys(per_task.get(t, {}), TASK_KEYS, w)
+        if "out" in own:
+            out = Path(_str(own["out"], "out", w))
+        elif root is not None:
+            out = Path(_str(root, "out", where)) / t.lower()
+        else:
+            raise where.error("out", f"missing (the sweep's output folder), and [task.{t}] names no out")
+        out = out.absolute()  # a Ray worker's current directory is not ours
+        bw = w.at("[behaviour]") if "behaviour" in own else where.at("[behaviour]")
+        behaviour = _behaviour(_merged(behaviour_defaults, own.get("behaviour", {}), bw, BEHAVIOUR_KEYS), t, out, bw)
+        needs: tuple[str, ...] = ()
+        if isinstance(behaviour, BehaviourStep):
+            shared.append(behaviour)
+            needs, behaviour = (behaviour.name,), str(behaviour.out)
+        dw = w.at("[dataset]") if "dataset" in own else where.at("[dataset]")
+        ds = _dataset(_merged(dataset_defaults, own.get("dataset", {}), dw, DATASET_KEYS), t, out, behaviour, needs,
+                      dw)
+        datasets.append(ds)
+        tasks[t] = Task(env_id=t, out=out, behaviour=behaviour, dataset_size=ds.size)
+    blocks = raw["runs"]
+    if not isinstance(blocks, list):
+        raise where.error("runs", "expected [[runs]] blocks (an array of tables)")
+    runs = [r for i, block in enumerate(blocks) for r in _runs(block, i, tasks, where)]
+    seen: dict[Path, str] = {}
+    for r in runs:
+        if r.out in seen:
+            raise where.error("runs", f"two blocks train into {r.out} ({r.name}): give one of them a name")
+        seen[r.out] = r.name
+    rw = where.at("[report]")
+    report = _check_keys(raw.get("report", {}), REPORT_KEYS, rw)
+    for key in ("tables", "curves"):
+        if not isinstance(report.get(key, True), bool):
+            raise rw.error(key, f"expected true or false, got {report[key]!r}")
+    return Sweep(source=source, tasks=tuple(tasks.values()), steps=(*shared, *datasets, *runs),
+                 report=Report(tables=report.get("tables", True), curves=report.get("curves", True),
+                               episodes=_int(report.get("episodes", 10), "episodes", rw)),
+                 retries=_int(raw.get("retries", 3), "retries", where, minimum=0))
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    path = Path(path)
+    if not path.is_file():
+        raise GPDPError(f"sweep file not found: {path}")
+    return parse_sweep(path.read_text(), path)
+
+
+# ---------------------------------------------------------------------------------------------------
+# What each step is, whether it has finished, and running it in this process
+
+
+def step_argv(step: Step) -> list[str] | None:
+    """The `gpdp` command line a step runs (None for a behaviour agent: it is trained through train_sac)."""
+    if isinstance(step, DatasetStep):
+        return ["collect", "dataset", "--policy", step.policy, "--env", step.task, "--size", str(step.size),
+                "--seed", str(step.seed), "--reset-seeds", step.reset_seeds, "--num-envs", str(step.num_envs),
+                "--out", str(step.out), "--quiet"]
+    if isinstance(step, RunStep):
+        argv = ["train", step.algorithm, "--dataset", str(step.dataset), "--out", str(step.out),
+                "--seed", str(step.seed), "--steps", str(step.steps),
+                "--updates-per-dispatch", str(step.updates_per_dispatch),
+                "--checkpoint-every", str(step.checkpoint_every), "--log-every", str(step.log_every),
+                "--profile", step.profile, "--quiet", "--resume"]
+        if step.snapshot_every:
+            argv += ["--snapshot-every", str(step.snapshot_every)]
+        for key, value in step.options:
+            argv += ["--" + key.replace("_", "-"), _option_value(value, key, _Where(""))]
+        return argv
+    return None
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def is_finished(step: Step) -> bool:
+    """Its output is complete: nothing of it is left to compute."""
+    if isinstance(step, DatasetStep):
+        return step.out.is_file()
+    if isinstance(step, BehaviourStep):
+        loop = _read_json(step.out / "loop.json")
+        return loop is not None and loop.get("step", 0) >= step.steps and (step.out / "policy.json").exists()
+    header = _read_json(step.out / "agent.json")
+    if header is None:
+        return False
+    trained = int(header.get("trained_steps", 0))
+    if trained > step.steps:
+        raise GPDPError(f"{step.out} was trained for {trained} updates, more than the sweep's {step.steps}")
+    return trained == step.steps
+
+
+class RunInterrupted(Exception):
+    """A step stopped by SIGTERM after keeping its checkpoint (Ray retries it; it resumes from there)."""
+
+
+def execute(step: Step) -> dict:
+    """Run one step to the end in this process (resuming its checkpoint); returns a summary record."""
+    from gpdp.cli import run_command
+
+    t0 = time.perf_counter()
+    if is_finished(step):
+        return {"name": step.name, "skipped": True, "seconds": 0.0}
+    step.out.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(step, RunStep):
+        step.out.mkdir(exist_ok=True)
+        # who is training it now: a host and process id to look at (or to stop) while it runs
+        (step.out / "worker.json").write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid(),
+                                                          "started": time.time()}))
+    output = io.StringIO()
+    with contextlib.redirect_stdout(output):  # the commands' JSON summaries: kept in the record, not printed
+        if isinstance(step, BehaviourStep):
+            done = _train_behaviour(step)
+        else:
+            done = run_command(step_argv(step)) == 0
+    if not done:
+        raise RunInterrupted(f"{step.name} was interrupted; its checkpoint is kept in {step.out}")
+    record = {"name": step.name, "skipped": False, "seconds": round(time.perf_counter() - t0, 1),
+              "host": socket.gethostname(), "output": output.getvalue()[-2000:]}
+    if isinstance(step, RunStep):
+        from gpdp.checkpoint import load_params, params_hash
+
+        params, header = load_params(step.out, "agent")
+        record |= {"params_hash": params_hash(params), "matmul_precision": header["config"].get("matmul_precision")}
+    return record
+
+
+def _train_behaviour(step: BehaviourStep) -> bool:
+    """`gpdp collect sac --resume` with the step's settings (and the SACConfig fields the command has no option
+    for); True when it has trained all its steps."""
+    from gpdp.profiles import behaviour_options
+
+    sac = _sac()
+    settings = behaviour_options(step.profile, {"alpha": step.alpha, "reset_seeds": step.reset_seeds,
+                                                "warmup_steps": step.warmup_steps})
+    alpha = None if settings["alpha"] == "auto" else float(settings["alpha"])
+    cfg = sac.SACConfig(env_id=step.task, total_steps=step.steps, seed=step.seed, alpha=alpha,
+                        reset_seeds=settings["reset_seeds"], warmup_steps=int(settings["warmup_steps"]),
+                        eval_every=step.eval_every, eval_episodes=step.eval_episodes,
+                        checkpoint_every=step.checkpoint_every, **dict(step.config))
+    res = sac.train_sac(cfg, step.out, resume=True, progress=False, profile=step.profile)
+    return bool(res["done"])
+
+
+# ---------------------------------------------------------------------------------------------------
+# Executors
+
+
+def _show(path: Path) -> str:
+    with contextlib.suppress(ValueError):
+        return str(path.relative_to(Path.cwd()))
+    return str(path)
+
+
+def _progress_line(i: int, n: int, record: dict) -> str:
+    if record["skipped"]:
+        return f"[{i}/{n}] skipped {record['name']} (finished)"
+    where = f" on {record['host']}" if record.get("host") else ""
+    extra = f", params-hash {record['params_hash'][:16]}" if record.get("params_hash") else ""
+    return f"[{i}/{n}] finished {record['name']} in {record['seconds']:.1f} s{where}{extra}"
+
+
+def check_inputs(sweep: Sweep) -> None:
+    """Behaviour agents named by path must exist before anything runs."""
+    for task in sweep.tasks:
+        trained = any(isinstance(s, BehaviourStep) and s.task == task.env_id for s in sweep.steps)
+        if not trained and task.behaviour != task.env_id and not (Path(task.behaviour) / "policy.json").exists():
+            raise GPDPError(f"{task.env_id}: the behaviour agent {_show(Path(task.behaviour))} is not a SAC "
+                            "checkpoint folder (no policy.json); train it first or set behaviour agent = 'train'")
+
+
+def run_local(sweep: Sweep, log=print) -> list[dict]:
+    """Every step, one after another, in this process."""
+    records = []
+    n = len(sweep.steps)
+    for i, step in enumerate(sweep.steps, 1):
+        if not is_finished(step):
+            log(f"[{i}/{n}] running {step.name} -> {_show(step.out)}")
+        record = execute(step)
+        records.append(record)
+        log(_progress_line(i, n, record))
+    return records
+
+
+def _ray_step(step: Step, *needs) -> dict:
+    """A Ray task: `needs` are the results of the steps it depends on (Ray starts it when they are ready)."""
+    return execute(step)
+
+
+def worker_env() -> dict[str, str]:
+    """The driver's environment variables that change how a step computes (XLA and JAX flags, ...)."""
+    return {k: v for k, v in os.environ.items() if k.startswith(WORKER_ENV_PREFIXES)}
+
+
+def _ray_error(exc: Exception) -> str:
+    cause = getattr(exc, "cause", None)
+    if isinstance(cause, GPDPError):
+        return str(cause)
+    lines = [line for line in str(exc).strip().splitlines() if line.strip()]
+    return lines[-1] if lines else type(exc).__name__
+
+
+def run_ray(sweep: Sweep, address: str, log=print) -> list[dict]:
+    """Every unfinished step as a Ray task with the resources the file asks for; Ray schedules them."""
+    try:
+        import ray
+    except ImportError:
+        raise GPDPError("gpdp sweep --ray needs the optional extra: pip install 'gpdp[ray]'") from None
+    started = not ray.is_initialized()
+    if started:
+        try:  # auto: the cluster of RAY_ADDRESS or of `ray start` on this machine, else a new local one
+            ray.init(address=None if address == "auto" else address, log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise GPDPError(f"cannot connect to the Ray cluster at {address}: {exc}") from None
+    try:
+        return _submit_and_wait(ray, sweep, log)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _submit_and_wait(ray, sweep: Sweep, log) -> list[dict]:
+    remote = ray.remote(_ray_step)
+    env = worker_env()
+    n = len(sweep.steps)
+    records, refs, names = [], {}, {}
+    for step in sweep.steps:
+        if is_finished(step):
+            records.append({"name": step.name, "skipped": True, "seconds": 0.0})
+            log(_progress_line(len(records), n, records[-1]))
+            continue
+        options = dict(num_cpus=step.num_cpus, num_gpus=step.num_gpus, max_retries=sweep.retries,
+                       retry_exceptions=[RunInterrupted], name=step.name)
+        if env:
+            options["runtime_env"] = {"env_vars": env}
+        ref = remote.options(**options).remote(step, *[refs[d] for d in step.needs if d in refs])
+        refs[step.name], names[ref] = ref, step.name
+    log(f"submitted {len(refs)} steps to Ray ({n - len(refs)} finished before)")
+    pending, failures = list(refs.values()), []
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        try:
+            record = ray.get(ready[0])
+        except ray.exceptions.RayError as exc:
+            record = {"name": names[ready[0]], "skipped": False, "error": _ray_error(exc)}
+            failures.append(record)
+            records.append(record)
+            log(f"[{len(records)}/{n}] failed {record['name']}: {record['error']}")
+            continue
+        records.append(record)
+        log(_progress_line(len(records), n, record))
+    if failures:
+        raise GPDPError(f"{len(failures)} of {n} sweep steps failed, the first: {failures[0]['name']}: "
+                        f"{failures[0]['error']} (the finished ones are kept: run the sweep again to retry)")
+    return records
+
+
+# ---------------------------------------------------------------------------------------------------
+# Tables: `gpdp reproduce --evaluate-only` on each task's plain runs
+
+
+def table_preset(sweep: Sweep, task: Task):
+    """The reproduce preset describing a task's plain runs (gpdp-seedN, dql-seedN): a named preset when the
+    sweep is one at its scale (so the table is the one `gpdp reproduce --preset P --evaluate-only` writes), or
+    `sweep`; None when the task has no plain runs."""
+    from gpdp.reproduce import PRESETS, Preset
+
+    plain = [s for s in sweep.steps if isinstance(s, RunStep) and s.task == task.env_id
+             and s.out.name == f"{s.algorithm}-seed{s.seed}"]
+    if not plain:
+        return None
+    steps = {a: max((s.steps for s in plain if s.algorithm == a), default=0) for a in ALGORITHMS}
+    gpdp_options = next((dict(s.options) for s in plain if s.algorithm == "gpdp"), {})
+    scale = dict(dataset_size=task.dataset_size, gpdp_steps=steps["gpdp"], dql_steps=steps["dql"],
+                 seeds=tuple(sorted({s.seed for s in plain})), episodes=sweep.report.episodes,
+                 gp_points=int(gpdp_options.get("gp_points", 1000)),
+                 hidden=tuple(gpdp_options.get("hidden", (256, 256, 256))))
+    for preset in PRESETS.values():  # every field of the scale equals the preset's
+        if not preset.shipped and dataclasses.replace(preset, **scale) == dataclasses.replace(preset,
+                                                                                               seeds=scale["seeds"]):
+            return dataclasses.replace(preset, seeds=scale["seeds"])
+    return Preset(name="sweep", description=f"`gpdp sweep {sweep.source.name}`", **scale)
+
+
+def write_tables(sweep: Sweep, log=print, progress: bool | None = False) -> list[dict]:
+    from gpdp.reproduce import reproduce
+
+    results = []
+    for task in sweep.tasks:
+        preset = table_preset(sweep, task)
+        if preset is None:
+            log(f"{task.env_id}: no runs with the plain names (gpdp-seedN, dql-seedN): no table")
+            continue
+        log(f"{task.env_id}: evaluating the finished runs for the table ({preset.episodes} episodes per condition)")
+        behaviour = None if task.behaviour == task.env_id else task.behaviour
+        with contextlib.redirect_stdout(io.StringIO()) if log is _quiet else contextlib.nullcontext():
+            res = reproduce(preset, task.out, env_id=task.env_id, behaviour=behaviour, progress=progress, log=log,
+                            evaluate_only=True, curves=sweep.report.curves)
+        results.append({"task": task.env_id, **res})
+    return results
+
+
+def _quiet(*args, **kwargs) -> None:
+    pass
+
+
+def describe(sweep: Sweep) -> str:
+    """The expanded sweep, one line per step (`--dry-run`)."""
+    lines = [f"{sweep.source}: {len(sweep.tasks)} task(s), {len(sweep.steps)} step(s)"]
+    for step in sweep.steps:
+        state = "finished" if is_finished(step) else "to run"
+        argv = step_argv(step)
+        command = ("gpdp " + " ".join(argv)) if argv else f"train_sac: {step.steps} steps, seed {step.seed}, " \
+            f"profile {step.profile or 'recommended'}"
+        lines.append(f"{step.name} [{state}] -> {_show(step.out)}\n    {command.replace(f'{Path.cwd()}/', '')}")
+    for task in sweep.tasks:
+        if table_preset(sweep, task) is not None and sweep.report.tables:
+            lines.append(f"{task.env_id} table -> {_show(task.out / 'table.md')}")
+    return "\n".join(lines)
+
+
+def sweep_main(path: str | Path, ray_address: str | None = None, dry_run: bool = False, quiet: bool = False) -> dict:
+    """`gpdp sweep`: parse, run (here or on Ray), then write the tables."""
+    sweep = load_sweep(path)
+    if dry_run:
+        print(describe(sweep))
+        return {"records": [], "tables": []}
+    log = _quiet if quiet else print
+    if ray_address is not None:
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise GPDPError("gpdp sweep --ray needs the optional extra: pip install 'gpdp[ray]'") from None
+    check_inputs(sweep)
+    records = run_ray(sweep, ray_address, log) if ray_address is not None else run_local(sweep, log)
+    trained = sum(not r["skipped"] for r in records)
+    log(f"sweep: {trained} step(s) ran, {len(records) - trained} skipped (finished)")
+    tables = write_tables(sweep, log) if sweep.report.tables else []
+    for t in tables:
+        print(f"{t['task']}: wrote {t['table']} and {t['results']}")
+    return {"records": records, "tables": tables}
