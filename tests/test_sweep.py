@@ -1,0 +1,242 @@
+"""`gpdp sweep`: the TOML file's validation, its expansion into stable run folders, a local sweep of 2 tasks x 2
+seeds that a second call skips entirely, and the same sweep on a local Ray cluster with one worker killed
+mid-run, which must end with the same parameters, run for run."""
+
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from gpdp.checkpoint import load_params, params_hash
+from gpdp.cli import main
+from gpdp.data import OfflineDataset
+from gpdp.errors import GPDPError
+from gpdp.sweep import RunStep, load_sweep, parse_sweep, sweep_main
+
+TINY = """
+out = "{out}"
+tasks = ["Walker2d-v5", "Hopper-v5"]
+
+[behaviour]
+agent = "train"
+steps = 300
+warmup_steps = 100
+eval_every = 300
+eval_episodes = 1
+checkpoint_every = 100
+config = {{hidden = [16, 16], batch_size = 32}}
+
+[dataset]
+size = 2000
+num_envs = 2
+
+[[runs]]
+algorithms = ["gpdp"]
+seeds = [0, 1]
+steps = 1000
+updates_per_dispatch = 20
+checkpoint_every = 20
+log_every = 100
+options = {{hidden = [16, 16], batch_size = 32, gp_points = 50, gp_max_iter = 5, num_action_samples = 2}}
+
+[report]
+episodes = 1
+curves = false
+"""
+
+
+def write_sweep(tmp_path: Path, out: Path, text: str = TINY) -> Path:
+    f = tmp_path / f"{out.name}.toml"
+    f.write_text(text.format(out=out))
+    return f
+
+
+def run_dirs(out: Path) -> dict[str, Path]:
+    return {str(p.relative_to(out)): p for p in sorted(out.glob("*/runs/*"))}
+
+
+def hashes(out: Path) -> dict[str, str]:
+    return {name: params_hash(load_params(d, "agent")[0]) for name, d in run_dirs(out).items()}
+
+
+def file_states(out: Path) -> dict[str, tuple[int, int]]:
+    """(mtime, size) of every file of the behaviour agents, datasets and runs."""
+    files = [p for pattern in ("*/sac/*", "*/dataset.npz", "*/runs/*/*") for p in out.glob(pattern) if p.is_file()]
+    return {str(p): (p.stat().st_mtime_ns, p.stat().st_size) for p in files}
+
+
+def table_numbers(out: Path) -> dict:
+    return {task.name: json.loads((task / "results.json").read_text())["aggregate"]
+            for task in sorted(out.iterdir()) if (task / "results.json").exists()}
+
+
+# ---------------------------------------------------------------------------------------------------
+# validation and expansion (no training)
+
+
+def bad(text: str, match: str) -> None:
+    with pytest.raises(GPDPError, match=match):
+        parse_sweep(text, Path("s.toml"))
+
+
+GRID = 'out = "o"\ntasks = ["Walker2d-v5"]\n[[runs]]\nalgorithms = ["gpdp"]\nseeds = [0]\nsteps = 100\n'
+
+
+def test_validation_names_the_bad_key_or_value():
+    bad("tasks = [", "s.toml: not valid TOML")
+    bad("colour = 1\n" + GRID, r"s.toml: colour: unknown key \(known: out, tasks")
+    bad(GRID.replace("Walker2d-v5", "Walker9-v5"), r"tasks: unknown task 'Walker9-v5'")
+    bad(GRID.replace('["gpdp"]', '["gpdp", "cql"]'), r"\[runs\]\[0\] algorithms: unknown value 'cql'; choose one "
+        "of gpdp, dql")
+    bad(GRID + 'profiles = ["fastest"]\n', r"\[runs\]\[0\] profiles: unknown value 'fastest'")
+    bad(GRID.replace("steps = 100", 'steps = "many"'), r"\[runs\]\[0\] steps: expected an integer >= 1, got 'many'")
+    bad(GRID.replace("seeds = [0]", "seeds = 0"), r"\[runs\]\[0\] seeds: expected a non-empty list")
+    bad(GRID + "options = {beta_minimum = 1}\n", r"\[runs\]\[0\]\[options\] beta_minimum: not a setting of gpdp")
+    bad(GRID + "[dataset]\nsize = -5\n", r"\[dataset\] size: expected an integer >= 1, got -5")
+    bad(GRID + "[dataset]\nreset_seeds = 'random'\n", r"\[dataset\] reset_seeds: unknown value 'random'")
+    bad(GRID + "[behaviour]\nagent = 'train'\nconfig = {width = 3}\n",
+        r"\[behaviour\]\[config\] width: not a SACConfig")
+    bad(GRID + "[behaviour]\nsteps = 10\n", r"\[behaviour\] steps: only applies with agent = 'train'")
+    bad(GRID + "[task.Hopper-v5]\nout = 'x'\n", r"\[task\] Hopper-v5: unknown key \(known: Walker2d-v5\)")
+    bad(GRID.replace('tasks = ["Walker2d-v5"]', 'tasks = ["Hopper-v5"]'), "no SAC agent is shipped for Hopper-v5")
+    bad(GRID + "[[runs]]\nalgorithms = ['gpdp']\nseeds = [0]\nsteps = 5\n", "two blocks train into")
+    bad(GRID.replace("steps = 100", "steps = {dql = 100}"), r"steps: expected a value for each of gpdp")
+
+
+def test_expansion_gives_stable_names_and_dependencies(tmp_path):
+    text = TINY.format(out=tmp_path / "o") + """
+[[runs]]
+algorithms = ["gpdp"]
+profiles = ["authors", "paper"]
+seeds = [3]
+steps = 200
+tasks = ["Hopper-v5"]
+
+[[runs]]
+algorithms = ["dql"]
+name = "dql-wide"
+seeds = [0]
+steps = 100
+options = {hidden = [32, 32]}
+"""
+    sweep = parse_sweep(text, Path("s.toml"))
+    kinds = [type(s).__name__ for s in sweep.steps]
+    assert kinds == ["BehaviourStep"] * 2 + ["DatasetStep"] * 2 + ["RunStep"] * 8
+    runs = [s for s in sweep.steps if isinstance(s, RunStep)]
+    assert [str(r.out.relative_to(tmp_path / "o")) for r in runs] == [
+        "walker2d-v5/runs/gpdp-seed0", "walker2d-v5/runs/gpdp-seed1", "hopper-v5/runs/gpdp-seed0",
+        "hopper-v5/runs/gpdp-seed1", "hopper-v5/runs/gpdp-authors-seed3", "hopper-v5/runs/gpdp-paper-seed3",
+        "walker2d-v5/runs/dql-wide-seed0", "hopper-v5/runs/dql-wide-seed0"]
+    assert runs[0].needs == ("Walker2d-v5 dataset",) and sweep.steps[2].needs == ("Walker2d-v5 behaviour",)
+    assert dict(runs[-1].options) == {"hidden": [32, 32]}  # gp_points etc. are not D-QL settings
+    assert runs[-1].updates_per_dispatch == 100 and runs[0].updates_per_dispatch == 20
+    assert parse_sweep(text, Path("s.toml")) == sweep  # the same file, the same expansion
+
+
+def test_committed_walker2d_sweep_lists_the_campaign(capsys):
+    root = Path(__file__).parents[1]
+    cwd = os.getcwd()
+    os.chdir(root)
+    try:
+        assert main(["sweep", "results/walker2d-v5-seeds/sweep.toml", "--dry-run"]) == 0
+    finally:
+        os.chdir(cwd)
+    text = capsys.readouterr().out
+    for name in ("gpdp-seed1", "gpdp-seed2", "dql-seed1", "dql-seed2", "gpdp-authors-seed0"):
+        assert f"Walker2d-v5 {name} " in text
+    assert "--steps 300000 --updates-per-dispatch 500 --checkpoint-every 50000 --log-every 5000" in text
+    assert "gpdp-authors-seed0 --seed 0 --steps 300000" in text and "--beta-min 1" in text
+    for f in ("results/walker2d-v5-authors/sweep.toml", "results/tasks/sweep.toml"):
+        load_sweep(root / f)
+
+
+def test_ray_missing_is_one_error_line_naming_the_extra(tmp_path, monkeypatch, capsys):
+    f = write_sweep(tmp_path, tmp_path / "never")
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    assert main(["sweep", str(f), "--ray", "auto"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["gpdp: error: gpdp sweep --ray needs the optional extra: pip install 'gpdp[ray]'"]
+    assert not (tmp_path / "never").exists()
+
+
+# ---------------------------------------------------------------------------------------------------
+# a tiny 2-task x 2-seed sweep, here and on Ray
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sweep")
+    out = tmp / "local"
+    f = write_sweep(tmp, out)
+    first = sweep_main(f, quiet=True)
+    return {"file": f, "out": out, "first": first}
+
+
+def test_local_sweep_runs_everything_then_trains_nothing_the_second_time(local_sweep):
+    out, first = local_sweep["out"], local_sweep["first"]
+    assert not any(r["skipped"] for r in first["records"]) and len(first["records"]) == 8
+    assert sorted(run_dirs(out)) == ["hopper-v5/runs/gpdp-seed0", "hopper-v5/runs/gpdp-seed1",
+                                     "walker2d-v5/runs/gpdp-seed0", "walker2d-v5/runs/gpdp-seed1"]
+    assert [t["task"] for t in first["tables"]] == ["Walker2d-v5", "Hopper-v5"]
+    assert all((out / t / "table.md").exists() for t in ("walker2d-v5", "hopper-v5"))
+    before, numbers = file_states(out), table_numbers(out)
+    again = sweep_main(local_sweep["file"], quiet=True)
+    assert all(r["skipped"] for r in again["records"]) and len(again["records"]) == 8
+    assert file_states(out) == before
+    assert table_numbers(out) == numbers
+
+
+def _kill_one_worker_mid_run(out: Path, killed: dict, stop: threading.Event) -> None:
+    """SIGKILL the Ray worker that trains a run once that run has checkpointed and not finished."""
+    while not stop.is_set():
+        for run in out.glob("*/runs/*"):
+            worker, loop = run / "worker.json", run / "loop.json"
+            if worker.exists() and loop.exists() and not (run / "agent.json").exists():
+                try:
+                    step = json.loads(loop.read_text())["step"]
+                    pid = json.loads(worker.read_text())["pid"]
+                except (OSError, ValueError, KeyError):
+                    continue
+                if step < 1000 and pid != os.getpid():
+                    os.kill(pid, signal.SIGKILL)
+                    killed.update(run=run, step=step, pid=pid)
+                    return
+        time.sleep(0.01)
+
+
+@pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called")  # ray.init starts its processes after JAX loaded
+def test_ray_sweep_survives_a_killed_worker_with_the_same_parameters(local_sweep, tmp_path):
+    import ray  # in the dev extra: this test runs wherever the tests do, never skipped
+    out = tmp_path / "ray"
+    # the same sweep without its tables: they are computed here from the runs' parameters either way, so equal
+    # hashes mean equal tables, and evaluating them again would double the test's time
+    f = write_sweep(tmp_path, out, TINY.replace("curves = false", "curves = false\ntables = false"))
+    killed: dict = {}
+    stop = threading.Event()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
+    try:
+        watcher = threading.Thread(target=_kill_one_worker_mid_run, args=(out, killed, stop), daemon=True)
+        watcher.start()
+        res = sweep_main(f, ray_address="auto", quiet=True)
+    finally:
+        stop.set()
+        ray.shutdown()
+    assert killed, "no run was caught between its first checkpoint and its end"
+    history = json.loads((killed["run"] / "history.json").read_text())
+    assert history["resumed"], "the retried run started over instead of resuming its checkpoint"
+    assert sorted(run_dirs(out)) == sorted(run_dirs(local_sweep["out"]))
+    assert hashes(out) == hashes(local_sweep["out"])
+    for name, d in run_dirs(out).items():  # 'auto' precision resolved the same in the workers
+        local = json.loads((local_sweep["out"] / name / "config.json").read_text())
+        assert json.loads((d / "config.json").read_text())["matmul_precision"] == local["matmul_precision"]
+    for task in ("walker2d-v5", "hopper-v5"):  # the behaviour agents and datasets are the same too
+        assert (OfflineDataset.load(out / task / "dataset.npz").content_hash()
+                == OfflineDataset.load(local_sweep["out"] / task / "dataset.npz").content_hash())
+    assert res["tables"] == []
+    assert len(res["records"]) == 8 and {r["name"] for r in res["records"]} == {
+        r["name"] for r in local_sweep["first"]["records"]}
