@@ -6,6 +6,7 @@
 # Settings are those of `gpdp reproduce --preset hours` (same dataset path, dispatch, checkpoint and log sizes).
 # GPDP_SRC=DIR trains with the package in DIR/src (a git worktree of a fixed commit), so that editing this
 # checkout while the campaign runs cannot change the code of the runs that start later.
+# The same campaign as a sweep file (here or on a Ray cluster): sweep.toml beside this script, docs/sweeps.md.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 if [ -n "${GPDP_SRC:-}" ]; then export PYTHONPATH="$GPDP_SRC/src"; fi

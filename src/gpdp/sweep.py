@@ -651,7 +651,10 @@ def run_local(sweep: Sweep, log=print) -> list[dict]:
     for i, step in enumerate(sweep.steps, 1):
         if not is_finished(step):
             log(f"[{i}/{n}] running {step.name} -> {_show(step.out)}")
-        record = execute(step)
+        try:
+            record = execute(step)
+        except RunInterrupted:  # Ctrl-C or SIGTERM: the checkpoint is kept; `gpdp sweep FILE` resumes it
+            raise KeyboardInterrupt from None
         records.append(record)
         log(_progress_line(i, n, record))
     return records
@@ -683,6 +686,7 @@ def run_ray(sweep: Sweep, address: str, log=print) -> list[dict]:
         raise GPDPError("gpdp sweep --ray needs the optional extra: pip install 'gpdp[ray]'") from None
     started = not ray.is_initialized()
     if started:
+        _check_reachable(address)
         try:  # auto: the cluster of RAY_ADDRESS or of `ray start` on this machine, else a new local one
             ray.init(address=None if address == "auto" else address, log_to_driver=False)
         except (ConnectionError, RuntimeError, ValueError) as exc:
@@ -692,6 +696,18 @@ def run_ray(sweep: Sweep, address: str, log=print) -> list[dict]:
     finally:
         if started:
             ray.shutdown()
+
+
+def _check_reachable(address: str) -> None:
+    """A HOST:PORT that nothing answers on is an error now, not after Ray's own minutes of retries."""
+    host, sep, port = address.rpartition(":")
+    if address == "auto" or "://" in address or not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=10).close()
+    except OSError as exc:
+        raise GPDPError(f"cannot reach the Ray head at {address} ({exc}); start it with `ray start --head` there, "
+                        "or use --ray auto for this machine") from None
 
 
 def _submit_and_wait(ray, sweep: Sweep, log) -> list[dict]:
