@@ -138,14 +138,10 @@ options = {hidden = [32, 32]}
     assert parse_sweep(text, Path("s.toml")) == sweep  # the same file, the same expansion
 
 
-def test_committed_walker2d_sweep_lists_the_campaign(capsys):
+def test_committed_walker2d_sweep_lists_the_campaign(capsys, monkeypatch):
     root = Path(__file__).parents[1]
-    cwd = os.getcwd()
-    os.chdir(root)
-    try:
-        assert main(["sweep", "results/walker2d-v5-seeds/sweep.toml", "--dry-run"]) == 0
-    finally:
-        os.chdir(cwd)
+    monkeypatch.chdir(root)  # the committed sweeps name their folders from the repository root
+    assert main(["sweep", "results/walker2d-v5-seeds/sweep.toml", "--dry-run"]) == 0
     text = capsys.readouterr().out
     for name in ("gpdp-seed1", "gpdp-seed2", "dql-seed1", "dql-seed2", "gpdp-authors-seed0"):
         assert f"Walker2d-v5 {name} " in text

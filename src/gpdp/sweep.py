@@ -363,11 +363,10 @@ def _behaviour(spec: dict, task: str, out: Path, where: _Where) -> BehaviourStep
     config = spec.get("config", {})
     if not isinstance(config, dict):
         raise where.error("config", f"expected a table of SACConfig fields, got {config!r}")
-    for key, v in config.items():
+    for key in config:
         if key not in own:
             raise where.at("[config]").error(key, f"not a SACConfig setting (known: {', '.join(sorted(own))})")
-        if isinstance(v, list):
-            config[key] = tuple(v)
+    config = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
     alpha = spec.get("alpha")
     if alpha is not None and alpha != "auto":
         _number(alpha, "alpha", where)
@@ -520,6 +519,21 @@ def load_sweep(path: str | Path) -> Sweep:
 
 # ---------------------------------------------------------------------------------------------------
 # What each step is, whether it has finished, and running it in this process
+
+
+def behaviour_command(step: BehaviourStep) -> str:
+    """The `gpdp collect sac` command a behaviour step amounts to (SACConfig fields it has no option for
+    are named after it)."""
+    argv = ["gpdp", "collect", "sac", "--env", step.task, "--steps", str(step.steps), "--seed", str(step.seed),
+            "--out", str(step.out)]
+    for option, value in (("--profile", step.profile), ("--alpha", step.alpha), ("--reset-seeds", step.reset_seeds),
+                          ("--warmup-steps", step.warmup_steps)):
+        if value is not None:
+            argv += [option, str(value)]
+    argv += ["--eval-every", str(step.eval_every), "--eval-episodes", str(step.eval_episodes),
+             "--checkpoint-every", str(step.checkpoint_every), "--quiet", "--resume"]
+    extra = ", ".join(f"{k}={v}" for k, v in step.config)
+    return " ".join(argv) + (f" (and SACConfig {extra})" if extra else "")
 
 
 def step_argv(step: Step) -> list[str] | None:
@@ -801,8 +815,7 @@ def describe(sweep: Sweep) -> str:
     for step in sweep.steps:
         state = "finished" if is_finished(step) else "to run"
         argv = step_argv(step)
-        command = ("gpdp " + " ".join(argv)) if argv else f"train_sac: {step.steps} steps, seed {step.seed}, " \
-            f"profile {step.profile or 'recommended'}"
+        command = "gpdp " + " ".join(argv) if argv else behaviour_command(step)
         lines.append(f"{step.name} [{state}] -> {_show(step.out)}\n    {command.replace(f'{Path.cwd()}/', '')}")
     for task in sweep.tasks:
         if table_preset(sweep, task) is not None and sweep.report.tables:
