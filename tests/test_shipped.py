@@ -100,3 +100,21 @@ def test_shipped_preset_reproduces_the_committed_numbers(tmp_path):
     reproduce(preset, out, progress=False, log=lambda *a: None)
     with pytest.raises(Exception, match="another plan"):
         reproduce(replace(preset, episodes=3), out, progress=False, log=lambda *a: None)
+
+
+def test_the_authors_recipe_sac_is_shipped_beside_ours_as_env_at_recipe():
+    """sac-d:Walker2d-v5@authors is the SAC trained as the authors' code trains (fixed alpha 0.2, every
+    training episode reset with seed 2203); ours stays sac-d:Walker2d-v5."""
+    from gpdp.policies import shipped_env_ids
+
+    path = resolve_agent_path("sac-d", "Walker2d-v5@authors")
+    assert path.name == "sac-authors" and path.parent.name == "Walker2d-v5"
+    assert resolve_agent_path("sac-s", "Walker2d-v5@authors") == path
+    assert "Walker2d-v5@authors" in shipped_env_ids("sac-d") and "Walker2d-v5" in shipped_env_ids("sac-d")
+    cfg = json.loads((path / "policy.json").read_text())["config"]
+    assert cfg["alpha"] == 0.2 and cfg["reset_seeds"] == "authors" and cfg["warmup_steps"] == 10_000
+    assert cfg["total_steps"] == 1_000_000
+    ours = json.loads((shipped_agent_dir("Walker2d-v5", "sac-d") / "policy.json").read_text())["config"]
+    assert ours.get("alpha") is None and ours.get("reset_seeds", "protocol") == "protocol"
+    policy = load_policy("sac-d:Walker2d-v5@authors", "Walker2d-v5")
+    assert policy.act(gymnasium.make("Walker2d-v5").reset(seed=2203)[0][None]).shape == (1, 6)
