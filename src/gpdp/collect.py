@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gpdp.agents.sac import Actor, sample_action, to_env
+from gpdp.agents.sac import AUTHORS_RESET_SEED, RESET_SEEDS, Actor, sample_action, to_env
 from gpdp.data import OfflineDataset
 from gpdp.envs import make_env
 from gpdp.errors import GPDPError
@@ -45,10 +45,6 @@ class _Slot:
     next_obs: list
     terms: list
     truncs: list
-
-
-RESET_SEEDS = ("protocol", "authors")
-AUTHORS_RESET_SEED = 2203  # dataset_creation_walker2d.py: module-level seed = 2203 in every env.reset
 
 
 def episode_reset_seed(seed: int, half: int, episode: int, reset_seeds: str = "protocol") -> int:

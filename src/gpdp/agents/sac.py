@@ -386,7 +386,9 @@ class _Loop:
 
 
 RESET_SEEDS = ("protocol", "authors")
-AUTHORS_RESET_SEED = 2203  # off_policy_training_walker2d.py: module-level seed = 2203 reaches every env.reset
+# the authors' off_policy_training_walker2d.py and dataset_creation_walker2d.py: module-level seed = 2203 reaches
+# every env.reset (training episodes here, dataset episodes in gpdp.collect)
+AUTHORS_RESET_SEED = 2203
 
 
 def check_sac_config(config: SACConfig) -> None:
