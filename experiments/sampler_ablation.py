@@ -31,8 +31,8 @@ GP_FITS = {
     "sp4": {"gp_signal_variance": "4", "gp_candidate_variance": "beta"},
     "sp4-post": {"gp_signal_variance": "4", "gp_candidate_variance": "posterior"},
     "post": {"gp_signal_variance": "fit", "gp_candidate_variance": "posterior"},
-    # what the fit of commit 58ccd13 (2026-12-14) did (sigma_p^2 fitted, candidates with beta_i): "as-trained" for a run whose own
-    # guidance file has since been refitted (--as-trained-fit fit-beta)
+    # what the fit of commit 58ccd13 (2026-12-14) did (sigma_p^2 fitted, candidates with beta_i): "as-trained"
+    # for a run whose own guidance file has since been refitted (--as-trained-fit fit-beta)
     "fit-beta": {"gp_signal_variance": "fit", "gp_candidate_variance": "beta"},
     # eq. 9 on raw states, sigma_p fitted, altered targets
     "paper": {"gp_signal_variance": "fit", "gp_standardize": False, "gp_candidate_variance": "beta"},

@@ -5,7 +5,7 @@ import pytest
 
 from gpdp.cli import main
 from gpdp.envs import env_spec
-from gpdp.evaluation import RandomPolicy, episode_seed, evaluate
+from gpdp.evaluation import RandomPolicy, episode_seed, evaluate, run_episodes
 
 
 @pytest.fixture(scope="module")
@@ -135,3 +135,19 @@ def test_evaluate_infers_the_environment_from_the_checkpoint(tmp_path, capsys):
     assert main(["evaluate", "--policy", "sac-d:Walker2d-v5@nosuchrecipe", "--episodes", "1"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("gpdp: error:") and "sac-d:Walker2d-v5" in err
+
+
+def test_run_episodes_records_the_observation_each_action_was_taken_in():
+    from gpdp.envs import make_env
+
+    class Zero:
+        def act(self, obs):
+            return np.zeros((obs.shape[0], 3), np.float32)
+
+    eps = run_episodes(Zero(), "Hopper-v5", [5, 6], record_observations=True)
+    first = make_env("Hopper-v5").reset(seed=5)[0]
+    for e in eps:
+        assert e.observations.shape == (e.length, 11)
+    np.testing.assert_array_equal(eps[0].observations[0], first.astype(np.float32))
+    assert not np.array_equal(eps[0].observations[0], eps[1].observations[0])
+    assert run_episodes(Zero(), "Hopper-v5", [5])[0].observations is None

@@ -72,6 +72,27 @@ def test_reproduce_end_to_end_tiny(tiny_sac_dir, tmp_path):
     with pytest.raises(GPDPError, match="another plan"):  # another scale is another plan
         reproduce(replace(p, gpdp_steps=200), out, behaviour=str(tiny_sac_dir), progress=False,
                   log=lambda *_: None)
+    with pytest.raises(GPDPError, match="another plan"):  # other test episodes are another plan too
+        reproduce(p, out, behaviour=str(tiny_sac_dir), progress=False, log=lambda *_: None, evaluate_only=True,
+                  episode_seeds="authors")
+    with pytest.raises(GPDPError, match="unknown episode seeds"):
+        reproduce(p, tmp_path / "bad", behaviour=str(tiny_sac_dir), progress=False, episode_seeds="other")
+    assert not (tmp_path / "bad").exists()
+    # the same agents from the authors' one start state, in a folder of their own (as experiments/authors_claims.py)
+    one = tmp_path / "one-start"
+    (one / "runs").mkdir(parents=True)
+    (one / "dataset.npz").symlink_to(out / "dataset.npz")
+    for run in ("gpdp-seed0", "dql-seed0"):
+        (one / "runs" / run).symlink_to(out / "runs" / run)
+    reproduce(p, one, behaviour=str(tiny_sac_dir), progress=False, log=lambda *_: None, evaluate_only=True,
+              curves=False, episode_seeds="authors")
+    rec = json.loads((one / "results.json").read_text())
+    assert rec["episode_seeds"] == "authors" and len(rec["records"]["GPDP"]) == 1
+    seeds = {e["seed"] for recs in rec["records"].values() for r in recs for c in r["conditions"].values()
+             for e in c["episodes"]}
+    assert seeds == {2203}
+    assert "episode seeds `authors`" in (one / "table.md").read_text()
+    assert json.loads((out / "results.json").read_text())["episode_seeds"] == "protocol"
 
 
 def test_curves_table_and_figure(tmp_path):

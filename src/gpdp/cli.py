@@ -334,6 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="add a column 'D-QL (selected on test)': per seed the D-QL snapshot with the best normal "
                         "return on the test episodes, as the authors' code selects its D-QL (selection on the test "
                         "set: labelled, and no baseline of the claims)")
+    p.add_argument("--episode-seeds", choices=("protocol", "authors"), default=None,
+                   help="the test episodes' reset seeds: protocol (ten start states) or authors (every episode from "
+                        "seed 2203, as the authors' code); default: the profile's")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     # sweep --------------------------------------------------------------------------------------------
@@ -600,7 +603,7 @@ def cmd_reproduce(args) -> int:
     out = args.out or Path("runs") / "reproduce" / f"{args.env.lower()}-{preset.name}"
     res = reproduce(preset, out, env_id=args.env, behaviour=args.behaviour, force=args.force,
                     progress=False if args.quiet else None, profile=args.profile, evaluate_only=args.evaluate_only,
-                    dql_select_on_test=args.dql_select_on_test)
+                    dql_select_on_test=args.dql_select_on_test, episode_seeds=args.episode_seeds)
     print(f"wrote {res['table']} and {res['results']}")
     return 0
 

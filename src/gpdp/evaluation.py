@@ -64,6 +64,7 @@ class EpisodeResult:
     total_return: float
     length: int
     rewards: np.ndarray  # (length,) per-step rewards
+    observations: np.ndarray | None = None  # (length, obs_dim): the state each action was taken in, if recorded
 
     def to_dict(self, with_rewards: bool = True) -> dict[str, Any]:
         d: dict[str, Any] = {"seed": self.seed, "return": self.total_return, "length": self.length}
@@ -73,8 +74,10 @@ class EpisodeResult:
 
 
 def run_episodes(policy: Policy, env_id: str, seeds: list[int], shift: ActuatorFailureConfig | None = None,
-                 progress: bool | None = None, desc: str = "evaluate") -> list[EpisodeResult]:
-    """Run one episode per seed, all in lock-step with one batched policy call per time step."""
+                 progress: bool | None = None, desc: str = "evaluate",
+                 record_observations: bool = False) -> list[EpisodeResult]:
+    """Run one episode per seed, all in lock-step with one batched policy call per time step.
+    `record_observations`: keep the observation each action was taken on (EpisodeResult.observations)."""
     from tqdm.auto import tqdm
 
     envs = [make_env(env_id, shift=shift) for _ in seeds]
@@ -84,6 +87,7 @@ def run_episodes(policy: Policy, env_id: str, seeds: list[int], shift: ActuatorF
         n = len(envs)
         alive = np.ones(n, dtype=bool)
         rewards: list[list[float]] = [[] for _ in range(n)]
+        seen: list[list[np.ndarray]] = [[] for _ in range(n)]
         horizon = envs[0].spec.max_episode_steps if envs[0].spec else None
         bar = tqdm(total=horizon, desc=desc, unit="step", disable=(None if progress is None else not progress),
                    leave=False)
@@ -96,6 +100,8 @@ def run_episodes(policy: Policy, env_id: str, seeds: list[int], shift: ActuatorF
                 raise GPDPError("policy returned a non-finite action")
             actions = np.clip(actions, lo, hi)
             for i in np.flatnonzero(alive):
+                if record_observations:
+                    seen[i].append(obs[i].copy())
                 o, r, terminated, truncated, _ = envs[i].step(actions[i])
                 obs[i] = o
                 rewards[i].append(float(r))
@@ -106,8 +112,9 @@ def run_episodes(policy: Policy, env_id: str, seeds: list[int], shift: ActuatorF
     finally:
         for env in envs:
             env.close()
-    return [EpisodeResult(int(s), float(np.sum(r, dtype=np.float64)), len(r), np.asarray(r))
-            for s, r in zip(seeds, rewards, strict=True)]
+    return [EpisodeResult(int(s), float(np.sum(r, dtype=np.float64)), len(r), np.asarray(r),
+                          np.stack(o) if record_observations else None)
+            for s, r, o in zip(seeds, rewards, seen, strict=True)]
 
 
 def summarize(episodes: list[EpisodeResult], env_id: str) -> dict[str, Any]:

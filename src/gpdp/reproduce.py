@@ -57,9 +57,11 @@ PRESETS = {
 
 def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour: str | None = None,
               force: bool = False, progress: bool | None = None, log=print, profile: str = "recommended",
-              evaluate_only: bool = False, curves: bool = True, dql_select_on_test: bool = False) -> dict:
+              evaluate_only: bool = False, curves: bool = True, dql_select_on_test: bool = False,
+              episode_seeds: str | None = None) -> dict:
     """`evaluate_only`: train nothing; evaluate and report the runs that have finished (the seeds still
     training elsewhere, e.g. by a campaign script, are left out of the table and named in the log).
+    `episode_seeds`: the test episodes' reset rule (`protocol` or `authors`), instead of the profile's.
     `dql_select_on_test`: add the column "D-QL (selected on test)", per training seed the snapshot (or final
     agent) with the best normal average on the test episodes themselves, as the authors' code selects its
     D-QL checkpoint; it is labelled as such and takes no part in the claims."""
@@ -80,6 +82,11 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
         raise GPDPError("the shipped preset evaluates the shipped agents; --behaviour is for the training presets")
     if preset.shipped and dql_select_on_test:
         raise GPDPError("--dql-select-on-test picks among a training run's snapshots; the shipped preset has none")
+    from gpdp.evaluation import EPISODE_SEEDS
+
+    if episode_seeds is not None and episode_seeds not in EPISODE_SEEDS:
+        raise GPDPError(f"unknown episode seeds {episode_seeds!r}; choose one of {', '.join(EPISODE_SEEDS)}")
+    episode_seeds = evaluation_options(profile, {"episode_seeds": episode_seeds})["episode_seeds"]
     if preset.shipped:
         _shipped_dirs(env_id)  # fail before touching --out when there is nothing to evaluate
     if force and out.exists():
@@ -87,11 +94,12 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     if preset.shipped:
-        return reproduce_shipped(preset, out, env_id, t_start, progress, log, profile)
+        return reproduce_shipped(preset, out, env_id, t_start, progress, log, profile, episode_seeds)
     behaviour = behaviour or env_id
     sac_dir = resolve_sac_path(behaviour)
     plan_file = out / "plan.json"
-    plan = {"preset": asdict(preset), "env_id": env_id, "behaviour": str(behaviour), "profile": profile}
+    plan = {"preset": asdict(preset), "env_id": env_id, "behaviour": str(behaviour), "profile": profile,
+            "episode_seeds": episode_seeds}
     if plan_file.exists():
         old = json.loads(plan_file.read_text())
         # more (or other) seeds add run folders beside the old ones: only the scale and the profile must agree;
@@ -100,7 +108,10 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
         # no such setting, which is what the field's default means)
         # the description is text, not a setting: a reworded preset still matches its old plans
         old_preset = {**plan["preset"], **old["preset"], "seeds": None, "description": plan["preset"]["description"]}
-        same = {**old, "profile": old.get("profile", "recommended"), "preset": old_preset}
+        # a plan written before --episode-seeds existed evaluated with its profile's rule
+        same = {**old, "profile": old.get("profile", "recommended"), "preset": old_preset,
+                "episode_seeds": old.get("episode_seeds", evaluation_options(old.get("profile", "recommended"))[
+                    "episode_seeds"])}
         new = json.loads(json.dumps({**plan, "preset": {**plan["preset"], "seeds": None}}))
         if same != new:
             raise GPDPError(f"{out} holds a reproduce run with another plan ({old['preset']['name']}); "
@@ -125,7 +136,6 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     runs = out / "runs"
     gcfg = config_for(GPDPConfig, profile, gp_points=preset.gp_points, hidden=tuple(preset.hidden))
     dcfg = config_for(DQLConfig, profile, hidden=tuple(preset.hidden))
-    episode_seeds = evaluation_options(profile)["episode_seeds"]
     finished: dict[str, list[int]] = {"gpdp": [], "dql": []}
     for seed in preset.seeds:
         for name, steps, train, cfg in (("gpdp", preset.gpdp_steps, train_gpdp, gcfg),
@@ -174,7 +184,7 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
 
     # 3b. learning curves from the runs' snapshots (every 50k updates), each evaluated with the protocol
     points = learning_curves(runs, ds, env_id, preset.episodes, episode_seeds, evals / "curves", progress,
-                             log) if curves else []
+                             log, gpdp_sampling, dql_sampling) if curves else []
 
     notes = []
     if dql_select_on_test:
@@ -201,7 +211,8 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
 
     # 4. report
     log("[4/4] writing the table, statistics and figures")
-    summary = write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, points, notes)
+    summary = write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, points, notes,
+                           episode_seeds=episode_seeds)
     return summary
 
 
@@ -267,7 +278,7 @@ def _shipped_dirs(env_id: str) -> dict[str, Path]:
 
 
 def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, progress: bool | None, log,
-                      profile: str) -> dict:
+                      profile: str, episode_seeds: str) -> dict:
     """Evaluate the shipped agents with the protocol and write the report (the `shipped` preset)."""
     from gpdp.agents.diffusion_ql import DQLConfig, DQLPolicy
     from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy
@@ -277,15 +288,17 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
 
     dirs = _shipped_dirs(env_id)
     plan_file = out / "plan.json"
-    plan = {"preset": asdict(preset), "env_id": env_id, "profile": profile,
+    plan = {"preset": asdict(preset), "env_id": env_id, "profile": profile, "episode_seeds": episode_seeds,
             "agents": {k: read_json(d / "shipped.json", "shipped-agent record")["params_hash"]
                        for k, d in dirs.items() if k != "sac-d"}}
-    if plan_file.exists() and read_json(plan_file, "plan") != json.loads(json.dumps(plan)):
+    old = read_json(plan_file, "plan") if plan_file.exists() else None
+    if old is not None:  # a plan written before --episode-seeds existed evaluated with its profile's rule
+        old.setdefault("episode_seeds", evaluation_options(old.get("profile", "recommended"))["episode_seeds"])
+    if old is not None and old != json.loads(json.dumps(plan)):
         raise GPDPError(f"{out} holds a reproduce run with another plan (preset, profile or shipped agents); "
                         "use another --out or --force")
     atomic_write_json(plan_file, plan)
     shipped = {k: read_json(d / "shipped.json", "shipped-agent record") for k, d in dirs.items() if k != "sac-d"}
-    episode_seeds = evaluation_options(profile)["episode_seeds"]
     gpdp_sampling = sampler_options(profile, GPDPConfig)
     dql_sampling = sampler_options(profile, DQLConfig)
     g, q, sac = dirs["gpdp"], dirs["dql"], dirs["sac-d"]
@@ -340,13 +353,15 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
         "comparison is in results/walker2d-v5-hours/table.md")
     log("writing the table and figures")
     return write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, None, notes,
-                        scale=scale, gif=gif.exists())
+                        scale=scale, gif=gif.exists(), episode_seeds=episode_seeds)
 
 
 def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_seeds: str, cache: Path,
-                    progress: bool | None, log=print) -> list[dict]:
+                    progress: bool | None, log=print, gpdp_sampling: dict | None = None,
+                    dql_sampling: dict | None = None) -> list[dict]:
     """Evaluate every `runs/*/snapshots/step-N/`: GPDP guided (its guidance refitted on that snapshot with the
-    run's own settings) and unguided, D-QL as it acts. One record per (run, step, policy), cached in `cache`."""
+    run's own settings) and unguided, D-QL as it acts, each with the profile's sampling settings (as the final
+    agents). One record per (run, step, policy), cached in `cache`."""
     from gpdp.agents.diffusion_ql import DQLPolicy
     from gpdp.agents.gpdp import GPDPPolicy, refit_guidance
     from gpdp.checkpoint import read_json
@@ -360,9 +375,10 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
             continue  # another profile's run kept beside these (e.g. gpdp-authors-seed0): not this table's
         for snap in sorted((run / "snapshots").glob("step-*")):
             step = int(snap.name[5:])
-            makers = {"D-QL": lambda s=snap: DQLPolicy.load(s, seed=0)} if kind == "dql" else {
-                "GPDP": lambda s=snap: GPDPPolicy.load(s, seed=0),
-                "Diffusion (no guidance)": lambda s=snap: GPDPPolicy.load(s, guidance=False, seed=0)}
+            makers = {"D-QL": lambda s=snap: DQLPolicy.load(s, seed=0, **(dql_sampling or {}))} if kind == "dql" else {
+                "GPDP": lambda s=snap: GPDPPolicy.load(s, seed=0, **(gpdp_sampling or {})),
+                "Diffusion (no guidance)": lambda s=snap: GPDPPolicy.load(s, guidance=False, seed=0,
+                                                                          **(gpdp_sampling or {}))}
             for algo, make in makers.items():
                 f = cache / f"{run.name}-{algo.split(' ')[0].lower()}-{snap.name}.json"
                 if f.exists():
@@ -385,7 +401,8 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
 
 def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_id: str, elapsed: float,
                  profile: str = "recommended", curves: list[dict] | None = None,
-                 notes: list[str] | None = None, scale: str | None = None, gif: bool = False) -> dict:
+                 notes: list[str] | None = None, scale: str | None = None, gif: bool = False,
+                 episode_seeds: str = "protocol") -> dict:
     from gpdp.report import (
         aggregate,
         claims,
@@ -419,6 +436,9 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
     scale = scale or (f"preset `{preset.name}`: {preset.dataset_size} transitions, GPDP {preset.gpdp_steps} and D-QL "
              f"{preset.dql_steps} updates, training seeds {', '.join(map(str, preset.seeds))}, "
              f"{preset.episodes} evaluation episodes per condition, profile `{profile}`")
+    if episode_seeds != "protocol":
+        scale += (f", episode seeds `{episode_seeds}` (every test episode resets with seed 2203, as in the authors' "
+                  "code)")
     paper = env_id.split("-")[0] == "Walker2d"  # the paper's Table 1 is Walker2d's only
     if not paper:
         cells = cells.replace(" (paper)", "")
@@ -445,7 +465,8 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
         md += ["`gpdp-shifted.gif`: GPDP's first shifted episode (the protocol's episode 0), the failure window "
                "marked in red.", ""]
     atomic_write_bytes(out / "table.md", "\n".join(md).encode())
-    result = {"kind": "gpdp-reproduce", "preset": asdict(preset), "profile": profile, "env_id": env_id, **prov,
+    result = {"kind": "gpdp-reproduce", "preset": asdict(preset), "profile": profile, "env_id": env_id,
+              "episode_seeds": episode_seeds, **prov,
               "aggregate": agg, "claims": checked, "records": records, "curves": curves or []}
     atomic_write_json(out / "results.json", result)
     first = {a: recs[0]["conditions"]["shifted"] for a, recs in records.items()}
