@@ -23,6 +23,7 @@ results/walker2d-v5-authors/sweep.toml`) and results/walker2d-v5-hours/dataset.n
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,8 @@ PIPELINES = {
              "sac-d:Walker2d-v5", "protocol"),
     "authors": ("results/walker2d-v5-authors/dataset.npz", "results/walker2d-v5-authors/runs/gpdp-authors-seed0",
                 "authors", "sac-d:Walker2d-v5@authors", "authors"),
-    "authors, recommended GPDP": ("results/walker2d-v5-authors/dataset.npz",
+    # the authors' dataset and start state, our recommended GPDP trained on it
+    "authors-recommended": ("results/walker2d-v5-authors/dataset.npz",
                                   "results/walker2d-v5-authors/runs/gpdp-seed0", "recommended",
                                   "sac-d:Walker2d-v5@authors", "authors"),
 }
@@ -56,9 +58,45 @@ def rollouts(policy, condition: str, episodes: int, episode_seeds: str):
     return run_episodes(policy, ENV, seeds, shift=shift, progress=False, record_observations=True)
 
 
-def measure(name: str, episodes: int) -> dict:
-    from scipy.spatial import cKDTree
+def nearest_distance(queries: np.ndarray, points: np.ndarray, block: int = 1000, chunk: int = 100_000) -> np.ndarray:
+    """Exact Euclidean distance from each query to its nearest point: the candidate by float32 matrix products
+    (|p|^2 - 2 q.p, jitted blockwise), then its distance again in float64, so that a state that is in the
+    dataset has distance 0. (A k-d tree is slower than this in 17 dimensions.)"""
+    import jax
+    import jax.numpy as jnp
 
+    @jax.jit
+    def block_min(q, p, pn):
+        d2 = pn[None, :] - 2.0 * (q @ p.T)
+        return jnp.min(d2, axis=1), jnp.argmin(d2, axis=1)
+
+    p32 = points.astype(np.float32)
+    pn = np.einsum("ij,ij->i", p32, p32)
+    pad = -len(points) % chunk  # equal chunks, one compilation: padding rows are placed far away
+    p32 = np.concatenate([p32, np.full((pad, p32.shape[1]), 1e6, np.float32)])
+    pn = np.concatenate([pn, np.full(pad, 1e30, np.float32)])
+    out = np.empty(len(queries))
+    for i in range(0, len(queries), block):
+        q = np.zeros((block, queries.shape[1]), np.float32)
+        n = min(block, len(queries) - i)
+        q[:n] = queries[i:i + n]
+        best, arg = np.full(block, np.inf, np.float32), np.zeros(block, np.int64)
+        for j in range(0, len(p32), chunk):
+            v, a = (np.asarray(x) for x in block_min(q, p32[j:j + chunk], pn[j:j + chunk]))
+            better = v < best
+            best[better], arg[better] = v[better], a[better] + j
+        out[i:i + n] = np.linalg.norm(queries[i:i + n] - points[arg[:n]], axis=1)
+    return out
+
+
+def every_kth(z: np.ndarray, points: np.ndarray, k: int) -> np.ndarray:
+    """nearest_distance at steps 0, k, 2k, ... (NaN elsewhere)."""
+    d = np.full(len(z), np.nan)
+    d[::k] = nearest_distance(z[::k], points)
+    return d
+
+
+def measure(name: str, episodes: int, every: int) -> dict:
     from gpdp.agents.gpdp import GPDPConfig
     from gpdp.data import OfflineDataset
     from gpdp.envs import ActuatorFailureConfig
@@ -72,9 +110,12 @@ def measure(name: str, episodes: int) -> dict:
     ds = OfflineDataset.load(ds_path)
     obs = np.asarray(ds.observations, dtype=np.float64)
     scale = obs.std(axis=0) + 1e-8
-    tree = cKDTree(obs / scale)
-    gp_x = np.asarray(np.load(Path(run) / "guidance.npz")["x"], dtype=np.float64)  # the best episode's states
-    gp_tree = cKDTree(gp_x / scale)
+    data_z = obs / scale
+    g = np.load(Path(run) / "guidance.npz")  # the GP's inputs: the best episode's states, maybe standardised
+    gp_x = np.asarray(g["x"], dtype=np.float64)
+    if bool(g["standardized"]):
+        gp_x = gp_x * g["state_std"] + g["state_mean"]
+    gp_z = gp_x / scale
     sampling = sampler_options(profile, GPDPConfig)
     agents = {"GPDP": load_policy(f"gpdp:{run}", ENV, **sampling), "SAC-D": load_policy(sac_spec, ENV)}
     out = {"dataset": ds_path, "run": run, "profile": profile, "sac": sac_spec, "episode_seeds": episode_seeds,
@@ -90,8 +131,8 @@ def measure(name: str, episodes: int) -> dict:
             d_data, d_gp, d_same = [], [], []
             for e in eps:
                 z = e.observations / scale
-                d_data.append(tree.query(z)[0])
-                d_gp.append(gp_tree.query(z)[0])
+                d_data.append(every_kth(z, data_z, every))
+                d_gp.append(nearest_distance(z, gp_z))
                 m = min(len(z), len(gp_x))
                 d_same.append(np.linalg.norm(z[:m] - gp_x[:m] / scale, axis=1))
             rec = {"returns": returns[agent], "lengths": [e.length for e in eps],
@@ -99,7 +140,7 @@ def measure(name: str, episodes: int) -> dict:
                    "first_step_d_gp_same": [float(d[0]) for d in d_same]}
             for label, series in (("d_data", d_data), ("d_gp", d_gp), ("d_gp_same", d_same)):
                 rec[label] = {ph: _mean_over(series, w) for ph, w in windows.items()}
-                rec[label]["all"] = float(np.mean(np.concatenate(series)))
+                rec[label]["all"] = float(np.nanmean(np.concatenate(series)))
                 rec[label + "_per_step"] = _per_step(series)
             per_agent[agent] = rec
         sac = returns["SAC-D"]
@@ -115,13 +156,15 @@ def measure(name: str, episodes: int) -> dict:
 
 def _mean_over(series: list[np.ndarray], window: slice) -> float | None:
     parts = [s[window] for s in series if len(s[window])]
-    return float(np.mean(np.concatenate(parts))) if parts else None
+    return float(np.nanmean(np.concatenate(parts))) if parts else None
 
 
 def _per_step(series: list[np.ndarray]) -> list[float]:
     """Mean over the episodes still running at each step."""
     n = max(len(s) for s in series)
-    return [round(float(np.mean([s[t] for s in series if len(s) > t])), 4) for t in range(n)]
+    means = [np.nanmean(v) if np.isfinite(v := np.array([s[t] for s in series if len(s) > t])).any() else None
+             for t in range(n)]
+    return [None if m is None else round(float(m), 4) for m in means]
 
 
 def write_outputs(results: dict, out: Path) -> None:
@@ -132,8 +175,9 @@ def write_outputs(results: dict, out: Path) -> None:
                                                "pipelines": results})
     md = ["# Distance of the test states to the dataset and to the GP's trajectory", "",
           "`python experiments/start_state_distance.py --out " + str(out) + "` (10 episodes per condition, run "
-          "seed 0; distances in the dataset's standardised coordinates, mean over the steps of a phase and the "
-          "episodes). d_data: nearest dataset state; d_gp: nearest state of the GP's trajectory; d_gp_same: that "
+          f"seed 0; d_data at every {results['settings']['d_data_every']}th step, the others at every step; "
+          "distances in the dataset's standardised coordinates, mean over the steps of a phase and the episodes). "
+          "d_data: nearest dataset state; d_gp: nearest state of the GP's trajectory; d_gp_same: that "
           "trajectory's state at the same step.", "",
           "| pipeline | condition | agent | return | d_data before / during / after | d_gp before / during / after "
           "| d_gp_same before / after | d_data at t=0 | GPDP episodes repeating SAC-D's return |",
@@ -143,6 +187,8 @@ def write_outputs(results: dict, out: Path) -> None:
         return "-" if v is None else f"{v:.2f}"
 
     for name, res in results.items():
+        if name == "settings":
+            continue
         for condition, per_agent in res["conditions"].items():
             rep = next(v for k, v in per_agent.items() if not isinstance(v, dict))
             for agent, r in per_agent.items():
@@ -168,8 +214,11 @@ def write_outputs(results: dict, out: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6), sharey=True)
     for ax, condition in zip(axes, ("normal", "shifted"), strict=True):
         for name, res in results.items():
+            if name == "settings":
+                continue
             r = res["conditions"][condition]["GPDP"]
-            ax.plot(r["d_data_per_step"], label=f"{name}: nearest dataset state", lw=1)
+            steps = [t for t, v in enumerate(r["d_data_per_step"]) if v is not None]
+            ax.plot(steps, [r["d_data_per_step"][t] for t in steps], label=f"{name}: nearest dataset state", lw=1)
             ax.plot(r["d_gp_per_step"], label=f"{name}: nearest GP state", lw=1, ls="--")
         if condition == "shifted":
             ax.axvspan(301, 400, color="red", alpha=0.1)
@@ -186,8 +235,20 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("results/walker2d-v5-authors/start-state"))
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--pipelines", default=",".join(PIPELINES))
+    p.add_argument("--every", type=int, default=5, help="measure d_data at every k-th step (d_gp at every step)")
     a = p.parse_args()
-    results = {name: measure(name, a.episodes) for name in a.pipelines.split(",")}
+    from gpdp.checkpoint import atomic_write_json
+
+    results = {}
+    for name in a.pipelines.split(","):  # each pipeline's record is kept, so an interrupted run resumes
+        f = a.out / f"pipeline-{name}.json"
+        if f.exists() and json.loads(f.read_text()).get("settings") == {"episodes": a.episodes, "every": a.every}:
+            results[name] = json.loads(f.read_text())
+            continue
+        results[name] = {**measure(name, a.episodes, a.every), "settings": {"episodes": a.episodes, "every": a.every}}
+        a.out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(f, results[name])
+    results["settings"] = {"episodes": a.episodes, "d_data_every": a.every}
     write_outputs(results, a.out)
     print(f"wrote {a.out}/distances.md")
 

@@ -342,15 +342,16 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
             spread = (f"; that run's training seeds {seeds['seeds']} average {seeds['averages']['normal']} normal "
                       f"and {seeds['averages']['shifted']} shifted")
         return (f"{label} `{rec['name']}` is training seed {rec['training_seed']} of `{rec['source_run']}` "
-                f"({rec['updates']} updates on the 1e6-transition dataset {rec['dataset_hash'][:8]}..., "
+                f"({rec['updates']} updates on the dataset {rec['dataset_hash'][:8]}... of `{rec['dataset_recipe']}`, "
                 f"trained by {rec['trained_by']}{spread})")
 
+    multi = (shipped["gpdp"].get("all_training_seeds") or {}).get("results")
     scale = ("the agents shipped with the package, not trained here: " + "; ".join(
         [origin(shipped["gpdp"], "GPDP (and Diffusion: its networks without guidance)"),
          origin(shipped["dql"], "D-QL"), "SAC-S / SAC-D are the shipped behaviour agent"]) +
         f". {preset.episodes} evaluation episodes per condition, profile `{profile}`. One training seed per "
-        "algorithm, so the intervals below are over evaluation episodes, not training seeds; the multi-seed "
-        "comparison is in results/walker2d-v5-hours/table.md")
+        "algorithm, so the intervals below are over evaluation episodes, not training seeds" + (
+            f"; the multi-seed comparison is in {Path(multi).parent / 'table.md'}" if multi else ""))
     log("writing the table and figures")
     return write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, None, notes,
                         scale=scale, gif=gif.exists(), episode_seeds=episode_seeds)

@@ -802,6 +802,9 @@ def write_tables(sweep: Sweep, log=print, progress: bool | None = False) -> list
             continue
         log(f"{task.env_id}: evaluating the finished runs for the table ({preset.episodes} episodes per condition)")
         behaviour = None if task.behaviour == task.env_id else task.behaviour
+        if behaviour is not None and Path(behaviour).is_relative_to(Path.cwd()):
+            # the table's plan.json is committed: it names the agent as the sweep file does, not by this machine's path
+            behaviour = str(Path(behaviour).relative_to(Path.cwd()))
         with contextlib.redirect_stdout(io.StringIO()) if log is _quiet else contextlib.nullcontext():
             res = reproduce(preset, task.out, env_id=task.env_id, behaviour=behaviour, progress=progress, log=log,
                             evaluate_only=True, curves=sweep.report.curves)
