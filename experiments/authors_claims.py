@@ -105,7 +105,7 @@ def seeds_of(result: dict, algo: str) -> str:
 
 def write_claims_table() -> Path:
     from gpdp.checkpoint import atomic_write_bytes, provenance
-    from gpdp.report import PAPER_TABLE1
+    from gpdp.report import PAPER_TABLE1, claims
 
     columns = [("paper (Table 1)", None)]
     for name, (*_, heading) in COLUMNS.items():
@@ -133,6 +133,31 @@ def write_claims_table() -> Path:
                     cells.append(cell(res["aggregate"], algo, cond))
             md.append(f"| {algo} | " + " | ".join(cells) + " |")
         md.append("")
+    md += ["## In short", "", "| | " + " | ".join(h for h, _ in columns) + " |", "|---|" + "---:|" * len(columns)]
+    short = {"GPDP, shifted": [], "best baseline, shifted": [], "Diffusion (no guidance), shifted": [],
+             "claims (1) / (2) / (3)": [], "training seeds GPDP / D-QL": []}
+    for _, res in columns:
+        if res is None:
+            p = PAPER_TABLE1
+            best = max(("SAC-S", "SAC-D", "D-QL"), key=lambda b: p[b]["shifted"][0])
+            short["GPDP, shifted"].append(f"{p['GPDP']['shifted'][0]:.1f}")
+            short["best baseline, shifted"].append(f"{p[best]['shifted'][0]:.1f} ({best})")
+            short["Diffusion (no guidance), shifted"].append("-")
+            paper_agg = {a: {c: {"average": v[c][0]} for c in ("normal", "shifted")} for a, v in p.items()}
+            short["claims (1) / (2) / (3)"].append(" / ".join("holds" if c["holds"] else "fails"
+                                                              for c in claims(paper_agg)))
+            short["training seeds GPDP / D-QL"].append("1 / 1")
+            continue
+        agg = res["aggregate"]
+        base = [b for b in ("SAC-S", "SAC-D", "D-QL") if b in agg]
+        best = max(base, key=lambda b: agg[b]["shifted"]["average"])
+        short["GPDP, shifted"].append(f"{agg['GPDP']['shifted']['average']:.1f}")
+        short["best baseline, shifted"].append(f"{agg[best]['shifted']['average']:.1f} ({best})")
+        short["Diffusion (no guidance), shifted"].append(cell(agg, "Diffusion (no guidance)", "shifted").split(" [")[0])
+        short["claims (1) / (2) / (3)"].append(" / ".join("holds" if c["holds"] else "fails" for c in res["claims"]))
+        short["training seeds GPDP / D-QL"].append(
+            f"{len(res['records'].get('GPDP', []))} / {len(res['records'].get('D-QL', []))}")
+    md += [f"| {k} | " + " | ".join(v) + " |" for k, v in short.items()] + [""]
     md += ["## The claims in each column", ""]
     for heading, res in columns[1:]:
         md.append(f"- **{heading}** (profile `{res['profile']}`, episode seeds `{res.get('episode_seeds', 'protocol')}`"
