@@ -58,18 +58,28 @@ def rollouts(policy, condition: str, episodes: int, episode_seeds: str):
     return run_episodes(policy, ENV, seeds, shift=shift, progress=False, record_observations=True)
 
 
+_JITTED: dict = {}
+
+
+def _block_min():
+    """jit((q, p, |p|^2) -> min and argmin over p of |p|^2 - 2 q.p), compiled once per process."""
+    if "block_min" not in _JITTED:
+        import jax
+        import jax.numpy as jnp
+
+        def block_min(q, p, pn):
+            d2 = pn[None, :] - 2.0 * (q @ p.T)
+            return jnp.min(d2, axis=1), jnp.argmin(d2, axis=1)
+
+        _JITTED["block_min"] = jax.jit(block_min)
+    return _JITTED["block_min"]
+
+
 def nearest_distance(queries: np.ndarray, points: np.ndarray, block: int = 1000, chunk: int = 100_000) -> np.ndarray:
     """Exact Euclidean distance from each query to its nearest point: the candidate by float32 matrix products
     (|p|^2 - 2 q.p, jitted blockwise), then its distance again in float64, so that a state that is in the
     dataset has distance 0. (A k-d tree is slower than this in 17 dimensions.)"""
-    import jax
-    import jax.numpy as jnp
-
-    @jax.jit
-    def block_min(q, p, pn):
-        d2 = pn[None, :] - 2.0 * (q @ p.T)
-        return jnp.min(d2, axis=1), jnp.argmin(d2, axis=1)
-
+    block_min = _block_min()
     p32 = points.astype(np.float32)
     pn = np.einsum("ij,ij->i", p32, p32)
     pad = -len(points) % chunk  # equal chunks, one compilation: padding rows are placed far away

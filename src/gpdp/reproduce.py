@@ -82,10 +82,10 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
         raise GPDPError("the shipped preset evaluates the shipped agents; --behaviour is for the training presets")
     if preset.shipped and dql_select_on_test:
         raise GPDPError("--dql-select-on-test picks among a training run's snapshots; the shipped preset has none")
-    from gpdp.evaluation import EPISODE_SEEDS
+    from gpdp.evaluation import episode_seed
 
-    if episode_seeds is not None and episode_seeds not in EPISODE_SEEDS:
-        raise GPDPError(f"unknown episode seeds {episode_seeds!r}; choose one of {', '.join(EPISODE_SEEDS)}")
+    if episode_seeds is not None:
+        episode_seed(0, 0, episode_seeds)  # an unknown rule fails here, before anything is written
     episode_seeds = evaluation_options(profile, {"episode_seeds": episode_seeds})["episode_seeds"]
     if preset.shipped:
         _shipped_dirs(env_id)  # fail before touching --out when there is nothing to evaluate
@@ -110,8 +110,7 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
         old_preset = {**plan["preset"], **old["preset"], "seeds": None, "description": plan["preset"]["description"]}
         # a plan written before --episode-seeds existed evaluated with its profile's rule
         same = {**old, "profile": old.get("profile", "recommended"), "preset": old_preset,
-                "episode_seeds": old.get("episode_seeds", evaluation_options(old.get("profile", "recommended"))[
-                    "episode_seeds"])}
+                "episode_seeds": _plan_episode_seeds(old)}
         new = json.loads(json.dumps({**plan, "preset": {**plan["preset"], "seeds": None}}))
         if same != new:
             raise GPDPError(f"{out} holds a reproduce run with another plan ({old['preset']['name']}); "
@@ -265,6 +264,13 @@ def evaluation_cached(f: Path, algo: str, seed: int | None, make, env_id: str, e
     return rec
 
 
+def _plan_episode_seeds(plan: dict) -> str:
+    """The episode-seed rule of a plan.json; a plan written before --episode-seeds existed used its profile's."""
+    from gpdp.profiles import evaluation_options
+
+    return plan.get("episode_seeds") or evaluation_options(plan.get("profile", "recommended"))["episode_seeds"]
+
+
 def _shipped_dirs(env_id: str) -> dict[str, Path]:
     from gpdp.policies import shipped_agent_dir, shipped_env_ids
 
@@ -284,7 +290,7 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
     from gpdp.agents.gpdp import GPDPConfig, GPDPPolicy
     from gpdp.agents.sac import SACPolicy
     from gpdp.checkpoint import read_json
-    from gpdp.profiles import evaluation_options, sampler_options
+    from gpdp.profiles import sampler_options
 
     dirs = _shipped_dirs(env_id)
     plan_file = out / "plan.json"
@@ -292,8 +298,8 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
             "agents": {k: read_json(d / "shipped.json", "shipped-agent record")["params_hash"]
                        for k, d in dirs.items() if k != "sac-d"}}
     old = read_json(plan_file, "plan") if plan_file.exists() else None
-    if old is not None:  # a plan written before --episode-seeds existed evaluated with its profile's rule
-        old.setdefault("episode_seeds", evaluation_options(old.get("profile", "recommended"))["episode_seeds"])
+    if old is not None:
+        old["episode_seeds"] = _plan_episode_seeds(old)
     if old is not None and old != json.loads(json.dumps(plan)):
         raise GPDPError(f"{out} holds a reproduce run with another plan (preset, profile or shipped agents); "
                         "use another --out or --force")
