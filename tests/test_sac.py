@@ -182,3 +182,37 @@ def test_bad_sac_settings_are_one_error_line_and_write_nothing(tmp_path, capsys)
     with pytest.raises(GPDPError, match="unknown reset seeds"):
         train_sac(SACConfig(reset_seeds="other"), tmp_path / "run2", progress=False)
     assert not (tmp_path / "run2").exists()
+
+
+def test_resume_from_the_action_log_alone(tmp_path):
+    """Without replay.npz a resume replays actions.npz into the same buffer: the committable checkpoint."""
+    cfg = SACConfig(total_steps=900, warmup_steps=200, hidden=(32, 32), batch_size=32, eval_every=400,
+                    eval_episodes=1, checkpoint_every=300)
+    train_sac(cfg, tmp_path / "a", progress=False)
+    train_sac(cfg, tmp_path / "b", progress=False, stop_after=700)
+    meta = json.loads((tmp_path / "b" / "loop.json").read_text())
+    with np.load(tmp_path / "b" / "actions.npz") as z:
+        assert z["actions"].shape == (meta["step"], 6) and z["actions"].dtype == np.float32
+    import shutil
+
+    shutil.copytree(tmp_path / "b", tmp_path / "c")
+    (tmp_path / "b" / "replay.npz").unlink()
+    rest = train_sac(cfg, tmp_path / "b", progress=False, resume=True)
+    assert rest["done"] and rest["steps_this_call"] == 900 - meta["step"]
+    ha = [ln for ln in describe_checkpoint(tmp_path / "a").splitlines() if ln.startswith("params-hash:")]
+    hb = [ln for ln in describe_checkpoint(tmp_path / "b").splitlines() if ln.startswith("params-hash:")]
+    assert ha == hb and len(ha) == 1
+    # a log that does not replay into the checkpointed buffer is refused, before anything is trained
+    c = tmp_path / "c"
+    (c / "replay.npz").unlink()
+    with np.load(c / "actions.npz") as z:
+        bad = z["actions"].copy()
+    bad[-1] = -bad[-1]
+    np.savez_compressed(c / "actions.npz", actions=bad)
+    before = (c / "state.msgpack").read_bytes()
+    with pytest.raises(CheckpointError, match="differs from the one checkpointed"):
+        train_sac(cfg, c, progress=False, resume=True)
+    assert (c / "state.msgpack").read_bytes() == before
+    (c / "actions.npz").unlink()
+    with pytest.raises(CheckpointError, match="neither replay.npz nor actions.npz"):
+        train_sac(cfg, c, progress=False, resume=True)

@@ -19,6 +19,7 @@ replay sampling; the action of step t uses the actor from two updates before (se
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import signal
 import time
@@ -361,6 +362,15 @@ class ReplayBuffer:
         arrays["position"] = np.asarray(self.position)
         atomic_write(path, lambda f: np.savez(f, **arrays))
 
+    def digest(self) -> str:
+        """sha256 of the stored transitions and the write position (what a resumed run must find again)."""
+        h = hashlib.sha256()
+        n = self.size
+        for k in ("observations", "actions", "rewards", "next_observations", "terminations"):
+            h.update(np.ascontiguousarray(getattr(self, k)[:n]).tobytes())
+        h.update(np.int64(self.position).tobytes())
+        return h.hexdigest()
+
     def load(self, path: Path) -> None:
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -407,6 +417,50 @@ def _episode_seed(seed: int, episode: int, reset_seeds: str = "protocol") -> int
     return int(np.random.SeedSequence([seed, 1, episode]).generate_state(1)[0])
 
 
+def replay_action_log(config: SACConfig, actions: np.ndarray, buffer: ReplayBuffer, low: np.ndarray,
+                      high: np.ndarray, progress: bool | None = None) -> int:
+    """Rebuild the replay buffer of a run from the actions it took, in order; returns the episodes completed.
+
+    The environment is deterministic given the reset seed and the actions, so stepping the run's episodes again
+    (reset with `_episode_seed`, then the logged actions) writes exactly the transitions the run stored. This is
+    what makes a SAC checkpoint small enough to commit: the action log (steps x action_dim float32) instead of
+    the buffer (about 40 floats per step). `train_sac` checks the rebuilt buffer against the digest in
+    loop.json, so a different MuJoCo build that steps differently is an error, not a silently other run.
+    """
+    from tqdm.auto import tqdm
+
+    env = make_env(config.env_id, seed=config.seed)
+    episode = 0
+    obs, _ = env.reset(seed=_episode_seed(config.seed, episode, config.reset_seeds))
+    try:
+        for a in tqdm(actions, desc="rebuilding replay buffer", unit="step", leave=False,
+                      disable=(None if progress is None else not progress)):
+            next_obs, reward, terminated, truncated, _ = env.step(to_env(a, low, high))
+            buffer.add(obs, a, reward, next_obs, terminated)
+            if terminated or truncated:
+                episode += 1
+                obs, _ = env.reset(seed=_episode_seed(config.seed, episode, config.reset_seeds))
+            else:
+                obs = next_obs
+    finally:
+        env.close()
+    return episode
+
+
+def _read_action_log(path: Path, steps: int, action_dim: int) -> np.ndarray:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            actions = z["actions"]
+    except FileNotFoundError:
+        raise CheckpointError(f"action log not found: {path}") from None
+    except (ValueError, OSError, KeyError) as exc:
+        raise CheckpointError(f"cannot read action log {path}: {type(exc).__name__}") from None
+    if actions.shape != (steps, action_dim) or actions.dtype != np.float32:
+        raise CheckpointError(f"action log {path} holds {actions.shape} {actions.dtype}, but the checkpoint is at "
+                              f"step {steps} with {action_dim} action dimensions (float32)")
+    return actions
+
+
 def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: bool = False,
               progress: bool | None = None, stop_after: int | None = None, profile: str | None = None) -> dict:
     """Train SAC online; checkpoints into `out` and resumes exactly from the last checkpoint.
@@ -416,8 +470,10 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     states (the protocol's rule, seeds 10000 + step + ...) and one episode from the single start state that
     `reset_seeds="authors"` trains on (seed + 2203), the authors' test condition.
     `profile` (a name) is only recorded in history.json. Returns a summary dict. Writes: config.json,
-    progress.csv, state.msgpack + replay.npz + loop.json
-    (the resumable checkpoint) and policy.msgpack/policy.json (the actor alone, for evaluation).
+    progress.csv, state.msgpack + loop.json + actions.npz + replay.npz (the resumable checkpoint) and
+    policy.msgpack/policy.json (the actor alone, for evaluation). replay.npz (about 40 floats per step) is the
+    fast path of a resume; without it the buffer is rebuilt from actions.npz (`replay_action_log`), so
+    state.msgpack + loop.json + actions.npz alone (a few MB) carry a run to another checkout.
     """
     from tqdm.auto import tqdm
 
@@ -448,6 +504,9 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     warm_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 3]))
     explore_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 4]))
     loop = _Loop()
+    # every action taken, in order: replaying it rebuilds the buffer (replay_action_log)
+    action_log = np.zeros((config.total_steps, action_dim), np.float32)
+    log_complete = True
 
     config_dict = asdict(config)
     if resume and ckpt_file.exists():
@@ -465,7 +524,27 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
         del template
         if params_hash(serialization.to_state_dict(state)) != meta["state_hash"]:
             raise CheckpointError(f"{out}/state.msgpack does not match its loop.json (corrupt checkpoint?)")
-        buffer.load(out / "replay.npz")
+        steps = int(meta["step"])
+        if steps > len(action_log):  # resumed with a smaller total_steps: nothing more is trained
+            action_log = np.zeros((steps, action_dim), np.float32)
+        log_file = out / "actions.npz"
+        if (out / "replay.npz").exists():
+            buffer.load(out / "replay.npz")
+            where = "replay.npz"
+        elif log_file.exists():
+            replay_action_log(config, _read_action_log(log_file, steps, action_dim), buffer, low, high, progress)
+            where = "the replay of actions.npz"
+        else:
+            raise CheckpointError(f"cannot resume {out}: neither replay.npz nor actions.npz is there")
+        if "buffer_digest" in meta and buffer.digest() != meta["buffer_digest"]:
+            raise CheckpointError(f"the replay buffer from {where} in {out} differs from the one checkpointed "
+                                  "(corrupt file, or a MuJoCo build that steps differently)")
+        if log_file.exists():
+            action_log[:steps] = _read_action_log(log_file, steps, action_dim)
+        elif buffer.size == steps and buffer.position == steps % buffer.capacity:
+            action_log[:steps] = buffer.actions[:steps]  # checkpointed before the log existed, buffer not wrapped
+        else:
+            log_complete = False
         rng.bit_generator.state = meta["rng_state"]
         warm_rng.bit_generator.state = meta["warm_rng_state"]
         if "explore_rng_state" not in meta:
@@ -485,7 +564,11 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
         sd = serialization.to_state_dict(state)
         atomic_write_bytes(out / "state.msgpack", tree_to_bytes(sd))
         buffer.save(out / "replay.npz")
+        if log_complete:
+            log = action_log[:loop.step]
+            atomic_write(out / "actions.npz", lambda f: np.savez_compressed(f, actions=log))
         atomic_write_json(ckpt_file, {"step": loop.step, "episode": loop.episode, "state_hash": params_hash(sd),
+                                      "buffer_digest": buffer.digest(),
                                       "rng_state": rng.bit_generator.state,
                                       "warm_rng_state": warm_rng.bit_generator.state,
                                       "explore_rng_state": explore_rng.bit_generator.state})
@@ -534,6 +617,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
                 a = host_actor(host_params, obs[None].astype(np.float32), noise)[0].astype(np.float32)
             next_obs, reward, terminated, truncated, _ = env.step(to_env(a, low, high))
             buffer.add(obs, a, reward, next_obs, terminated)
+            action_log[loop.step] = a
             loop.episode_return += float(reward)
             loop.episode_length += 1
             loop.step += 1
