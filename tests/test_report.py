@@ -93,6 +93,29 @@ def test_reproduce_end_to_end_tiny(tiny_sac_dir, tmp_path):
     assert seeds == {2203}
     assert "episode seeds `authors`" in (one / "table.md").read_text()
     assert json.loads((out / "results.json").read_text())["episode_seeds"] == "protocol"
+    # the cross-task table reads the report: its P(GPDP > X) and recovery counts are the report's own
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import tasks_table
+
+    tasks = tmp_path / "tasks"
+    assert tasks_table.main(["--out", str(tasks), "--task", f"Walker2d-v5={out / 'results.json'}",
+                             "--task", f"Hopper-v5={tmp_path / 'missing.json'}"]) == 0
+    md = (tasks / "table.md").read_text()
+    assert "Not run yet" in md and "Hopper-v5" in md.split("Not run yet")[1].splitlines()[0]
+    summary = json.loads((tasks / "tasks.json").read_text())["tasks"]
+    assert summary["Hopper-v5"] is None
+    agg = json.loads((out / "results.json").read_text())["aggregate"]
+    assert summary["Walker2d-v5"]["poi"]["D-QL"]["shifted"] == probability_of_improvement(
+        agg["GPDP"]["shifted"]["run_averages"], agg["D-QL"]["shifted"]["run_averages"])
+    gpdp_row = next(ln for ln in (out / "table.md").read_text().splitlines() if ln.startswith("| GPDP | ")
+                    and ln.count("|") == 7)
+    r = summary["Walker2d-v5"]["algorithms"]["GPDP"]["recovery"]
+    assert gpdp_row.endswith(f"| {r['recovered']}/{r['episodes']} |")
+    assert (tasks / "fig_tasks.png").stat().st_size > 1000
+    assert tasks_table.main(["--out", str(tasks), "--task", "Walker2d-v5"]) == 2
 
 
 def test_curves_table_and_figure(tmp_path):

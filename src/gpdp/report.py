@@ -274,7 +274,9 @@ def recovery_markdown(records: dict[str, list[dict]], shift: ActuatorFailureConf
         during = np.array([np.sum(e["rewards"][a:b]) for e in eps])
         post = np.array([np.sum(e["rewards"][b:]) for e in eps])
         rate = pre / a
-        again = int(np.sum(post / max(1, len(eps[0]["rewards"]) - b) >= 0.5 * rate))
+        after_steps = np.array([max(1, len(e["rewards"]) - b) for e in eps])  # each episode's own length
+        again = int(np.sum((post / after_steps >= 0.5 * rate) & (after_steps > 0)
+                           & np.array([len(e["rewards"]) > b for e in eps])))
         lines.append(f"| {algo} | {pre.mean():.0f} | {during.mean():.0f} | {post.mean():.0f} | {post.max():.0f} | "
                      f"{again}/{len(eps)} |")
     return "\n".join(lines)
