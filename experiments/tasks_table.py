@@ -65,7 +65,8 @@ def task_summary(env_id: str, res: dict) -> dict:
     if "GPDP" in agg:
         for x in BASELINES:
             if x in agg:
-                out["poi"][x] = {c: probability_of_improvement(agg["GPDP"][c]["run_averages"], agg[x][c]["run_averages"])
+                out["poi"][x] = {c: probability_of_improvement(agg["GPDP"][c]["run_averages"],
+                                                               agg[x][c]["run_averages"])
                                  for c in ("normal", "shifted")}
     return out
 
