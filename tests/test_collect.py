@@ -59,6 +59,9 @@ def test_medium_switches_to_uniform_random_and_expert_is_the_policy(small):
                                  for _ in range(len(ep) - switch)])
             np.testing.assert_array_equal(ep.actions[switch:], expected)
             assert not np.allclose(ep.actions[switch:], det[switch:], atol=1e-3)
+    m = ds.summary()["medium_switch"]
+    assert m["episodes"] == len(med_eps) and m["first"] == min(switches) and m["last"] == max(switches)
+    assert m["ended_before_switch"] == sum(len(ep) <= sw for ep, sw in zip(med_eps, switches, strict=True))
     exp_eps = [ep for ep in ds.episodes() if ds.sources[ep.start] == EXPERT]
     key = expert_key(seed)
     for e, ep in enumerate(exp_eps[:3]):
@@ -76,6 +79,7 @@ def test_cli_collect_and_info(tiny_sac_dir, tmp_path, capsys):
     assert main(["dataset", "info", str(out)]) == 0
     text = capsys.readouterr().out
     assert f"hash: {ds.content_hash()}" in text and "source medium: 400 transitions" in text
+    assert "medium episodes ended before their switch" in text
     assert main(["collect", "dataset", "--policy", str(tiny_sac_dir), "--size", "800", "--out", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err
 

@@ -436,6 +436,14 @@ class OfflineDataset:
                 per[label] = {"transitions": int((self.sources == s).sum()), "episodes": int(sel.sum()),
                               "returns": _stats(rets[sel]), "lengths": _stats(lengths[sel])}
             out["per_source"] = per
+            switches = self.metadata.get("medium_switch_steps")
+            if isinstance(names, list) and "medium" in names and switches:
+                med = lengths[ep_src == names.index("medium")]
+                if len(med) == len(switches):  # the medium-expert recipe (gpdp.collect)
+                    sw = np.asarray(switches)
+                    # an episode of length L took a random action iff L > its switch step
+                    out["medium_switch"] = {"episodes": int(len(sw)), "first": int(sw.min()), "last": int(sw.max()),
+                                            "ended_before_switch": int(np.sum(med <= sw))}
         return out
 
 
@@ -491,6 +499,10 @@ def format_summary(s: dict[str, Any]) -> str:
     for name, p in (s.get("per_source") or {}).items():
         lines.append(f"source {name}: {p['transitions']} transitions, {p['episodes']} episodes, "
                      f"returns {fmt(p['returns'])}")
+    if "medium_switch" in s:
+        m = s["medium_switch"]
+        lines.append(f"medium switch steps: {m['first']}..{m['last']}; {m['ended_before_switch']} of {m['episodes']} "
+                     "medium episodes ended before their switch (no random action)")
     if "reset_seeds" in s:
         rule = s["reset_seeds"]
         lines.append(f"reset seeds: {rule} (" + ("every episode reset with seed + 2203: one start state)"
