@@ -216,3 +216,30 @@ def test_resume_from_the_action_log_alone(tmp_path):
     (c / "actions.npz").unlink()
     with pytest.raises(CheckpointError, match="neither replay.npz nor actions.npz"):
         train_sac(cfg, c, progress=False, resume=True)
+
+
+def test_sigterm_finishes_the_episode_checkpoints_and_resumes_exactly(tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    cfg = SACConfig(total_steps=2500, warmup_steps=200, hidden=(32, 32), batch_size=32, eval_every=300,
+                    eval_episodes=1, checkpoint_every=100_000)  # no periodic checkpoint before the end
+    train_sac(cfg, tmp_path / "a", progress=False)
+    progress = tmp_path / "b" / "progress.csv"
+
+    def stop_after_first_evaluation():
+        while not (progress.exists() and len(progress.read_text().splitlines()) >= 2):
+            time.sleep(0.02)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=stop_after_first_evaluation, daemon=True).start()
+    part = train_sac(cfg, tmp_path / "b", progress=False)
+    assert part["interrupted"] and not part["done"] and 300 <= part["step"] < 2500
+    assert json.loads((tmp_path / "b" / "loop.json").read_text())["step"] == part["step"]  # nothing lost
+    rest = train_sac(cfg, tmp_path / "b", progress=False, resume=True)
+    assert rest["done"] and rest["steps_this_call"] == 2500 - part["step"]
+    ha = [ln for ln in describe_checkpoint(tmp_path / "a").splitlines() if ln.startswith("params-hash:")]
+    hb = [ln for ln in describe_checkpoint(tmp_path / "b").splitlines() if ln.startswith("params-hash:")]
+    assert ha == hb and len(ha) == 1

@@ -465,7 +465,9 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
               progress: bool | None = None, stop_after: int | None = None, profile: str | None = None) -> dict:
     """Train SAC online; checkpoints into `out` and resumes exactly from the last checkpoint.
 
-    `stop_after` stops the process after that many steps of this call (for tests of resume).
+    `stop_after` stops the process after that many steps of this call (for tests of resume). SIGTERM stops it
+    at the end of the episode in progress, after a checkpoint (at most one episode later: seconds); Ctrl-C
+    stops at once, from the last periodic checkpoint.
     Each periodic evaluation runs the deterministic policy twice: `eval_episodes` episodes from their own start
     states (the protocol's rule, seeds 10000 + step + ...) and one episode from the single start state that
     `reset_seeds="authors"` trains on (seed + 2203), the authors' test condition.
@@ -664,7 +666,13 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
             bar.update(1)
             if loop.step == config.warmup_steps + 1000:  # throughput clock starts after warm-up + compilation
                 t_speed, step_speed = time.perf_counter(), loop.step
-            if interrupted["flag"] or (stop_after is not None and steps_this_call >= stop_after):
+            if interrupted["flag"] and episode_end:
+                # SIGTERM: the episode in progress is finished, then checkpointed (checkpoints are taken at
+                # episode ends, where a resume acts exactly as the uninterrupted run), so nothing is lost
+                if loop.step < config.total_steps:
+                    checkpoint()
+                break
+            if stop_after is not None and steps_this_call >= stop_after:
                 break
     except KeyboardInterrupt:
         interrupted["flag"] = True
