@@ -202,6 +202,13 @@ def test_resume_from_the_action_log_alone(tmp_path):
     ha = [ln for ln in describe_checkpoint(tmp_path / "a").splitlines() if ln.startswith("params-hash:")]
     hb = [ln for ln in describe_checkpoint(tmp_path / "b").splitlines() if ln.startswith("params-hash:")]
     assert ha == hb and len(ha) == 1
+    # a replay.npz from another checkpoint is replaced by the replay of this checkpoint's action log
+    stale = tmp_path / "stale"
+    shutil.copytree(tmp_path / "c", stale)
+    shutil.copy(tmp_path / "a" / "replay.npz", stale / "replay.npz")
+    assert train_sac(cfg, stale, progress=False, resume=True)["done"]
+    hs = [ln for ln in describe_checkpoint(stale).splitlines() if ln.startswith("params-hash:")]
+    assert hs == ha
     # a log that does not replay into the checkpointed buffer is refused, before anything is trained
     c = tmp_path / "c"
     (c / "replay.npz").unlink()

@@ -530,15 +530,21 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
         if steps > len(action_log):  # resumed with a smaller total_steps: nothing more is trained
             action_log = np.zeros((steps, action_dim), np.float32)
         log_file = out / "actions.npz"
+        digest = meta.get("buffer_digest")
+        where = None
         if (out / "replay.npz").exists():
             buffer.load(out / "replay.npz")
             where = "replay.npz"
-        elif log_file.exists():
+            if digest is not None and buffer.digest() != digest and log_file.exists():
+                # a replay.npz left from another checkpoint (e.g. an older local one under a newer committed
+                # checkpoint): the action log of this checkpoint rebuilds the right buffer
+                buffer, where = ReplayBuffer(config.buffer_size, obs_dim, action_dim), None
+        if where is None:
+            if not log_file.exists():
+                raise CheckpointError(f"cannot resume {out}: neither replay.npz nor actions.npz is there")
             replay_action_log(config, _read_action_log(log_file, steps, action_dim), buffer, low, high, progress)
             where = "the replay of actions.npz"
-        else:
-            raise CheckpointError(f"cannot resume {out}: neither replay.npz nor actions.npz is there")
-        if "buffer_digest" in meta and buffer.digest() != meta["buffer_digest"]:
+        if digest is not None and buffer.digest() != digest:
             raise CheckpointError(f"the replay buffer from {where} in {out} differs from the one checkpointed "
                                   "(corrupt file, or a MuJoCo build that steps differently)")
         if log_file.exists():
