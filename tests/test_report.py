@@ -165,12 +165,20 @@ def test_dql_selection_on_test_picks_the_best_normal_snapshot_per_seed(tmp_path,
 
     def fake_eval(f, algo, seed, make, *args):
         evaluated.append((f.name, seed))
+        make(0)  # loads the snapshot the training loop wrote
         return rec(seed, 4200.0, 1300.0)
 
+    from gpdp.agents import diffusion_ql
+    from gpdp.agents.base import snapshot_dir
+
+    (snapshot_dir(runs / "dql-seed0", 50_000)).mkdir(parents=True)
+    loaded = []
+    monkeypatch.setattr(diffusion_ql.DQLPolicy, "load", classmethod(lambda cls, d, **kw: loaded.append(d)))
     monkeypatch.setattr(rp, "evaluation_cached", fake_eval)
     chosen = rp.select_on_test(final, points, runs, "Walker2d-v5", 10, "protocol", tmp_path, False, print, {})
     assert [c["updates"] for c in chosen] == [50_000, 150_000]  # seed 0: the 50k snapshot; seed 1: its final agent
     assert evaluated == [("dql-selected-seed0-step-50000.json", 0)]  # only a snapshot needs its full evaluation
+    assert loaded == [runs / "dql-seed0" / "snapshots" / "step-0050000"] and loaded[0].is_dir()
     assert all(c["algorithm"] == "D-QL (selected on test)" for c in chosen)
     assert chosen[1]["conditions"]["shifted"]["average"] == 1600.0
 

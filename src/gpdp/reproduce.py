@@ -220,6 +220,7 @@ def select_on_test(final: list[dict], points: list[dict], runs: Path, env_id: st
     """Per D-QL training seed, the full record of the snapshot (or final agent) with the highest normal average
     on the test episodes: the authors' selection of their D-QL checkpoint (evaluated every 10 epochs on the
     same seeds, the best kept)."""
+    from gpdp.agents.base import snapshot_dir
     from gpdp.agents.diffusion_ql import DQLPolicy
     from gpdp.checkpoint import read_json
 
@@ -237,7 +238,7 @@ def select_on_test(final: list[dict], points: list[dict], runs: Path, env_id: st
         if snap is None:
             chosen = dict(rec)
         else:
-            d = run / "snapshots" / f"step-{snap}"
+            d = snapshot_dir(run, snap)
             chosen = evaluation_cached(evals / f"dql-selected-seed{seed}-step-{snap}.json", "D-QL", seed,
                                        lambda s, d=d: DQLPolicy.load(d, seed=s, **sampling), env_id, episodes,
                                        episode_seeds, progress, log,

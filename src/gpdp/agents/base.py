@@ -101,6 +101,11 @@ def agent_header(kind: str, config, dataset: OfflineDataset, trained_steps: int,
             "provenance": provenance(), "run_history": run_history}
 
 
+
+def snapshot_dir(out: str | Path, step: int) -> Path:
+    """Where a run in `out` keeps its snapshot after `step` updates (`snapshots/step-0050000/`)."""
+    return Path(out) / "snapshots" / f"step-{step:07d}"
+
 def snapshot_saver(kind: str, config, dataset: OfflineDataset, out: Path, seed: int, dataset_path: str | None,
                    acting_params):
     """on_snapshot callback for run_training: `out/snapshots/step-N/agent.*`, loadable like a finished agent
@@ -113,7 +118,6 @@ def snapshot_saver(kind: str, config, dataset: OfflineDataset, out: Path, seed: 
 
     def save(state, step: int) -> None:
         header = agent_header(kind, config, dataset, step, seed, dataset_path, dataset_hash=dataset_hash)
-        save_params(Path(out) / "snapshots" / f"step-{step:07d}", "agent", jax.device_get(acting_params(state)),
-                    header)
+        save_params(snapshot_dir(out, step), "agent", jax.device_get(acting_params(state)), header)
 
     return save
