@@ -1,0 +1,53 @@
+"""What the behaviour agent put into a medium-expert dataset: for each dataset, how many expert (SAC-S) episodes
+fall (terminate), the expert half's lowest and 5th-percentile returns, and the fraction of expert steps whose
+action is saturated (|a| > 0.99 in any component counts per component, in the normalised action space).
+
+    python experiments/dataset_traits.py results/walker2d-v5-hours/dataset.npz \
+        results/walker2d-v5-authors/dataset.npz results/walker2d-v5-authors-starts/dataset.npz
+
+Prints a markdown table. Reads the datasets only.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from gpdp.collect import EXPERT
+from gpdp.data import OfflineDataset
+
+
+def traits(path: str) -> dict:
+    ds = OfflineDataset.load(path)
+    src = ds.episode_sources()
+    if src is None:
+        raise SystemExit(f"dataset_traits: error: {path} has no source labels (not a gpdp medium-expert dataset)")
+    expert = src == EXPERT
+    terminated = ds.terminations[ds.episode_ends - 1].astype(bool)
+    returns = ds.episode_returns()
+    low = np.asarray(ds.metadata["action_low"], np.float32)
+    high = np.asarray(ds.metadata["action_high"], np.float32)
+    acts = ds.actions[ds.sources == EXPERT]
+    normalised = 2.0 * (acts - low) / (high - low) - 1.0
+    return {"episodes": int(expert.sum()), "terminated": int(terminated[expert].sum()),
+            "min": float(returns[expert].min()), "p5": float(np.percentile(returns[expert], 5)),
+            "saturated": float(np.mean(np.abs(normalised) > 0.99)), "hash": ds.content_hash()[:8]}
+
+
+def main(paths: list[str]) -> int:
+    if not paths:
+        print(__doc__)
+        return 2
+    print("| dataset | hash | expert episodes | of them terminated | lowest expert return | 5th percentile | "
+          "saturated expert action components |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for p in paths:
+        t = traits(p)
+        print(f"| {p} | {t['hash']} | {t['episodes']} | {t['terminated']} | {t['min']:.0f} | {t['p5']:.0f} | "
+              f"{100 * t['saturated']:.1f} % |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
