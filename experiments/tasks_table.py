@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from gpdp.checkpoint import atomic_write, atomic_write_json
-from gpdp.report import probability_of_improvement
+from gpdp.envs import ActuatorFailureConfig
+from gpdp.report import probability_of_improvement, recovery_split
 
 TASKS = {
     "Walker2d-v5": Path("results/walker2d-v5-hours/results.json"),
@@ -32,20 +33,10 @@ BASELINES = ("SAC-S", "SAC-D", "D-QL", "Diffusion (no guidance)")
 
 
 def recovery(records: list[dict]) -> dict:
-    """Shifted episodes: returns before / during / after the failure window, and how many episodes earn at least
-    half their pre-failure reward rate after it (as `gpdp.report.recovery_markdown`)."""
-    eps = [(e, r["conditions"]["shifted"]["shift"]) for r in records for e in r["conditions"]["shifted"]["episodes"]]
-    pre, during, post, again = [], [], [], 0
-    for e, shift in eps:
-        a, b = shift["first_step"], shift["first_step"] + shift["num_steps"]
-        rw = np.asarray(e["rewards"], np.float64)
-        pre.append(rw[:a].sum())
-        during.append(rw[a:b].sum())
-        post.append(rw[b:].sum())
-        if len(rw) > b and rw[b:].mean() >= 0.5 * rw[:a].sum() / a:
-            again += 1
-    return {"before": float(np.mean(pre)), "during": float(np.mean(during)), "after": float(np.mean(post)),
-            "recovered": again, "episodes": len(eps)}
+    """Shifted episodes split at the failure window of the records' own shift (`gpdp.report.recovery_split`)."""
+    shift = records[0]["conditions"]["shifted"]["shift"]
+    return recovery_split(records, ActuatorFailureConfig(first_step=shift["first_step"],
+                                                          num_steps=shift["num_steps"]))
 
 
 def task_summary(env_id: str, res: dict) -> dict:

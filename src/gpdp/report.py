@@ -261,6 +261,22 @@ def plot_curves(points: list[dict], path) -> None:
     plt.close(fig)
 
 
+def recovery_split(recs: list[dict], shift: ActuatorFailureConfig | None = None) -> dict[str, float | int]:
+    """One algorithm's shifted episodes (all training seeds): mean return before, during and after the failure
+    window, the best episode's return after it, and how many episodes earn at least half their pre-failure
+    reward rate afterwards (each over its own remaining steps)."""
+    shift = shift or ActuatorFailureConfig()
+    a, b = shift.first_step, shift.first_step + shift.num_steps
+    eps = [e for r in recs for e in r["conditions"]["shifted"]["episodes"]]
+    pre = np.array([np.sum(e["rewards"][:a]) for e in eps])
+    during = np.array([np.sum(e["rewards"][a:b]) for e in eps])
+    post = np.array([np.sum(e["rewards"][b:]) for e in eps])
+    lengths = np.array([len(e["rewards"]) for e in eps])
+    again = (lengths > b) & (post / np.maximum(1, lengths - b) >= 0.5 * pre / a)
+    return {"before": float(pre.mean()), "during": float(during.mean()), "after": float(post.mean()),
+            "after_best": float(post.max()), "recovered": int(again.sum()), "episodes": len(eps)}
+
+
 def recovery_markdown(records: dict[str, list[dict]], shift: ActuatorFailureConfig | None = None) -> str:
     """Shifted condition, per algorithm (mean over training seeds and episodes): the return before, during and
     after the failure window, and how many episodes earn at least half their pre-failure rate afterwards."""
@@ -269,14 +285,7 @@ def recovery_markdown(records: dict[str, list[dict]], shift: ActuatorFailureConf
     lines = [f"| algorithm | before (t < {a}) | during ({a} <= t < {b}) | after (t >= {b}) | after, best episode "
              "| episodes walking again |", "|---|---:|---:|---:|---:|---:|"]
     for algo, recs in records.items():
-        eps = [e for r in recs for e in r["conditions"]["shifted"]["episodes"]]
-        pre = np.array([np.sum(e["rewards"][:a]) for e in eps])
-        during = np.array([np.sum(e["rewards"][a:b]) for e in eps])
-        post = np.array([np.sum(e["rewards"][b:]) for e in eps])
-        rate = pre / a
-        after_steps = np.array([max(1, len(e["rewards"]) - b) for e in eps])  # each episode's own length
-        again = int(np.sum((post / after_steps >= 0.5 * rate) & (after_steps > 0)
-                           & np.array([len(e["rewards"]) > b for e in eps])))
-        lines.append(f"| {algo} | {pre.mean():.0f} | {during.mean():.0f} | {post.mean():.0f} | {post.max():.0f} | "
-                     f"{again}/{len(eps)} |")
+        r = recovery_split(recs, shift)
+        lines.append(f"| {algo} | {r['before']:.0f} | {r['during']:.0f} | {r['after']:.0f} | {r['after_best']:.0f} | "
+                     f"{r['recovered']}/{r['episodes']} |")
     return "\n".join(lines)

@@ -539,16 +539,17 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
                 # a replay.npz left from another checkpoint (e.g. an older local one under a newer committed
                 # checkpoint): the action log of this checkpoint rebuilds the right buffer
                 buffer, where = ReplayBuffer(config.buffer_size, obs_dim, action_dim), None
+        logged = _read_action_log(log_file, steps, action_dim) if log_file.exists() else None
         if where is None:
-            if not log_file.exists():
+            if logged is None:
                 raise CheckpointError(f"cannot resume {out}: neither replay.npz nor actions.npz is there")
-            replay_action_log(config, _read_action_log(log_file, steps, action_dim), buffer, low, high, progress)
+            replay_action_log(config, logged, buffer, low, high, progress)
             where = "the replay of actions.npz"
         if digest is not None and buffer.digest() != digest:
             raise CheckpointError(f"the replay buffer from {where} in {out} differs from the one checkpointed "
                                   "(corrupt file, or a MuJoCo build that steps differently)")
-        if log_file.exists():
-            action_log[:steps] = _read_action_log(log_file, steps, action_dim)
+        if logged is not None:
+            action_log[:steps] = logged
         elif buffer.size == steps and buffer.position == steps % buffer.capacity:
             action_log[:steps] = buffer.actions[:steps]  # checkpointed before the log existed, buffer not wrapped
         else:
