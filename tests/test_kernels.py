@@ -204,7 +204,10 @@ def test_bench_reports_both_precisions():
 @pytest.mark.skipif(not HAS_AMX, reason="needs a CPU with AMX-BF16")
 def test_splitting_products_over_threads_changes_no_bit():
     """The kernel shares each large product between two threads; with GPDP_AMX_THREADS=1 it uses one. Twenty
-    bfloat16 GPDP updates at the paper's sizes give bit-identical parameters either way."""
+    bfloat16 GPDP updates at the paper's sizes give bit-identical parameters either way, and in the environment
+    of a one-core `gpdp sweep --jobs` step (also single-threaded XLA matmuls)."""
+    from gpdp.sweep import job_env
+
     code = ("import hashlib, numpy as np, jax, jax.numpy as jnp\n"
             "from gpdp.agents.gpdp import GPDP, GPDPConfig\n"
             "from gpdp.bench import _random_data\n"
@@ -215,15 +218,18 @@ def test_splitting_products_over_threads_changes_no_bit():
             "print(hashlib.sha256(b''.join(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(state)))"
             ".hexdigest())\n")
     hashes = []
-    for threads in (None, "1"):
+    for threads in (None, "1", "job"):
         env = dict(os.environ)
         env.pop("GPDP_AMX_THREADS", None)
-        if threads:
+        if threads == "job":
+            env = job_env((0,))
+            assert env["GPDP_AMX_THREADS"] == "1" and "--xla_cpu_multi_thread_eigen=false" in env["XLA_FLAGS"]
+        elif threads:
             env["GPDP_AMX_THREADS"] = threads
         proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
         hashes.append(proc.stdout.strip().splitlines()[-1])
-    assert hashes[0] == hashes[1] and len(hashes[0]) == 64
+    assert hashes[0] == hashes[1] == hashes[2] and len(hashes[0]) == 64
 
 
 def test_auto_precision_is_bfloat16_only_where_accelerated():

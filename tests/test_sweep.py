@@ -1,10 +1,13 @@
 """`gpdp sweep`: the TOML file's validation, its expansion into stable run folders, a local sweep of 2 tasks x 2
 seeds that a second call skips entirely, and the same sweep on a local Ray cluster with one worker killed
-mid-run, which must end with the same parameters, run for run."""
+mid-run, which must end with the same parameters, run for run; the same with `--jobs 2` (steps in parallel
+processes) stopped by SIGTERM and resumed; a failed step among parallel ones."""
 
+import contextlib
 import json
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -236,3 +239,113 @@ def test_ray_sweep_survives_a_killed_worker_with_the_same_parameters(local_sweep
     assert res["tables"] == []
     assert len(res["records"]) == 8 and {r["name"] for r in res["records"]} == {
         r["name"] for r in local_sweep["first"]["records"]}
+
+
+# ---------------------------------------------------------------------------------------------------
+# --jobs: steps in parallel processes, one core each
+
+
+def test_jobs_and_step_are_checked_before_anything_runs(tmp_path, capsys):
+    f = write_sweep(tmp_path, tmp_path / "never")
+    cpus = len(os.sched_getaffinity(0))
+    for argv, said in ((["--jobs", str(cpus + 1)], f"is more than the {cpus} CPU(s) this process may use"),
+                       (["--jobs", "0"], "--jobs must be at least 1, got 0"),
+                       (["--jobs", "2", "--ray", "auto"], "with --ray, Ray decides how many run at once"),
+                       (["--step", "Walker2d-v5 flying"], "has no step 'Walker2d-v5 flying' (its steps: Walker2d-v5 "
+                                                         "behaviour, Hopper-v5 behaviour"),
+                       (["--step", "Hopper-v5 dataset"], "Hopper-v5 dataset needs Hopper-v5 behaviour, which has not "
+                                                         "finished")):
+        assert main(["sweep", str(f), *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("gpdp: error: ") and said in err[0], (argv, err)
+    assert not (tmp_path / "never").exists()
+
+
+def _wait_for_a_checkpointed_unfinished_run(out: Path, proc, timeout_s: float = 600) -> Path:
+    t0 = time.time()
+    while time.time() - t0 < timeout_s and proc.poll() is None:
+        for run in out.glob("*/runs/*"):
+            loop = run / "loop.json"
+            if loop.exists() and not (run / "agent.json").exists():
+                with contextlib.suppress(OSError, ValueError, KeyError):
+                    if 0 < json.loads(loop.read_text())["step"] < 1000:
+                        return run
+        time.sleep(0.05)
+    raise AssertionError(f"no run checkpointed before finishing (sweep exit status {proc.poll()})")
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="--jobs 2 needs two CPUs")
+def test_parallel_sweep_stopped_by_sigterm_resumes_to_the_same_parameters(local_sweep, tmp_path):
+    """`--jobs 2` runs two steps at once, one core each with single-threaded matmuls; SIGTERM stops both at a
+    checkpoint, and calling the sweep again ends with the parameters and datasets of the one-at-a-time sweep."""
+    out = tmp_path / "jobs"
+    f = write_sweep(tmp_path, out, TINY.replace("curves = false", "curves = false\ntables = false"))
+    proc = subprocess.Popen([sys.executable, "-m", "gpdp.cli", "sweep", str(f), "--jobs", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run = _wait_for_a_checkpointed_unfinished_run(out, proc)
+    pids = [json.loads(w.read_text())["pid"] for w in out.glob("*/runs/*/worker.json")]
+    pinned = [line.split()[-1] for pid in pids if Path(f"/proc/{pid}/status").exists()
+              for line in Path(f"/proc/{pid}/status").read_text().splitlines() if line.startswith("Cpus_allowed_list")]
+    assert pinned and all(c.isdigit() for c in pinned), pinned  # each running step on one core of its own
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 130, stderr
+    assert stderr.strip().splitlines()[-1] == "gpdp: interrupted"
+    assert "(CPU 0)" in stdout and "(CPU 1)" in stdout and "interrupted " in stdout
+    for pid in pids:  # no step is left running
+        assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text()
+    assert not (run / "agent.json").exists()
+    res = sweep_main(f, run_command, quiet=True, jobs=2)
+    assert json.loads((run / "history.json").read_text())["resumed"]
+    assert len(res["records"]) == 8 and res["tables"] == []
+    assert hashes(out) == hashes(local_sweep["out"])
+    for task in ("walker2d-v5", "hopper-v5"):
+        assert (OfflineDataset.load(out / task / "dataset.npz").content_hash()
+                == OfflineDataset.load(local_sweep["out"] / task / "dataset.npz").content_hash())
+    again = sweep_main(f, run_command, quiet=True, jobs=2)
+    assert all(r["skipped"] for r in again["records"])
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="--jobs 2 needs two CPUs")
+def test_parallel_sweep_reports_a_failed_step_and_runs_the_rest(tmp_path, capsys):
+    out = tmp_path / "failing"
+    text = f"""
+out = "{out}"
+tasks = ["Walker2d-v5"]
+
+[dataset]
+size = 2000
+num_envs = 2
+
+[[runs]]
+algorithms = ["gpdp"]
+seeds = [0, 1]
+steps = 40
+updates_per_dispatch = 20
+checkpoint_every = 20
+log_every = 20
+options = {{hidden = [16, 16], batch_size = 32, gp_points = 50, gp_max_iter = 5, num_action_samples = 2}}
+
+[[runs]]
+name = "broken"
+algorithms = ["gpdp"]
+seeds = [0]
+steps = 40
+updates_per_dispatch = 20
+checkpoint_every = 20
+log_every = 20
+options = {{hidden = [16, 16], batch_size = 32, gp_episodes = 100000}}
+
+[report]
+tables = false
+"""
+    f = tmp_path / "failing.toml"
+    f.write_text(text)
+    assert main(["sweep", str(f), "--jobs", "2"]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("gpdp: error: 1 of 4 sweep steps failed, the first: Walker2d-v5 "
+                                               "broken-seed0: --gp-episodes 100000 is more than the dataset's"), err
+    assert "failed Walker2d-v5 broken-seed0" in captured.out
+    assert all((out / "walker2d-v5" / "runs" / f"gpdp-seed{s}" / "agent.json").exists() for s in (0, 1))
+    assert not (out / "walker2d-v5" / "runs" / "broken-seed0" / "agent.json").exists()

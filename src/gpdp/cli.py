@@ -350,6 +350,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run every step as a Ray task: auto (the cluster of RAY_ADDRESS or of `ray start` on this "
                         "machine, else a new local one) or the head's ADDRESS (HOST:6379); outputs must be on a "
                         "filesystem every worker reaches (needs pip install 'gpdp[ray]')")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="run N steps at once on this machine, each in its own process pinned to its own share of "
+                        "the CPUs (single-threaded matmuls on a one-core share; the same parameters as one at a "
+                        "time); default 1: one after another in this process")
+    p.add_argument("--step", default=None, metavar="NAME",
+                   help="run only this step (a name from --dry-run) in this process and print its record as JSON; "
+                        "the steps it needs must have finished")
     p.add_argument("--dry-run", action="store_true", help="list the expanded steps and their commands; run nothing")
     p.add_argument("--quiet", action="store_true", help="only the final lines")
 
@@ -642,7 +649,8 @@ def cmd_info(args) -> int:
 def cmd_sweep(args) -> int:
     from gpdp.sweep import sweep_main
 
-    sweep_main(args.file, run_command, ray_address=args.ray, dry_run=args.dry_run, quiet=args.quiet)
+    sweep_main(args.file, run_command, ray_address=args.ray, dry_run=args.dry_run, quiet=args.quiet,
+               jobs=args.jobs, step=args.step)
     return 0
 
 

@@ -10,11 +10,12 @@ The file names a grid (docs/sweeps.md has every key). It expands into steps with
 
 Every step is skipped when its output is finished (a run: `agent.json` for the requested updates) and otherwise
 resumes from its own checkpoint, so calling `gpdp sweep FILE` again continues where it stopped. The steps run
-one after another here, or as Ray tasks with `--ray auto|ADDRESS` (Ray schedules them, retries a task whose
-worker died, and the retry resumes from the step's checkpoint; every worker must reach the output folders).
-Each step runs in the calling process (a Ray worker's), through the same entry points as the commands, so a
-sweep trains exactly what the commands would. At the end, `gpdp reproduce --evaluate-only` writes each task's
-table from its finished plain runs.
+one after another here; `--jobs N` runs N at once here, each in its own process on its own share of the CPUs
+(`gpdp sweep FILE --step NAME`, with single-threaded matmuls where a share is one core); or they run as Ray
+tasks with `--ray auto|ADDRESS` (Ray schedules them, retries a task whose worker died, and the retry resumes
+from the step's checkpoint; every worker must reach the output folders). Each step runs through the same entry
+points as the commands, so a sweep trains exactly what the commands would. At the end, `gpdp reproduce
+--evaluate-only` writes each task's table from its finished plain runs.
 """
 
 from __future__ import annotations
@@ -24,7 +25,11 @@ import dataclasses
 import io
 import json
 import os
+import signal
 import socket
+import subprocess
+import sys
+import tempfile
 import time
 import tomllib
 from collections.abc import Callable
@@ -677,6 +682,167 @@ def run_local(sweep: Sweep, runner: Runner, log=print) -> list[dict]:
     return records
 
 
+def job_slots(jobs: int) -> list[tuple[int, ...]]:
+    """This process's CPUs split into `jobs` disjoint, near-equal sets: one per step running at once."""
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+    if jobs < 1:
+        raise GPDPError(f"--jobs must be at least 1, got {jobs}")
+    if jobs > len(cpus):
+        raise GPDPError(f"--jobs {jobs} is more than the {len(cpus)} CPU(s) this process may use: each step running "
+                        "at once gets at least one core of its own")
+    return [tuple(cpus[i * len(cpus) // jobs:(i + 1) * len(cpus) // jobs]) for i in range(jobs)]
+
+
+def job_env(cores: tuple[int, ...]) -> dict[str, str]:
+    """The environment of a step's process on `cores`: on one core, single-threaded XLA matmuls and no second
+    thread in the bfloat16 kernel (both bit for bit the same; measured in docs/sweeps.md), unless the user set
+    them."""
+    from gpdp.xla import SINGLE_THREAD_MATMUL
+
+    env = dict(os.environ)
+    if len(cores) == 1:
+        env.setdefault("GPDP_AMX_THREADS", "1")
+        if "xla_cpu_multi_thread_eigen" not in env.get("XLA_FLAGS", ""):
+            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {SINGLE_THREAD_MATMUL}".strip()
+    return env
+
+
+@dataclass
+class _Job:
+    step: Step
+    slot: int
+    proc: subprocess.Popen
+    stdout: Any
+    stderr: Any
+
+
+def _start_job(sweep: Sweep, step: Step, slot: int, cores: tuple[int, ...]) -> _Job:
+    argv = [sys.executable, "-m", "gpdp.cli", "sweep", str(sweep.source), "--step", step.name]
+    out, err = tempfile.TemporaryFile(), tempfile.TemporaryFile()  # files, not pipes: a chatty step cannot block
+    proc = subprocess.Popen(argv, stdout=out, stderr=err, env=job_env(cores))
+    if hasattr(os, "sched_setaffinity"):  # pinned from here, not in a preexec_fn: that would fork a JAX process
+        with contextlib.suppress(ProcessLookupError):  # (the new one has started no thread yet; its threads inherit)
+            os.sched_setaffinity(proc.pid, cores)
+    return _Job(step, slot, proc, out, err)
+
+
+def _job_result(job: _Job) -> tuple[str, dict]:
+    """('done' | 'interrupted' | 'failed', record) of a job whose process has exited."""
+    rc = job.proc.returncode
+    job.stdout.seek(0)
+    job.stderr.seek(0)
+    lines = job.stdout.read().decode(errors="replace").strip().splitlines()
+    err = [line for line in job.stderr.read().decode(errors="replace").splitlines() if line.strip()]
+    job.stdout.close()
+    job.stderr.close()
+    if rc == 0 and lines:
+        with contextlib.suppress(ValueError):
+            return "done", json.loads(lines[-1])
+    if rc == 130 or rc == -signal.SIGTERM:
+        return "interrupted", {"name": job.step.name, "skipped": False, "interrupted": True}
+    said = next((line for line in reversed(err) if line.startswith("gpdp: error:")), None)
+    if said is not None:
+        error = said.removeprefix("gpdp: error:").strip()
+    else:
+        error = f"its process exited with status {rc}" + (f": {err[-1].strip()}" if err else "")
+    return "failed", {"name": job.step.name, "skipped": False, "error": error}
+
+
+def run_parallel(sweep: Sweep, jobs: int, log=print, poll_s: float = 0.2) -> list[dict]:
+    """Every unfinished step in its own process (`gpdp sweep FILE --step NAME`), `jobs` at a time, each pinned
+    to its own cores; a step starts when the steps it needs have finished. SIGTERM or Ctrl-C stops every
+    running step at its next checkpoint (they keep it; calling the sweep again resumes them)."""
+    slots = job_slots(jobs)
+    n = len(sweep.steps)
+    records: list[dict] = []
+    done: set[str] = set()
+    failed: dict[str, str] = {}
+    waiting: list[Step] = []
+    for step in sweep.steps:
+        if is_finished(step):
+            done.add(step.name)
+            records.append({"name": step.name, "skipped": True, "seconds": 0.0})
+            log(_progress_line(len(records), n, records[-1]))
+        else:
+            waiting.append(step)
+    running: dict[int, _Job] = {}
+    stopping = False
+    interrupted: list[str] = []
+
+    def stop(*_):
+        nonlocal stopping
+        stopping = True
+        for job in running.values():
+            with contextlib.suppress(ProcessLookupError):
+                job.proc.send_signal(signal.SIGTERM)
+
+    old_term = signal.signal(signal.SIGTERM, stop)
+    try:
+        while waiting or running:
+            for slot, job in list(running.items()):
+                if job.proc.poll() is None:
+                    continue
+                del running[slot]
+                state, record = _job_result(job)
+                if state == "interrupted":
+                    interrupted.append(job.step.name)
+                    log(f"interrupted {job.step.name}; its checkpoint is kept in {_show(job.step.out)}")
+                    continue
+                records.append(record)
+                if state == "done":
+                    done.add(job.step.name)
+                    log(_progress_line(len(records), n, record))
+                else:
+                    failed[job.step.name] = record["error"]
+                    log(f"[{len(records)}/{n}] failed {job.step.name}: {record['error']}")
+            for step in list(waiting):
+                blocked = [d for d in step.needs if d in failed]
+                if blocked:  # it cannot run: say so once, and the same for what needs it
+                    waiting.remove(step)
+                    failed[step.name] = f"not run: it needs {blocked[0]}, which failed"
+                    records.append({"name": step.name, "skipped": False, "error": failed[step.name]})
+                    log(f"[{len(records)}/{n}] {step.name}: {failed[step.name]}")
+                elif not stopping and all(d in done for d in step.needs):
+                    free = [i for i in range(len(slots)) if i not in running]
+                    if not free:
+                        break
+                    waiting.remove(step)
+                    running[free[0]] = _start_job(sweep, step, free[0], slots[free[0]])
+                    log(f"running {step.name} -> {_show(step.out)} (CPU {','.join(map(str, slots[free[0]]))})")
+            if stopping and not running:
+                break
+            time.sleep(poll_s)
+    except KeyboardInterrupt:  # Ctrl-C reached the steps too (one process group): let them checkpoint
+        stop()
+        for job in running.values():
+            job.proc.wait()
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+    if stopping or interrupted:
+        raise KeyboardInterrupt
+    errors = [r for r in records if r.get("error")]
+    if errors:
+        raise GPDPError(f"{len(errors)} of {n} sweep steps failed, the first: {errors[0]['name']}: "
+                        f"{errors[0]['error']} (the finished ones are kept: run the sweep again to retry)")
+    return records
+
+
+def run_step(sweep: Sweep, name: str, runner: Runner) -> dict:
+    """`gpdp sweep FILE --step NAME`: that one step, in this process, once the steps it needs have finished."""
+    steps = {s.name: s for s in sweep.steps}
+    if name not in steps:
+        raise GPDPError(f"{sweep.source.name} has no step {name!r} (its steps: {', '.join(steps)})")
+    step = steps[name]
+    missing = [d for d in step.needs if not is_finished(steps[d])]
+    if missing:
+        raise GPDPError(f"{name} needs {', '.join(missing)}, which has not finished: run that step first")
+    try:
+        return execute(step, runner)
+    except RunInterrupted:
+        raise KeyboardInterrupt from None
+
+
 def _ray_step(step: Step, runner: Runner, *needs) -> dict:
     """A Ray task: `needs` are the results of the steps it depends on (Ray starts it when they are ready); Ray
     sends `runner`, a module-level function, by reference, and the worker imports it."""
@@ -831,21 +997,36 @@ def describe(sweep: Sweep) -> str:
 
 
 def sweep_main(path: str | Path, runner: Runner, ray_address: str | None = None, dry_run: bool = False,
-               quiet: bool = False) -> dict:
-    """`gpdp sweep`: parse, run (here or on Ray), then write the tables; `runner`: `gpdp.cli.run_command`."""
+               quiet: bool = False, jobs: int = 1, step: str | None = None) -> dict:
+    """`gpdp sweep`: parse, run (here, `jobs` at once, or on Ray), then write the tables; `runner`:
+    `gpdp.cli.run_command`. With `step`, run only that step and print its record as one JSON line."""
     sweep = load_sweep(path)
     if dry_run:
         print(describe(sweep))
         return {"records": [], "tables": []}
+    if ray_address is not None and jobs != 1:
+        raise GPDPError("--jobs runs the steps on this machine; with --ray, Ray decides how many run at once")
+    if step is not None:
+        if ray_address is not None or jobs != 1:
+            raise GPDPError("--step runs one step in this process: it takes neither --jobs nor --ray")
+        record = run_step(sweep, step, runner)
+        print(json.dumps(record))
+        return {"records": [record], "tables": []}
     log = _quiet if quiet else print
     if ray_address is not None:
         try:
             import ray  # noqa: F401
         except ImportError:
             raise GPDPError("gpdp sweep --ray needs the optional extra: pip install 'gpdp[ray]'") from None
+    else:
+        job_slots(jobs)  # a bad --jobs is an error before anything runs
     check_inputs(sweep)
-    records = (run_ray(sweep, ray_address, runner, log) if ray_address is not None
-               else run_local(sweep, runner, log))
+    if ray_address is not None:
+        records = run_ray(sweep, ray_address, runner, log)
+    elif jobs > 1:
+        records = run_parallel(sweep, jobs, log)
+    else:
+        records = run_local(sweep, runner, log)
     trained = sum(not r["skipped"] for r in records)
     log(f"sweep: {trained} step(s) ran, {len(records) - trained} skipped (finished)")
     tables = write_tables(sweep, log) if sweep.report.tables else []
