@@ -27,11 +27,18 @@ def test_shipped_specs_name_the_package_folders(kind, folder):
     assert path.parent.name == "Walker2d-v5" and path.name == folder
 
 
-@pytest.mark.parametrize("kind", ["gpdp", "dql"])
-def test_shipped_record_matches_the_shipped_parameters_and_the_committed_run(kind):
-    """shipped.json must describe the files beside it: same parameter hash as the agent file, and the same
-    evaluation numbers as the committed record it names (a stale copy fails here)."""
-    d = shipped_agent_dir("Walker2d-v5", kind)
+def _shipped(kind: str) -> list[str]:
+    from gpdp.policies import shipped_env_ids
+
+    return [env for env in shipped_env_ids(kind) if "@" not in env]
+
+
+@pytest.mark.parametrize("kind,env_id", [(k, e) for k in ("gpdp", "dql") for e in _shipped(k)])
+def test_shipped_record_matches_the_shipped_parameters_and_the_committed_run(kind, env_id):
+    """shipped.json must describe the files beside it, for every task with a shipped agent: same parameter
+    hash as the agent file, and the same evaluation numbers as the committed record it names (a stale copy
+    fails here)."""
+    d = shipped_agent_dir(env_id, kind)
     rec = json.loads((d / "shipped.json").read_text())
     params, meta = load_params(d, "agent", kind=kind)
     assert rec["params_hash"] == params_hash(params) == meta["params_hash"]
@@ -57,6 +64,19 @@ def test_unknown_shipped_agent_is_one_clear_error(capsys):
     assert main(["evaluate", "--policy", "gpdp:Hopper-v5", "--env", "Hopper-v5", "--episodes", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("gpdp: error:") and "shipped: gpdp:Walker2d-v5" in err[0]
+
+
+@pytest.mark.parametrize("env_id", ["Ant-v5", "NoSuchTask-v0"])
+def test_reproduce_of_a_task_without_shipped_agents_is_one_error_naming_those_with(env_id, tmp_path, capsys):
+    """A task with no shipped agents (Ant-v5 runs end to end, but nothing is shipped for it) and an id that is
+    no task at all: one `gpdp: error:` line that names every task the shipped preset can evaluate."""
+    have = [e for e in _shipped("gpdp") if e in _shipped("dql") and e in _shipped("sac-d")]
+    assert "Walker2d-v5" in have
+    assert main(["reproduce", "--env", env_id, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"gpdp: error: no sac-d / gpdp / dql agent is shipped for {env_id}")
+    assert f"(the shipped preset exists for: {', '.join(have)})" in err[0]
+    assert not (tmp_path / "out").exists()
 
 
 def test_shipped_preset_rejects_training_options():
