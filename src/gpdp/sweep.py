@@ -784,8 +784,9 @@ def run_parallel(sweep: Sweep, jobs: int, log=print, poll_s: float = 0.2) -> lis
                     continue
                 del running[slot]
                 state, record = _job_result(job)
-                if state == "interrupted":
+                if state == "interrupted":  # by us, or by a signal to it alone: start nothing more either way
                     interrupted.append(job.step.name)
+                    stopping = True
                     log(f"interrupted {job.step.name}; its checkpoint is kept in {_show(job.step.out)}")
                     continue
                 records.append(record)
