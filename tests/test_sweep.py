@@ -261,15 +261,18 @@ def test_jobs_and_step_are_checked_before_anything_runs(tmp_path, capsys):
     assert not (tmp_path / "never").exists()
 
 
-def _wait_for_a_checkpointed_unfinished_run(out: Path, proc, timeout_s: float = 600) -> Path:
+def _wait_for_a_checkpointed_unfinished_run(out: Path, proc, not_pids=(), timeout_s: float = 600) -> tuple[Path, int]:
+    """A run that a live step process (not one of `not_pids`) is training and has checkpointed: (folder, pid)."""
     t0 = time.time()
     while time.time() - t0 < timeout_s and proc.poll() is None:
         for run in out.glob("*/runs/*"):
-            loop = run / "loop.json"
-            if loop.exists() and not (run / "agent.json").exists():
+            loop, worker = run / "loop.json", run / "worker.json"
+            if loop.exists() and worker.exists() and not (run / "agent.json").exists():
                 with contextlib.suppress(OSError, ValueError, KeyError):
-                    if 0 < json.loads(loop.read_text())["step"] < 1000:
-                        return run
+                    pid = json.loads(worker.read_text())["pid"]
+                    if (0 < json.loads(loop.read_text())["step"] < 1000 and pid not in not_pids
+                            and Path(f"/proc/{pid}").exists()):
+                        return run, pid
         time.sleep(0.05)
     raise AssertionError(f"no run checkpointed before finishing (sweep exit status {proc.poll()})")
 
@@ -280,9 +283,9 @@ def test_parallel_sweep_stopped_by_sigterm_resumes_to_the_same_parameters(local_
     checkpoint, and calling the sweep again ends with the parameters and datasets of the one-at-a-time sweep."""
     out = tmp_path / "jobs"
     f = write_sweep(tmp_path, out, TINY.replace("curves = false", "curves = false\ntables = false"))
-    proc = subprocess.Popen([sys.executable, "-m", "gpdp.cli", "sweep", str(f), "--jobs", "2"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    run = _wait_for_a_checkpointed_unfinished_run(out, proc)
+    argv = [sys.executable, "-m", "gpdp.cli", "sweep", str(f), "--jobs", "2"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run, _ = _wait_for_a_checkpointed_unfinished_run(out, proc)
     pids = [json.loads(w.read_text())["pid"] for w in out.glob("*/runs/*/worker.json")]
     pinned = [line.split()[-1] for pid in pids if Path(f"/proc/{pid}/status").exists()
               for line in Path(f"/proc/{pid}/status").read_text().splitlines() if line.startswith("Cpus_allowed_list")]
@@ -295,6 +298,13 @@ def test_parallel_sweep_stopped_by_sigterm_resumes_to_the_same_parameters(local_
     for pid in pids:  # no step is left running
         assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text()
     assert not (run / "agent.json").exists()
+    # a step stopped on its own (SIGTERM to its process, not to the sweep): the sweep starts nothing more and
+    # ends with the same status instead of waiting for it
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _, pid = _wait_for_a_checkpointed_unfinished_run(out, proc, not_pids=pids)
+    os.kill(pid, signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 130 and stderr.strip().splitlines()[-1] == "gpdp: interrupted", stderr
     res = sweep_main(f, run_command, quiet=True, jobs=2)
     assert json.loads((run / "history.json").read_text())["resumed"]
     assert len(res["records"]) == 8 and res["tables"] == []
