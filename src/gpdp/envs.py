@@ -45,8 +45,11 @@ class ActuatorFailureConfig:
         }
 
 
-# The actuators that fail by default in each supported MuJoCo task (Gymnasium v5 action orders): one limb, so
-# the walker must recover on it afterwards. Walker2d's is the protocol's; the others are ours.
+# The actuators that fail by default in each supported MuJoCo task (Gymnasium v5 action orders), for the
+# protocol's window (steps 301-399): one limb, chosen for the kind of shift it makes. Walker2d's is the
+# protocol's: it falls and can get up on the other leg. Hopper's only leg loses its knee and foot: it falls too
+# and must recover with all three joints afterwards. HalfCheetah cannot fall (no termination), so its front leg
+# makes a slow-down instead, the other kind of shift. Ant's is ours and untested by a campaign.
 DEFAULT_FAILED_JOINTS: dict[str, tuple[tuple[int, ...], str]] = {
     "Walker2d": ((3, 4, 5), "left thigh, leg and foot (docs/protocol.md)"),
     "Hopper": ((1, 2), "leg and foot"),
