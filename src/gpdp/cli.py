@@ -342,9 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
     # sweep --------------------------------------------------------------------------------------------
     p = sub.add_parser("sweep", help="run a campaign (tasks x algorithms x profiles x seeds) from a TOML file",
                        description="Expand a sweep file (docs/sweeps.md) into its behaviour agents, datasets and "
-                       "training runs, run the unfinished ones (here, one after another, or as Ray tasks with "
-                       "--ray), then write each task's table as `gpdp reproduce --evaluate-only` does. Finished "
-                       "steps are skipped and interrupted runs resume from their checkpoints.")
+                       "training runs, run the unfinished ones (here, one after another or --jobs N at once, or as Ray "
+                       "tasks with --ray), then write each task's table as `gpdp reproduce --evaluate-only` does. "
+                       "Finished steps are skipped and interrupted runs resume from their checkpoints.")
     p.add_argument("file", type=Path, help="the sweep file (.toml)")
     p.add_argument("--ray", default=None, metavar="auto|ADDRESS",
                    help="run every step as a Ray task: auto (the cluster of RAY_ADDRESS or of `ray start` on this "
