@@ -277,3 +277,50 @@ def test_each_supported_task_has_a_default_failure_and_others_say_what_to_pass(c
                  "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "no default actuator failure" in err and "--shift-joints" in err
+
+
+def test_a_second_trainer_of_a_run_folder_is_refused_while_the_first_runs(tmp_path, capsys):
+    """Two `--resume`s of one run folder at once would interleave their checkpoints: the second stops with one
+    error line and writes nothing, and the lock goes with the first process (however it ends)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from gpdp.agents.sac import SACConfig, train_sac
+    from gpdp.checkpoint import training_lock
+    from gpdp.cli import main
+
+    ds = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    data = ds.save(tmp_path / "d.npz")
+    out = tmp_path / "run"
+    argv = ["train", "gpdp", "--dataset", str(data), "--steps", "100000", "--updates-per-dispatch", "50",
+            "--checkpoint-every", "100", "--log-every", "100", "--hidden", "16,16,16", "--gp-points", "30",
+            "--num-action-samples", "3", "--gp-max-iter", "20", "--out", str(out), "--quiet"]
+    proc = subprocess.Popen([sys.executable, "-m", "gpdp.cli", *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"})
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not (out / "loop.json").exists():
+            time.sleep(0.05)
+        assert (out / "loop.json").exists()
+        before = {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name == "config.json"}
+        assert main([*argv, "--resume"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"gpdp: error: {out} is being trained by another process right now; wait for it to finish, "
+                       "or stop it (SIGTERM keeps its checkpoint) and resume"]
+        assert {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name == "config.json"} == before
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=120)
+    with training_lock(out):  # released with the process
+        pass
+    # the same for SAC, against a lock held in this process
+    cfg = SACConfig(total_steps=300, warmup_steps=100, hidden=(16, 16), batch_size=16, eval_every=300,
+                    eval_episodes=1, checkpoint_every=300)
+    sac = tmp_path / "sac"
+    sac.mkdir()
+    with training_lock(sac), pytest.raises(GPDPError, match="is being trained by another process right now"):
+        train_sac(cfg, sac, progress=False, resume=True)
+    assert list(sac.iterdir()) == []

@@ -7,6 +7,7 @@ never leaves a half-written output and never destroys the previous one.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import json
@@ -38,6 +39,29 @@ def check_output(path: str | os.PathLike, force: bool) -> Path:
     if not os.access(parent, os.W_OK):
         raise GPDPError(f"output folder {parent} is not writable")
     return path
+
+
+@contextlib.contextmanager
+def training_lock(out: str | os.PathLike):
+    """Hold an exclusive lock on the run folder `out` while training into it: a second trainer of the same
+    folder (a second `--resume`, two sweeps over one campaign) stops with a GPDPError instead of interleaving
+    its checkpoints with the first's. The lock is on the folder itself (flock), so it leaves no file behind and
+    the operating system releases it when the process ends, however it ends. No lock where there is no flock."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise GPDPError(f"{out} is being trained by another process right now; wait for it to finish, or stop "
+                            "it (SIGTERM keeps its checkpoint) and resume") from None
+        yield
+    finally:
+        os.close(fd)
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[Any], None], mode: str = "wb") -> Path:

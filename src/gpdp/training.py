@@ -34,6 +34,7 @@ from gpdp.checkpoint import (
     params_hash,
     read_json,
     record_run_start,
+    training_lock,
     tree_from_bytes,
     tree_to_bytes,
 )
@@ -159,95 +160,96 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
     if out.exists() and any(out.iterdir()) and not resume and not force:
         raise GPDPError(f"{out} already holds a run; pass --resume to continue it or --force to start over")
     out.mkdir(parents=True, exist_ok=True)
+    with training_lock(out):  # one trainer per run folder: a second one stops with an error
 
-    state = init_state
-    step = 0
-    if resume and loop_file.exists():
-        saved = read_json(out / "config.json", "run config")
-        # a field the saved run lacks was added to gpdp later, with a default that keeps the old behaviour
-        defaults = {f.name: f.default for f in fields(config)}
-        defaults = json.loads(json.dumps(defaults, default=str))
-        diff = {k: (saved.get(k), v) for k, v in config_dict.items()
-                if k not in ("total_steps", "steps", *resume_ignore) and saved.get(k, defaults.get(k)) != v}
-        if diff:
-            raise CheckpointError(f"cannot resume {out}: configuration differs (saved, requested): {diff}")
-        meta = read_json(loop_file, "loop state")
-        restored = tree_from_bytes((out / "state.msgpack").read_bytes(), out / "state.msgpack")
+        state = init_state
+        step = 0
+        if resume and loop_file.exists():
+            saved = read_json(out / "config.json", "run config")
+            # a field the saved run lacks was added to gpdp later, with a default that keeps the old behaviour
+            defaults = {f.name: f.default for f in fields(config)}
+            defaults = json.loads(json.dumps(defaults, default=str))
+            diff = {k: (saved.get(k), v) for k, v in config_dict.items()
+                    if k not in ("total_steps", "steps", *resume_ignore) and saved.get(k, defaults.get(k)) != v}
+            if diff:
+                raise CheckpointError(f"cannot resume {out}: configuration differs (saved, requested): {diff}")
+            meta = read_json(loop_file, "loop state")
+            restored = tree_from_bytes((out / "state.msgpack").read_bytes(), out / "state.msgpack")
+            try:
+                state = serialization.from_state_dict(state, jax.tree_util.tree_map(jnp.asarray, restored))
+            except (ValueError, KeyError) as exc:
+                raise CheckpointError(f"cannot restore {out}/state.msgpack into a {name} agent: {exc}") from None
+            if params_hash(serialization.to_state_dict(state)) != meta["state_hash"]:
+                raise CheckpointError(f"{out}/state.msgpack does not match its loop.json (corrupt checkpoint?)")
+            step = int(meta["step"])
+        else:
+            atomic_write_json(out / "config.json", config_dict)
+            with open(out / "progress.csv", "w", newline="") as f:
+                f.write("")
+        history = record_run_start(out, resumed=step > 0)
+
+        def checkpoint(state, step):
+            sd = serialization.to_state_dict(jax.device_get(state))
+            atomic_write_bytes(out / "state.msgpack", tree_to_bytes(sd))
+            atomic_write_json(loop_file, {"step": step, "state_hash": params_hash(sd)})
+
+        root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+        chunk = make_chunk_fn(update, batch_size, updates_per_dispatch)
+        interrupted = {"flag": False}
+
+        def _sigterm(signum, frame):
+            interrupted["flag"] = True
+
+        old = signal.signal(signal.SIGTERM, _sigterm)
+        progress_path = out / "progress.csv"
+        header_needed = progress_path.stat().st_size == 0 if progress_path.exists() else True
+        acc: dict[str, list] = {}
+        t0 = time.perf_counter()
+        t_mark, step_mark = t0, step
+        done_this_call = 0
+        bar = tqdm(total=total_steps, initial=step, desc=f"train {name}", unit="upd", smoothing=0.1,
+                   disable=(None if progress is None else not progress))
         try:
-            state = serialization.from_state_dict(state, jax.tree_util.tree_map(jnp.asarray, restored))
-        except (ValueError, KeyError) as exc:
-            raise CheckpointError(f"cannot restore {out}/state.msgpack into a {name} agent: {exc}") from None
-        if params_hash(serialization.to_state_dict(state)) != meta["state_hash"]:
-            raise CheckpointError(f"{out}/state.msgpack does not match its loop.json (corrupt checkpoint?)")
-        step = int(meta["step"])
-    else:
-        atomic_write_json(out / "config.json", config_dict)
-        with open(out / "progress.csv", "w", newline="") as f:
-            f.write("")
-    history = record_run_start(out, resumed=step > 0)
-
-    def checkpoint(state, step):
-        sd = serialization.to_state_dict(jax.device_get(state))
-        atomic_write_bytes(out / "state.msgpack", tree_to_bytes(sd))
-        atomic_write_json(loop_file, {"step": step, "state_hash": params_hash(sd)})
-
-    root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
-    chunk = make_chunk_fn(update, batch_size, updates_per_dispatch)
-    interrupted = {"flag": False}
-
-    def _sigterm(signum, frame):
-        interrupted["flag"] = True
-
-    old = signal.signal(signal.SIGTERM, _sigterm)
-    progress_path = out / "progress.csv"
-    header_needed = progress_path.stat().st_size == 0 if progress_path.exists() else True
-    acc: dict[str, list] = {}
-    t0 = time.perf_counter()
-    t_mark, step_mark = t0, step
-    done_this_call = 0
-    bar = tqdm(total=total_steps, initial=step, desc=f"train {name}", unit="upd", smoothing=0.1,
-               disable=(None if progress is None else not progress))
-    try:
-        while step < total_steps:
-            if interrupted["flag"] or (stop_after is not None and done_this_call >= stop_after):
-                break
-            new_state, metrics = chunk(state, data, root_key, jnp.uint32(step))
-            metrics = jax.device_get(metrics)
-            for k, v in metrics.items():
-                bad = ~np.isfinite(v)
-                if bad.any():
-                    first = step + int(np.argmax(bad)) + 1
-                    raise GPDPError(f"{name}: loss {k} became non-finite at update {first}; training stopped, "
-                                    f"the last good checkpoint is kept in {out}")
-                acc.setdefault(k, []).append(float(np.mean(v)))
-            state = new_state
-            step += updates_per_dispatch
-            done_this_call += updates_per_dispatch
-            bar.update(updates_per_dispatch)
-            if step % log_every == 0 or step >= total_steps:
-                now = time.perf_counter()
-                row = {"step": step, **{k: float(np.mean(v)) for k, v in acc.items()},
-                       "updates_per_s": round((step - step_mark) / max(now - t_mark, 1e-9), 1),
-                       "elapsed_s": round(now - t0, 1), "rss_mb": round(resident_memory_mb() or -1.0, 1)}
-                t_mark, step_mark = now, step
-                acc = {}
-                with open(progress_path, "a", newline="") as f:
-                    w = csv.DictWriter(f, fieldnames=list(row))
-                    if header_needed:
-                        w.writeheader()
-                        header_needed = False
-                    w.writerow(row)
-                bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k.endswith("loss")})
-            if snapshot_every and on_snapshot is not None and step % snapshot_every == 0:
-                on_snapshot(state, step)  # before the checkpoint: a resumed run never skips a snapshot
-            if step % checkpoint_every == 0 or step >= total_steps:
-                checkpoint(state, step)
-    except KeyboardInterrupt:
-        interrupted["flag"] = True
-    finally:
-        bar.close()
-        signal.signal(signal.SIGTERM, old)
-    if interrupted["flag"] and step < total_steps:
-        checkpoint(state, step)  # `state` is the result of the last finished dispatch: a clean point
-    return {"state": state, "step": step, "done": step >= total_steps, "interrupted": interrupted["flag"],
-            "elapsed_s": time.perf_counter() - t0, "steps_this_call": done_this_call, "history": history}
+            while step < total_steps:
+                if interrupted["flag"] or (stop_after is not None and done_this_call >= stop_after):
+                    break
+                new_state, metrics = chunk(state, data, root_key, jnp.uint32(step))
+                metrics = jax.device_get(metrics)
+                for k, v in metrics.items():
+                    bad = ~np.isfinite(v)
+                    if bad.any():
+                        first = step + int(np.argmax(bad)) + 1
+                        raise GPDPError(f"{name}: loss {k} became non-finite at update {first}; training stopped, "
+                                        f"the last good checkpoint is kept in {out}")
+                    acc.setdefault(k, []).append(float(np.mean(v)))
+                state = new_state
+                step += updates_per_dispatch
+                done_this_call += updates_per_dispatch
+                bar.update(updates_per_dispatch)
+                if step % log_every == 0 or step >= total_steps:
+                    now = time.perf_counter()
+                    row = {"step": step, **{k: float(np.mean(v)) for k, v in acc.items()},
+                           "updates_per_s": round((step - step_mark) / max(now - t_mark, 1e-9), 1),
+                           "elapsed_s": round(now - t0, 1), "rss_mb": round(resident_memory_mb() or -1.0, 1)}
+                    t_mark, step_mark = now, step
+                    acc = {}
+                    with open(progress_path, "a", newline="") as f:
+                        w = csv.DictWriter(f, fieldnames=list(row))
+                        if header_needed:
+                            w.writeheader()
+                            header_needed = False
+                        w.writerow(row)
+                    bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k.endswith("loss")})
+                if snapshot_every and on_snapshot is not None and step % snapshot_every == 0:
+                    on_snapshot(state, step)  # before the checkpoint: a resumed run never skips a snapshot
+                if step % checkpoint_every == 0 or step >= total_steps:
+                    checkpoint(state, step)
+        except KeyboardInterrupt:
+            interrupted["flag"] = True
+        finally:
+            bar.close()
+            signal.signal(signal.SIGTERM, old)
+        if interrupted["flag"] and step < total_steps:
+            checkpoint(state, step)  # `state` is the result of the last finished dispatch: a clean point
+        return {"state": state, "step": step, "done": step >= total_steps, "interrupted": interrupted["flag"],
+                "elapsed_s": time.perf_counter() - t0, "steps_this_call": done_this_call, "history": history}

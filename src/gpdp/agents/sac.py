@@ -44,6 +44,7 @@ from gpdp.checkpoint import (
     read_json,
     record_run_start,
     save_params,
+    training_lock,
     tree_from_bytes,
     tree_to_bytes,
 )
@@ -488,212 +489,214 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
         if not force:
             raise GPDPError(f"{out} already holds a run; pass --resume to continue it or --force to start over")
     out.mkdir(parents=True, exist_ok=True)
+    with training_lock(out):  # one trainer per run folder: a second one stops with an error
 
-    env = make_env(config.env_id, seed=config.seed)
-    obs_dim = int(np.prod(env.observation_space.shape))
-    action_dim = int(env.action_space.shape[0])
-    low = env.action_space.low.astype(np.float32)
-    high = env.action_space.high.astype(np.float32)
-    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
-        raise GPDPError(f"{config.env_id} has unbounded actions; SAC here needs a bounded action space")
+        env = make_env(config.env_id, seed=config.seed)
+        obs_dim = int(np.prod(env.observation_space.shape))
+        action_dim = int(env.action_space.shape[0])
+        low = env.action_space.low.astype(np.float32)
+        high = env.action_space.high.astype(np.float32)
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+            raise GPDPError(f"{config.env_id} has unbounded actions; SAC here needs a bounded action space")
 
-    agent = SAC(config, obs_dim, action_dim)
-    root = jax.random.PRNGKey(config.seed)
-    k_init, _, k_update = jax.random.split(root, 3)
-    state = agent.init(k_init)
-    buffer = ReplayBuffer(config.buffer_size, obs_dim, action_dim)
-    rng = np.random.default_rng(np.random.SeedSequence([config.seed, 2]))
-    warm_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 3]))
-    explore_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 4]))
-    loop = _Loop()
-    # every action taken, in order: replaying it rebuilds the buffer (replay_action_log)
-    action_log = np.zeros((config.total_steps, action_dim), np.float32)
-    log_complete = True
+        agent = SAC(config, obs_dim, action_dim)
+        root = jax.random.PRNGKey(config.seed)
+        k_init, _, k_update = jax.random.split(root, 3)
+        state = agent.init(k_init)
+        buffer = ReplayBuffer(config.buffer_size, obs_dim, action_dim)
+        rng = np.random.default_rng(np.random.SeedSequence([config.seed, 2]))
+        warm_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 3]))
+        explore_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 4]))
+        loop = _Loop()
+        # every action taken, in order: replaying it rebuilds the buffer (replay_action_log)
+        action_log = np.zeros((config.total_steps, action_dim), np.float32)
+        log_complete = True
 
-    config_dict = asdict(config)
-    if resume and ckpt_file.exists():
-        saved_cfg = read_json(out / "config.json", "run config")
-        # a run saved before a field existed was trained with that field's default
-        defaults = json.loads(json.dumps(asdict(SACConfig())))
-        diff = {k: (saved_cfg.get(k, defaults[k]), v) for k, v in json.loads(json.dumps(config_dict)).items()
-                if k != "total_steps" and saved_cfg.get(k, defaults[k]) != v}
-        if diff:
-            raise CheckpointError(f"cannot resume {out}: configuration differs ({diff}) (saved, requested)")
-        meta = read_json(ckpt_file, "loop state")
-        template = serialization.to_state_dict(state)
-        restored = tree_from_bytes((out / "state.msgpack").read_bytes(), out / "state.msgpack")
-        state = serialization.from_state_dict(state, jax.tree_util.tree_map(jnp.asarray, restored))
-        del template
-        if params_hash(serialization.to_state_dict(state)) != meta["state_hash"]:
-            raise CheckpointError(f"{out}/state.msgpack does not match its loop.json (corrupt checkpoint?)")
-        steps = int(meta["step"])
-        if steps > len(action_log):  # resumed with a smaller total_steps: nothing more is trained
-            action_log = np.zeros((steps, action_dim), np.float32)
-        log_file = out / "actions.npz"
-        digest = meta.get("buffer_digest")
-        where = None
-        if (out / "replay.npz").exists():
-            buffer.load(out / "replay.npz")
-            where = "replay.npz"
-            if digest is not None and buffer.digest() != digest and log_file.exists():
-                # a replay.npz left from another checkpoint (e.g. an older local one under a newer committed
-                # checkpoint): the action log of this checkpoint rebuilds the right buffer
-                buffer, where = ReplayBuffer(config.buffer_size, obs_dim, action_dim), None
-        logged = _read_action_log(log_file, steps, action_dim) if log_file.exists() else None
-        if where is None:
-            if logged is None:
-                raise CheckpointError(f"cannot resume {out}: neither replay.npz nor actions.npz is there")
-            replay_action_log(config, logged, buffer, low, high, progress)
-            where = "the replay of actions.npz"
-        if digest is not None and buffer.digest() != digest:
-            raise CheckpointError(f"the replay buffer from {where} in {out} differs from the one checkpointed "
-                                  "(corrupt file, or a MuJoCo build that steps differently)")
-        if logged is not None:
-            action_log[:steps] = logged
-        elif buffer.size == steps and buffer.position == steps % buffer.capacity:
-            action_log[:steps] = buffer.actions[:steps]  # checkpointed before the log existed, buffer not wrapped
+        config_dict = asdict(config)
+        if resume and ckpt_file.exists():
+            saved_cfg = read_json(out / "config.json", "run config")
+            # a run saved before a field existed was trained with that field's default
+            defaults = json.loads(json.dumps(asdict(SACConfig())))
+            diff = {k: (saved_cfg.get(k, defaults[k]), v) for k, v in json.loads(json.dumps(config_dict)).items()
+                    if k != "total_steps" and saved_cfg.get(k, defaults[k]) != v}
+            if diff:
+                raise CheckpointError(f"cannot resume {out}: configuration differs ({diff}) (saved, requested)")
+            meta = read_json(ckpt_file, "loop state")
+            template = serialization.to_state_dict(state)
+            restored = tree_from_bytes((out / "state.msgpack").read_bytes(), out / "state.msgpack")
+            state = serialization.from_state_dict(state, jax.tree_util.tree_map(jnp.asarray, restored))
+            del template
+            if params_hash(serialization.to_state_dict(state)) != meta["state_hash"]:
+                raise CheckpointError(f"{out}/state.msgpack does not match its loop.json (corrupt checkpoint?)")
+            steps = int(meta["step"])
+            if steps > len(action_log):  # resumed with a smaller total_steps: nothing more is trained
+                action_log = np.zeros((steps, action_dim), np.float32)
+            log_file = out / "actions.npz"
+            digest = meta.get("buffer_digest")
+            where = None
+            if (out / "replay.npz").exists():
+                buffer.load(out / "replay.npz")
+                where = "replay.npz"
+                if digest is not None and buffer.digest() != digest and log_file.exists():
+                    # a replay.npz left from another checkpoint (e.g. an older local one under a newer committed
+                    # checkpoint): the action log of this checkpoint rebuilds the right buffer
+                    buffer, where = ReplayBuffer(config.buffer_size, obs_dim, action_dim), None
+            logged = _read_action_log(log_file, steps, action_dim) if log_file.exists() else None
+            if where is None:
+                if logged is None:
+                    raise CheckpointError(f"cannot resume {out}: neither replay.npz nor actions.npz is there")
+                replay_action_log(config, logged, buffer, low, high, progress)
+                where = "the replay of actions.npz"
+            if digest is not None and buffer.digest() != digest:
+                raise CheckpointError(f"the replay buffer from {where} in {out} differs from the one checkpointed "
+                                      "(corrupt file, or a MuJoCo build that steps differently)")
+            if logged is not None:
+                action_log[:steps] = logged
+            elif buffer.size == steps and buffer.position == steps % buffer.capacity:
+                action_log[:steps] = buffer.actions[:steps]  # checkpointed before the log existed, buffer not wrapped
+            else:
+                log_complete = False
+            rng.bit_generator.state = meta["rng_state"]
+            warm_rng.bit_generator.state = meta["warm_rng_state"]
+            if "explore_rng_state" not in meta:
+                raise CheckpointError(f"{out} was checkpointed by an older gpdp (no exploration-noise state); "
+                                      "it cannot be resumed exactly: start over with --force")
+            explore_rng.bit_generator.state = meta["explore_rng_state"]
+            loop = _Loop(step=meta["step"], episode=meta["episode"])
         else:
-            log_complete = False
-        rng.bit_generator.state = meta["rng_state"]
-        warm_rng.bit_generator.state = meta["warm_rng_state"]
-        if "explore_rng_state" not in meta:
-            raise CheckpointError(f"{out} was checkpointed by an older gpdp (no exploration-noise state); "
-                                  "it cannot be resumed exactly: start over with --force")
-        explore_rng.bit_generator.state = meta["explore_rng_state"]
-        loop = _Loop(step=meta["step"], episode=meta["episode"])
-    else:
-        atomic_write_json(out / "config.json", {**config_dict, "obs_dim": obs_dim, "action_dim": action_dim})
-        atomic_write_bytes(out / "progress.csv", b"")
-    history = record_run_start(out, resumed=loop.step > 0,
-                               settings={"alpha": "auto" if config.alpha is None else config.alpha,
-                                         "reset_seeds": config.reset_seeds, "warmup_steps": config.warmup_steps,
-                                         "profile": profile})
+            atomic_write_json(out / "config.json", {**config_dict, "obs_dim": obs_dim, "action_dim": action_dim})
+            atomic_write_bytes(out / "progress.csv", b"")
+        history = record_run_start(out, resumed=loop.step > 0,
+                                   settings={"alpha": "auto" if config.alpha is None else config.alpha,
+                                             "reset_seeds": config.reset_seeds, "warmup_steps": config.warmup_steps,
+                                             "profile": profile})
 
-    def checkpoint():
-        sd = serialization.to_state_dict(state)
-        atomic_write_bytes(out / "state.msgpack", tree_to_bytes(sd))
-        buffer.save(out / "replay.npz")
-        if log_complete:
-            log = action_log[:loop.step]
-            atomic_write(out / "actions.npz", lambda f: np.savez_compressed(f, actions=log))
-        atomic_write_json(ckpt_file, {"step": loop.step, "episode": loop.episode, "state_hash": params_hash(sd),
-                                      "buffer_digest": buffer.digest(),
-                                      "rng_state": rng.bit_generator.state,
-                                      "warm_rng_state": warm_rng.bit_generator.state,
-                                      "explore_rng_state": explore_rng.bit_generator.state})
-        save_policy(out, state.actor, config, obs_dim, action_dim, low, high, loop.step, history)
+        def checkpoint():
+            sd = serialization.to_state_dict(state)
+            atomic_write_bytes(out / "state.msgpack", tree_to_bytes(sd))
+            buffer.save(out / "replay.npz")
+            if log_complete:
+                log = action_log[:loop.step]
+                atomic_write(out / "actions.npz", lambda f: np.savez_compressed(f, actions=log))
+            atomic_write_json(ckpt_file, {"step": loop.step, "episode": loop.episode, "state_hash": params_hash(sd),
+                                          "buffer_digest": buffer.digest(),
+                                          "rng_state": rng.bit_generator.state,
+                                          "warm_rng_state": warm_rng.bit_generator.state,
+                                          "explore_rng_state": explore_rng.bit_generator.state})
+            save_policy(out, state.actor, config, obs_dim, action_dim, low, high, loop.step, history)
 
-    fields = ["step", "episode", "eval_return_mean", "eval_return_std", "eval_return_max", "train_return_mean",
-              "critic_loss", "actor_loss", "alpha", "q_mean", "entropy", "steps_per_s", "elapsed_s",
-              "eval_start_state_return"]
-    progress_path = out / "progress.csv"
-    if progress_path.stat().st_size == 0:
-        with open(progress_path, "w", newline="") as f:
-            csv.writer(f).writerow(fields)
-    else:  # a run started before a column existed keeps its header
-        with open(progress_path, newline="") as f:
-            fields = next(csv.reader(f), fields)
+        fields = ["step", "episode", "eval_return_mean", "eval_return_std", "eval_return_max", "train_return_mean",
+                  "critic_loss", "actor_loss", "alpha", "q_mean", "entropy", "steps_per_s", "elapsed_s",
+                  "eval_start_state_return"]
+        progress_path = out / "progress.csv"
+        if progress_path.stat().st_size == 0:
+            with open(progress_path, "w", newline="") as f:
+                csv.writer(f).writerow(fields)
+        else:  # a run started before a column existed keeps its header
+            with open(progress_path, newline="") as f:
+                fields = next(csv.reader(f), fields)
 
-    interrupted = {"flag": False}
+        interrupted = {"flag": False}
 
-    def _sigterm(signum, frame):
-        interrupted["flag"] = True
+        def _sigterm(signum, frame):
+            interrupted["flag"] = True
 
-    old_term = signal.signal(signal.SIGTERM, _sigterm)
+        old_term = signal.signal(signal.SIGTERM, _sigterm)
 
-    obs, _ = env.reset(seed=_episode_seed(config.seed, loop.episode, config.reset_seeds))
-    act_params = state.actor
-    next_checkpoint = (loop.step // config.checkpoint_every + 1) * config.checkpoint_every
-    next_eval = (loop.step // config.eval_every + 1) * config.eval_every
-    recent_returns: list[float] = []
-    metrics: dict = {}
-    t0 = time.perf_counter()
-    t_mark, step_mark = t0, loop.step
-    steps_this_call = 0
-    t_speed, step_speed = None, None
-    bar = tqdm(total=config.total_steps, initial=loop.step, desc="sac", unit="step", smoothing=0.05,
-               disable=(None if progress is None else not progress))
-    try:
-        while loop.step < config.total_steps:
-            if loop.step < config.warmup_steps:
-                a = warm_rng.uniform(-1.0, 1.0, size=action_dim).astype(np.float32)
-            else:
-                # act on the host with the actor from before the update dispatched last step: getting it
-                # waits for the update before that one only, and the last one runs while this step's action,
-                # environment step and batch are computed
-                host_params = jax.tree_util.tree_map(np.asarray, act_params)
-                noise = explore_rng.standard_normal(action_dim).astype(np.float32)
-                a = host_actor(host_params, obs[None].astype(np.float32), noise)[0].astype(np.float32)
-            next_obs, reward, terminated, truncated, _ = env.step(to_env(a, low, high))
-            buffer.add(obs, a, reward, next_obs, terminated)
-            action_log[loop.step] = a
-            loop.episode_return += float(reward)
-            loop.episode_length += 1
-            loop.step += 1
-            steps_this_call += 1
-            act_params = state.actor
-            if loop.step > config.warmup_steps:
-                batch = buffer.sample(rng, config.batch_size)
-                state, metrics = agent.update_at(state, batch, k_update, np.uint32(loop.step))
-            episode_end = terminated or truncated
-            if episode_end:
-                recent_returns.append(loop.episode_return)
-                loop.episode += 1
-                loop.episode_return, loop.episode_length = 0.0, 0
-                obs, _ = env.reset(seed=_episode_seed(config.seed, loop.episode, config.reset_seeds))
-                # a new episode starts with the current actor, so a run resumed from a checkpoint (taken at
-                # episode ends) acts exactly as the uninterrupted run
+        obs, _ = env.reset(seed=_episode_seed(config.seed, loop.episode, config.reset_seeds))
+        act_params = state.actor
+        next_checkpoint = (loop.step // config.checkpoint_every + 1) * config.checkpoint_every
+        next_eval = (loop.step // config.eval_every + 1) * config.eval_every
+        recent_returns: list[float] = []
+        metrics: dict = {}
+        t0 = time.perf_counter()
+        t_mark, step_mark = t0, loop.step
+        steps_this_call = 0
+        t_speed, step_speed = None, None
+        bar = tqdm(total=config.total_steps, initial=loop.step, desc="sac", unit="step", smoothing=0.05,
+                   disable=(None if progress is None else not progress))
+        try:
+            while loop.step < config.total_steps:
+                if loop.step < config.warmup_steps:
+                    a = warm_rng.uniform(-1.0, 1.0, size=action_dim).astype(np.float32)
+                else:
+                    # act on the host with the actor from before the update dispatched last step: getting it
+                    # waits for the update before that one only, and the last one runs while this step's action,
+                    # environment step and batch are computed
+                    host_params = jax.tree_util.tree_map(np.asarray, act_params)
+                    noise = explore_rng.standard_normal(action_dim).astype(np.float32)
+                    a = host_actor(host_params, obs[None].astype(np.float32), noise)[0].astype(np.float32)
+                next_obs, reward, terminated, truncated, _ = env.step(to_env(a, low, high))
+                buffer.add(obs, a, reward, next_obs, terminated)
+                action_log[loop.step] = a
+                loop.episode_return += float(reward)
+                loop.episode_length += 1
+                loop.step += 1
+                steps_this_call += 1
                 act_params = state.actor
-            else:
-                obs = next_obs
-            if loop.step >= next_eval or loop.step == config.total_steps:
-                next_eval += config.eval_every
-                policy = SACPolicy(state.actor, obs_dim, action_dim, config.hidden, low, high, deterministic=True)
-                rec = evaluate(policy, config.env_id, "normal", config.eval_episodes, seed=10_000 + loop.step,
-                               progress=False)
-                one = (evaluate(policy, config.env_id, "normal", 1, seed=config.seed, progress=False,
-                                episode_seeds="authors") if "eval_start_state_return" in fields else None)
-                now = time.perf_counter()
-                sps = (loop.step - step_mark) / max(now - t_mark, 1e-9)
-                t_mark, step_mark = now, loop.step
-                m = {k: float(v) for k, v in metrics.items()}
-                row = [loop.step, loop.episode, rec["average"], rec["std"], rec["maximum"],
-                       float(np.mean(recent_returns)) if recent_returns else "",
-                       m.get("critic_loss", ""), m.get("actor_loss", ""), m.get("alpha", ""), m.get("q_mean", ""),
-                       m.get("entropy", ""), round(sps, 1), round(now - t0, 1)]
-                if one is not None:
-                    row.append(one["average"])
-                with open(progress_path, "a", newline="") as f:
-                    csv.writer(f).writerow(row)
-                recent_returns = []
-                bar.set_postfix(eval=f"{rec['average']:.0f}", sps=f"{sps:.0f}")
-            if episode_end and (loop.step >= next_checkpoint or loop.step == config.total_steps):
-                next_checkpoint = (loop.step // config.checkpoint_every + 1) * config.checkpoint_every
-                checkpoint()
-            bar.update(1)
-            if loop.step == config.warmup_steps + 1000:  # throughput clock starts after warm-up + compilation
-                t_speed, step_speed = time.perf_counter(), loop.step
-            if interrupted["flag"] and episode_end:
-                # SIGTERM: the episode in progress is finished, then checkpointed (checkpoints are taken at
-                # episode ends, where a resume acts exactly as the uninterrupted run), so nothing is lost
-                if loop.step < config.total_steps:
+                if loop.step > config.warmup_steps:
+                    batch = buffer.sample(rng, config.batch_size)
+                    state, metrics = agent.update_at(state, batch, k_update, np.uint32(loop.step))
+                episode_end = terminated or truncated
+                if episode_end:
+                    recent_returns.append(loop.episode_return)
+                    loop.episode += 1
+                    loop.episode_return, loop.episode_length = 0.0, 0
+                    obs, _ = env.reset(seed=_episode_seed(config.seed, loop.episode, config.reset_seeds))
+                    # a new episode starts with the current actor, so a run resumed from a checkpoint (taken at
+                    # episode ends) acts exactly as the uninterrupted run
+                    act_params = state.actor
+                else:
+                    obs = next_obs
+                if loop.step >= next_eval or loop.step == config.total_steps:
+                    next_eval += config.eval_every
+                    policy = SACPolicy(state.actor, obs_dim, action_dim, config.hidden, low, high, deterministic=True)
+                    rec = evaluate(policy, config.env_id, "normal", config.eval_episodes, seed=10_000 + loop.step,
+                                   progress=False)
+                    one = (evaluate(policy, config.env_id, "normal", 1, seed=config.seed, progress=False,
+                                    episode_seeds="authors") if "eval_start_state_return" in fields else None)
+                    now = time.perf_counter()
+                    sps = (loop.step - step_mark) / max(now - t_mark, 1e-9)
+                    t_mark, step_mark = now, loop.step
+                    m = {k: float(v) for k, v in metrics.items()}
+                    row = [loop.step, loop.episode, rec["average"], rec["std"], rec["maximum"],
+                           float(np.mean(recent_returns)) if recent_returns else "",
+                           m.get("critic_loss", ""), m.get("actor_loss", ""), m.get("alpha", ""), m.get("q_mean", ""),
+                           m.get("entropy", ""), round(sps, 1), round(now - t0, 1)]
+                    if one is not None:
+                        row.append(one["average"])
+                    with open(progress_path, "a", newline="") as f:
+                        csv.writer(f).writerow(row)
+                    recent_returns = []
+                    bar.set_postfix(eval=f"{rec['average']:.0f}", sps=f"{sps:.0f}")
+                if episode_end and (loop.step >= next_checkpoint or loop.step == config.total_steps):
+                    next_checkpoint = (loop.step // config.checkpoint_every + 1) * config.checkpoint_every
                     checkpoint()
-                break
-            if stop_after is not None and steps_this_call >= stop_after:
-                break
-    except KeyboardInterrupt:
-        interrupted["flag"] = True
-    finally:
-        bar.close()
-        signal.signal(signal.SIGTERM, old_term)
-        env.close()
-    if loop.step >= config.total_steps:
-        checkpoint()
-    done = loop.step >= config.total_steps
-    t_end = time.perf_counter()
-    speed = (loop.step - step_speed) / (t_end - t_speed) if step_speed is not None and loop.step > step_speed else None
-    return {"step": loop.step, "done": done, "interrupted": interrupted["flag"],
-            "elapsed_s": t_end - t0, "steps_this_call": steps_this_call, "steps_per_s_after_warmup": speed}
+                bar.update(1)
+                if loop.step == config.warmup_steps + 1000:  # throughput clock starts after warm-up + compilation
+                    t_speed, step_speed = time.perf_counter(), loop.step
+                if interrupted["flag"] and episode_end:
+                    # SIGTERM: the episode in progress is finished, then checkpointed (checkpoints are taken at
+                    # episode ends, where a resume acts exactly as the uninterrupted run), so nothing is lost
+                    if loop.step < config.total_steps:
+                        checkpoint()
+                    break
+                if stop_after is not None and steps_this_call >= stop_after:
+                    break
+        except KeyboardInterrupt:
+            interrupted["flag"] = True
+        finally:
+            bar.close()
+            signal.signal(signal.SIGTERM, old_term)
+            env.close()
+        if loop.step >= config.total_steps:
+            checkpoint()
+        done = loop.step >= config.total_steps
+        t_end = time.perf_counter()
+        speed = ((loop.step - step_speed) / (t_end - t_speed) if step_speed is not None and loop.step > step_speed
+                 else None)
+        return {"step": loop.step, "done": done, "interrupted": interrupted["flag"],
+                "elapsed_s": t_end - t0, "steps_this_call": steps_this_call, "steps_per_s_after_warmup": speed}
 
 
 def save_policy(directory: Path, actor_params, config: SACConfig, obs_dim: int, action_dim: int,
