@@ -46,7 +46,8 @@ def training_lock(out: str | os.PathLike):
     """Hold an exclusive lock on the run folder `out` while training into it: a second trainer of the same
     folder (a second `--resume`, two sweeps over one campaign) stops with a GPDPError instead of interleaving
     its checkpoints with the first's. The lock is on the folder itself (flock), so it leaves no file behind and
-    the operating system releases it when the process ends, however it ends. No lock where there is no flock."""
+    the operating system releases it when the process ends, however it ends. No lock where there is no flock
+    (not POSIX, or a filesystem that refuses it)."""
     try:
         import fcntl
     except ImportError:
@@ -56,9 +57,11 @@ def training_lock(out: str | os.PathLike):
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        except BlockingIOError:
             raise GPDPError(f"{out} is being trained by another process right now; wait for it to finish, or stop "
                             "it (SIGTERM keeps its checkpoint) and resume") from None
+        except OSError:  # a filesystem without flock (some network mounts): train unlocked, as before
+            pass
         yield
     finally:
         os.close(fd)
