@@ -682,6 +682,12 @@ def run_local(sweep: Sweep, runner: Runner, log=print) -> list[dict]:
     return records
 
 
+def _failed(failures: list[dict], n: int) -> GPDPError:
+    """The error a sweep ends with when some of its n steps failed (each record has 'name' and 'error')."""
+    return GPDPError(f"{len(failures)} of {n} sweep steps failed, the first: {failures[0]['name']}: "
+                     f"{failures[0]['error']} (the finished ones are kept: run the sweep again to retry)")
+
+
 def job_slots(jobs: int) -> list[tuple[int, ...]]:
     """This process's CPUs split into `jobs` disjoint, near-equal sets: one per step running at once."""
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
@@ -697,13 +703,12 @@ def job_env(cores: tuple[int, ...]) -> dict[str, str]:
     """The environment of a step's process on `cores`: on one core, single-threaded XLA matmuls and no second
     thread in the bfloat16 kernel (both bit for bit the same; measured in docs/sweeps.md), unless the user set
     them."""
-    from gpdp.xla import SINGLE_THREAD_MATMUL
+    from gpdp.xla import add_single_threaded_matmuls
 
     env = dict(os.environ)
     if len(cores) == 1:
         env.setdefault("GPDP_AMX_THREADS", "1")
-        if "xla_cpu_multi_thread_eigen" not in env.get("XLA_FLAGS", ""):
-            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {SINGLE_THREAD_MATMUL}".strip()
+        add_single_threaded_matmuls(env)
     return env
 
 
@@ -824,8 +829,7 @@ def run_parallel(sweep: Sweep, jobs: int, log=print, poll_s: float = 0.2) -> lis
         raise KeyboardInterrupt
     errors = [r for r in records if r.get("error")]
     if errors:
-        raise GPDPError(f"{len(errors)} of {n} sweep steps failed, the first: {errors[0]['name']}: "
-                        f"{errors[0]['error']} (the finished ones are kept: run the sweep again to retry)")
+        raise _failed(errors, n)
     return records
 
 
@@ -926,8 +930,7 @@ def _submit_and_wait(ray, sweep: Sweep, runner: Runner, log) -> list[dict]:
         records.append(record)
         log(_progress_line(len(records), n, record))
     if failures:
-        raise GPDPError(f"{len(failures)} of {n} sweep steps failed, the first: {failures[0]['name']}: "
-                        f"{failures[0]['error']} (the finished ones are kept: run the sweep again to retry)")
+        raise _failed(failures, n)
     return records
 
 

@@ -15,10 +15,15 @@ import sys
 SINGLE_THREAD_MATMUL = "--xla_cpu_multi_thread_eigen=false"
 
 
+def add_single_threaded_matmuls(env) -> bool:
+    """Add SINGLE_THREAD_MATMUL to env's XLA_FLAGS (a mapping of environment variables) unless it sets the flag."""
+    flags = env.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" in flags:
+        return False
+    env["XLA_FLAGS"] = f"{flags} {SINGLE_THREAD_MATMUL}".strip()
+    return True
+
+
 def prefer_single_threaded_matmuls() -> bool:
     """Add SINGLE_THREAD_MATMUL to XLA_FLAGS unless JAX is already loaded or the user set the flag."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "jax" in sys.modules or "xla_cpu_multi_thread_eigen" in flags:
-        return False
-    os.environ["XLA_FLAGS"] = f"{flags} {SINGLE_THREAD_MATMUL}".strip()
-    return True
+    return "jax" not in sys.modules and add_single_threaded_matmuls(os.environ)
