@@ -9,6 +9,7 @@ from pathlib import Path
 import gymnasium
 import jax
 import mujoco
+import numpy as np
 import pytest
 
 from gpdp.checkpoint import load_params, params_hash
@@ -52,6 +53,41 @@ def test_shipped_record_matches_the_shipped_parameters_and_the_committed_run(kin
     assert run_header["params_hash"] == rec["params_hash"]
 
 
+def _shipped_pairs() -> list[tuple[str, str]]:
+    return [(k, e) for k in ("sac-s", "sac-d", "gpdp", "diffusion", "dql") for e in _shipped(k)]
+
+
+@pytest.mark.parametrize("kind,env_id", _shipped_pairs())
+def test_every_shipped_agent_loads_and_acts_in_its_task(kind, env_id):
+    """Every task's shipped agents: the spec resolves to the package folder, the header names the task, and the
+    policy gives an action inside the task's bounds."""
+    from gpdp.envs import env_spec
+    from gpdp.policies import trained_env_id
+
+    assert resolve_agent_path(kind, env_id) == shipped_agent_dir(env_id, kind)
+    assert trained_env_id(f"{kind}:{env_id}") == env_id
+    es = env_spec(env_id)
+    obs, _ = gymnasium.make(env_id).reset(seed=0)
+    action = np.asarray(load_policy(f"{kind}:{env_id}", env_id).act(obs[None]))
+    assert action.shape == (1, es.action_dim)
+    assert np.all(action >= es.action_low - 1e-6) and np.all(action <= es.action_high + 1e-6)
+
+
+@pytest.mark.parametrize("env_id", [e for e in _shipped("gpdp") if e != "Walker2d-v5"])
+def test_evaluate_a_shipped_agent_of_another_task_from_any_folder(env_id, tmp_path, monkeypatch, capsys):
+    """`gpdp evaluate --policy gpdp:TASK --condition both` from a folder that is not the repository: the
+    agent comes from the installed package, the failure is the task's default (Walker2d's is the shipped
+    preset's test above)."""
+    from gpdp.envs import default_failed_joints
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["evaluate", "--policy", f"gpdp:{env_id}", "--condition", "both", "--episodes", "1", "--seed",
+                 "0", "--out", "eval.json", "--quiet"]) == 0
+    rec = json.loads((tmp_path / "eval.json").read_text())
+    assert rec["env_id"] == env_id and set(rec["conditions"]) == {"normal", "shifted"}
+    assert rec["conditions"]["shifted"]["shift"]["joints"] == list(default_failed_joints(env_id))
+
+
 def test_info_names_the_shipped_agents_provenance(capsys):
     assert main(["info", "gpdp:Walker2d-v5"]) == 0
     out = capsys.readouterr().out
@@ -61,9 +97,11 @@ def test_info_names_the_shipped_agents_provenance(capsys):
 
 
 def test_unknown_shipped_agent_is_one_clear_error(capsys):
-    assert main(["evaluate", "--policy", "gpdp:Hopper-v5", "--env", "Hopper-v5", "--episodes", "1"]) == 2
+    """A task nothing is shipped for (Ant-v5): one error line naming every task that has a shipped GPDP."""
+    assert main(["evaluate", "--policy", "gpdp:Ant-v5", "--env", "Ant-v5", "--episodes", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("gpdp: error:") and "shipped: gpdp:Walker2d-v5" in err[0]
+    assert len(err) == 1 and err[0].startswith("gpdp: error:") and "gpdp:Walker2d-v5" in err[0]
+    assert all(f"gpdp:{env}" in err[0] for env in _shipped("gpdp"))
 
 
 @pytest.mark.parametrize("env_id", ["Ant-v5", "NoSuchTask-v0"])
