@@ -88,3 +88,22 @@ def test_other_continuous_envs_work():
     env = make_env("Hopper-v5", shift=ActuatorFailureConfig(joints=(0, 1)))
     env.reset(seed=0)
     env.step(env.action_space.sample())
+
+
+def test_making_halfcheetah_prints_no_gymnasium_asset_deprecation_but_other_warnings_pass(capfd):
+    """Gymnasium's HalfCheetah model uses `settotalmass`, which MuJoCo 3.3+ warns about on every compile: the
+    task is made silently, MuJoCo's handler is restored after, and any other warning still reaches stderr."""
+    import mujoco
+
+    from gpdp.envs import _without_asset_deprecation_warnings
+
+    before = mujoco.get_mju_user_warning()
+    make_env("HalfCheetah-v5").close()
+    assert "settotalmass" not in capfd.readouterr().err
+    assert mujoco.get_mju_user_warning() is before
+    with _without_asset_deprecation_warnings():
+        handler = mujoco.get_mju_user_warning()
+        handler("compiler attribute 'settotalmass' is deprecated and will be removed")
+        handler("something else went wrong")
+    err = capfd.readouterr().err
+    assert "something else went wrong" in err and "settotalmass" not in err

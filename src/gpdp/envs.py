@@ -8,6 +8,8 @@ until the time limit truncates it.
 
 from __future__ import annotations
 
+import contextlib
+import sys
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -121,6 +123,37 @@ class EnvSpec:
     max_episode_steps: int | None
 
 
+# MuJoCo 3.3+ warns on every compile of a model file that uses `settotalmass`, as Gymnasium's HalfCheetah does;
+# the warning is about Gymnasium's asset, not about anything a user can change, so making the task drops it
+_ASSET_DEPRECATIONS = ("compiler attribute 'settotalmass' is deprecated",)
+
+
+@contextlib.contextmanager
+def _without_asset_deprecation_warnings():
+    """MuJoCo's warnings while a Gymnasium model compiles, less the known deprecations of Gymnasium's assets
+    (`_ASSET_DEPRECATIONS`); every other warning goes where it went before (or to stderr, as MuJoCo prints it)."""
+    try:
+        import mujoco
+        previous = mujoco.get_mju_user_warning()
+    except (ImportError, AttributeError):
+        yield
+        return
+
+    def forward(message: str) -> None:
+        if message.startswith(_ASSET_DEPRECATIONS):
+            return
+        if previous is not None:
+            previous(message)
+        else:
+            sys.stderr.write(f"\nWARNING: {message}\n\n")
+
+    mujoco.set_mju_user_warning(forward)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 def make_env(env_id: str, seed: int | None = None, shift: ActuatorFailureConfig | None = None,
              **kwargs) -> gym.Env:
     """Make a continuous-control Gymnasium environment, optionally with the actuator-failure shift.
@@ -128,7 +161,8 @@ def make_env(env_id: str, seed: int | None = None, shift: ActuatorFailureConfig 
     `seed` seeds the action space; episodes are seeded by `env.reset(seed=...)` as usual.
     """
     try:
-        env = gym.make(env_id, **kwargs)
+        with _without_asset_deprecation_warnings():
+            env = gym.make(env_id, **kwargs)
     except gym.error.Error as exc:
         raise GPDPError(f"cannot make environment {env_id!r}: {exc}") from None
     except ModuleNotFoundError as exc:

@@ -60,14 +60,15 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
         raise GPDPError("render needs the video extra: pip install 'gpdp[video]'") from None
     from tqdm.auto import tqdm
 
-    from gpdp.envs import ActuatorFailure, ActuatorFailureConfig
+    from gpdp.envs import ActuatorFailure, ActuatorFailureConfig, _without_asset_deprecation_warnings
     from gpdp.evaluation import episode_seed
 
     suffix = out.suffix.lower()
     if suffix not in (".gif", ".mp4"):
         raise GPDPError(f"render output must end in .gif or .mp4, got {out.name!r}")
     try:
-        env = gym.make(env_id, render_mode="rgb_array", width=width, height=height)
+        with _without_asset_deprecation_warnings():
+            env = gym.make(env_id, render_mode="rgb_array", width=width, height=height)
     except Exception as exc:  # rendering back-ends fail in many ways
         raise GPDPError(f"cannot create a rendering {env_id}: {exc}") from None
     shift_cfg = (shift or ActuatorFailureConfig()) if condition == "shifted" else None
