@@ -106,7 +106,7 @@ def test_validation_names_the_bad_key_or_value():
         r"\[behaviour\]\[config\] width: not a SACConfig")
     bad(GRID + "[behaviour]\nsteps = 10\n", r"\[behaviour\] steps: only applies with agent = 'train'")
     bad(GRID + "[task.Hopper-v5]\nout = 'x'\n", r"\[task\] Hopper-v5: unknown key \(known: Walker2d-v5\)")
-    bad(GRID.replace('tasks = ["Walker2d-v5"]', 'tasks = ["Hopper-v5"]'), "no SAC agent is shipped for Hopper-v5")
+    bad(GRID.replace('tasks = ["Walker2d-v5"]', 'tasks = ["Ant-v5"]'), "no SAC agent is shipped for Ant-v5")
     bad(GRID + "[[runs]]\nalgorithms = ['gpdp']\nseeds = [0]\nsteps = 5\n", "two blocks train into")
     bad(GRID.replace("steps = 100", "steps = {dql = 100}"), r"steps: expected a value for each of gpdp")
 
