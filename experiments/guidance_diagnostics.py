@@ -15,18 +15,20 @@ import argparse
 import numpy as np
 
 from gpdp.agents.gpdp import GPDPPolicy, Guidance, guidance_weight
-from gpdp.checkpoint import atomic_write_json
-from gpdp.envs import ActuatorFailureConfig, make_env
+from gpdp.checkpoint import atomic_write_json, read_json
+from gpdp.envs import ActuatorFailureConfig, default_failed_joints, make_env
 from gpdp.evaluation import episode_seed
 
 
-def run(path: str, episodes: int, mode: str | None, variance: str = "beta", env_id: str = "Walker2d-v5") -> dict:
+def run(path: str, episodes: int, mode: str | None, variance: str = "beta", env_id: str | None = None) -> dict:
+    if env_id is None:  # the task the agent was trained on
+        env_id = read_json(f"{path}/agent.json", "agent record").get("env_id", "Walker2d-v5")
     guided = GPDPPolicy.load(path, guidance=True, seed=0, guidance_mode=mode, sampler_variance=variance)
     plain = GPDPPolicy.load(path, guidance=False, seed=0, sampler_variance=variance)
     sp2 = float(Guidance.load(f"{path}/guidance.npz").gp.hyper.signal_variance)
     betas = np.asarray(guided.agent.schedule.betas)
-    shift = ActuatorFailureConfig()
-    out: dict = {"policy": path, "guidance_mode": guided.guidance_mode, "sampler_variance": variance,
+    shift = ActuatorFailureConfig(joints=default_failed_joints(env_id))
+    out: dict = {"policy": path, "env_id": env_id, "guidance_mode": guided.guidance_mode, "sampler_variance": variance,
                  "signal_variance": sp2,
                  "betas": betas.tolist(), "conditions": {}}
     half = 0.5 * (guided.high - guided.low)
@@ -72,9 +74,10 @@ if __name__ == "__main__":
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--guidance-mode", default=None, choices=("eq6", "confidence"))
     ap.add_argument("--sampler-variance", default="beta", choices=("beta", "posterior"))
+    ap.add_argument("--env", default=None, help="task (default: the one the agent was trained on)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
-    res = run(a.path, a.episodes, a.guidance_mode, a.sampler_variance)
+    res = run(a.path, a.episodes, a.guidance_mode, a.sampler_variance, a.env)
     print(f"sigma_p^2 = {res['signal_variance']:.4g}; betas (step 1..N) = "
           + ", ".join(f"{b:.3g}" for b in res["betas"]))
     print("condition  phase      steps  var/sp2  P(var/sp2>0.5)  w(last step)  |a-mu_gp|  |a-a_unguided|  |a|")

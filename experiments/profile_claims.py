@@ -9,6 +9,12 @@ authors' beta_min = 1) are not applied: those need their own training runs, and 
     python experiments/profile_claims.py results/walker2d-v5-hours --profile paper \
         --out results/walker2d-v5-hours/profiles/paper --seeds 0,1,2
 
+A folder written by `gpdp sweep` (any task, e.g. results/tasks/hopper-v5) is judged at its own scale with
+`--preset source`: the preset, the task and the behaviour agent come from the folder's plan.json.
+
+    python experiments/profile_claims.py results/tasks/hopper-v5 --preset source --profile authors \
+        --out results/tasks/hopper-v5/profiles/authors --seeds 0,1,2
+
 `--gpdp-run gpdp-authors` takes the GPDP agents from runs/gpdp-authors-seed<S> instead (trained with the
 profile's training settings, e.g. `--beta-min 1`), so the profile is judged on networks it trained:
 
@@ -27,7 +33,8 @@ from pathlib import Path
 from gpdp.agents.gpdp import GUIDANCE_FIELDS, refit_guidance
 from gpdp.data import OfflineDataset
 from gpdp.profiles import profile_values
-from gpdp.reproduce import PRESETS, reproduce
+from gpdp.checkpoint import read_json
+from gpdp.reproduce import PRESETS, Preset, reproduce
 
 
 def main() -> None:
@@ -35,7 +42,8 @@ def main() -> None:
     p.add_argument("source", type=Path, help="a reproduce folder with runs/ and dataset.npz")
     p.add_argument("--profile", required=True, choices=("paper", "authors", "recommended"))
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--preset", default="hours")
+    p.add_argument("--preset", default="hours",
+                   help="a reproduce preset, or `source`: the preset, task and behaviour agent of SOURCE/plan.json")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--gpdp-run", default="gpdp", help="GPDP run folders are runs/<this>-seed<S>")
     a = p.parse_args()
@@ -58,8 +66,15 @@ def main() -> None:
         q = a.source / "runs" / f"dql-seed{seed}"
         if (q / "agent.json").exists() and not (runs / q.name).exists():
             os.symlink(q.resolve(), runs / q.name)
-    preset = replace(PRESETS[a.preset], seeds=seeds)
-    reproduce(preset, a.out, profile=a.profile, evaluate_only=True, progress=False, curves=False)
+    env_id, behaviour = "Walker2d-v5", None
+    if a.preset == "source":
+        plan = read_json(a.source / "plan.json", "plan")
+        preset = Preset(**{**plan["preset"], "seeds": seeds, "hidden": tuple(plan["preset"]["hidden"])})
+        env_id, behaviour = plan["env_id"], plan.get("behaviour")
+    else:
+        preset = replace(PRESETS[a.preset], seeds=seeds)
+    reproduce(preset, a.out, env_id=env_id, behaviour=behaviour, profile=a.profile, evaluate_only=True,
+              progress=False, curves=False)
 
 
 if __name__ == "__main__":
