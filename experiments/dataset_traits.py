@@ -1,5 +1,6 @@
 """What the behaviour agent put into a medium-expert dataset: for each dataset, how many expert (SAC-S) episodes
-fall (terminate), the expert half's lowest and 5th-percentile returns, and the fraction of expert steps whose
+fall (terminate) and at which step (the median, 5th and 95th percentile length of the terminated ones), the
+expert half's lowest and 5th-percentile returns, and the fraction of expert steps whose
 action is saturated (|a| > 0.99 in any component counts per component, in the normalised action space).
 
     python experiments/dataset_traits.py results/walker2d-v5-hours/dataset.npz \
@@ -30,7 +31,9 @@ def traits(path: str) -> dict:
     high = np.asarray(ds.metadata["action_high"], np.float32)
     acts = ds.actions[ds.sources == EXPERT]
     normalised = 2.0 * (acts - low) / (high - low) - 1.0
-    return {"episodes": int(expert.sum()), "terminated": int(terminated[expert].sum()),
+    lengths = np.diff(np.r_[0, ds.episode_ends])[expert & terminated]
+    fall = np.percentile(lengths, [50, 5, 95]) if lengths.size else None
+    return {"fall_steps": None if fall is None else [float(x) for x in fall],"episodes": int(expert.sum()), "terminated": int(terminated[expert].sum()),
             "min": float(returns[expert].min()), "p5": float(np.percentile(returns[expert], 5)),
             "saturated": float(np.mean(np.abs(normalised) > 0.99)), "hash": ds.content_hash()[:8]}
 
@@ -39,12 +42,13 @@ def main(paths: list[str]) -> int:
     if not paths:
         print(__doc__)
         return 2
-    print("| dataset | hash | expert episodes | of them terminated | lowest expert return | 5th percentile | "
+    print("| dataset | hash | expert episodes | of them terminated | their length: median [5th, 95th percentile] | lowest expert return | 5th percentile | "
           "saturated expert action components |")
-    print("|---|---|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
     for p in paths:
         t = traits(p)
-        print(f"| {p} | {t['hash']} | {t['episodes']} | {t['terminated']} | {t['min']:.0f} | {t['p5']:.0f} | "
+        fall = "-" if t["fall_steps"] is None else "{:.0f} [{:.0f}, {:.0f}]".format(*t["fall_steps"])
+        print(f"| {p} | {t['hash']} | {t['episodes']} | {t['terminated']} | {fall} | {t['min']:.0f} | {t['p5']:.0f} | "
               f"{100 * t['saturated']:.1f} % |")
     return 0
 
