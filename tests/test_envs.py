@@ -107,3 +107,12 @@ def test_making_halfcheetah_prints_no_gymnasium_asset_deprecation_but_other_warn
         handler("something else went wrong")
     err = capfd.readouterr().err
     assert "something else went wrong" in err and "settotalmass" not in err
+
+
+def test_failure_label_names_the_default_limb_or_the_actions():
+    from gpdp.envs import failure_label
+
+    assert failure_label("Walker2d-v5", (3, 4, 5)) == "left thigh, leg and foot"
+    assert failure_label("Hopper-v5", [1, 2]) == "leg and foot"
+    assert failure_label("Hopper-v5", (0,)) == "actions 0"
+    assert failure_label("Swimmer-v5", (0, 1)) == "actions 0, 1"

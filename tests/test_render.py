@@ -65,3 +65,30 @@ np.savez(sys.argv[1], near=near, far=far, free=free)
     d = np.load(f)
     assert _body_pixels(d["near"]) > 20 and _body_pixels(d["far"]) > 20
     assert _body_pixels(d["free"]) == 0  # the free camera stayed behind: what the tracking camera fixes
+
+
+def test_render_uses_the_tasks_own_failure(tmp_path):
+    # render_episode without a shift (as `gpdp reproduce --env Hopper-v5` calls it for its GIF) fails the task's
+    # own default joints: Hopper has 3 actions, so Walker2d's (3-5) would not exist there
+    script = """
+import os, sys
+os.environ.setdefault("MUJOCO_GL", "egl")
+from pathlib import Path
+from gpdp.policies import load_policy
+from gpdp.render import render_episode
+policy = load_policy("random", "Hopper-v5", seed=0)
+render_episode(policy, "Hopper-v5", "shifted", 0, Path(sys.argv[1]), width=160, height=120, every=10, max_steps=330)
+"""
+    out = tmp_path / "h.gif"
+    res = subprocess.run([sys.executable, "-c", script, str(out)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    from PIL import Image
+
+    im = Image.open(out)
+    banner = []
+    for i in range(im.n_frames):
+        im.seek(i)
+        p = np.asarray(im.convert("RGB"))[-10, 2]
+        banner.append(bool(p[0] > 150 and p[1] < 60 and p[2] < 60))
+    # the shifted condition ignores termination, so the fallen hopper is rendered on into the window
+    assert banner == [t >= 301 for t in range(0, 330, 10)]

@@ -70,6 +70,15 @@ def default_failed_joints(env_id: str) -> tuple[int, ...]:
     return DEFAULT_FAILED_JOINTS[name][0]
 
 
+def failure_label(env_id: str, joints) -> str:
+    """Words for a failure: the limb when `joints` are the task's default, else the action indices."""
+    name = env_id.split("-v")[0].split("/")[-1]
+    default = DEFAULT_FAILED_JOINTS.get(name)
+    if default is not None and tuple(joints) == default[0]:
+        return default[1].split(" (")[0]
+    return "actions " + ", ".join(str(j) for j in joints)
+
+
 class ActuatorFailure(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Zero (or set to `value`) some action components during a window of steps within each episode.
 

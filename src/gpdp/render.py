@@ -60,18 +60,22 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
         raise GPDPError("render needs the video extra: pip install 'gpdp[video]'") from None
     from tqdm.auto import tqdm
 
-    from gpdp.envs import ActuatorFailure, ActuatorFailureConfig, _without_asset_deprecation_warnings
+    from gpdp.envs import (ActuatorFailure, ActuatorFailureConfig, _without_asset_deprecation_warnings,
+                           default_failed_joints, failure_label)
     from gpdp.evaluation import episode_seed
 
     suffix = out.suffix.lower()
     if suffix not in (".gif", ".mp4"):
         raise GPDPError(f"render output must end in .gif or .mp4, got {out.name!r}")
+    shift_cfg = None
+    if condition == "shifted":  # the task's own failure unless one is given (as the evaluation does)
+        shift_cfg = shift or ActuatorFailureConfig(joints=default_failed_joints(env_id))
+        banner = f"ACTUATOR FAILURE: {failure_label(env_id, shift_cfg.joints)} off"
     try:
         with _without_asset_deprecation_warnings():
             env = gym.make(env_id, render_mode="rgb_array", width=width, height=height)
     except Exception as exc:  # rendering back-ends fail in many ways
         raise GPDPError(f"cannot create a rendering {env_id}: {exc}") from None
-    shift_cfg = (shift or ActuatorFailureConfig()) if condition == "shifted" else None
     if shift_cfg is not None:
         env = ActuatorFailure(env, shift_cfg)
     if hasattr(policy, "seed"):
@@ -98,7 +102,7 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
                 draw.text((4, 3), f"step {t:4d}  return {total:7.1f}", fill=(255, 255, 255))
                 if failing:
                     draw.rectangle([0, height - 20, width, height], fill=(200, 0, 0))
-                    draw.text((4, height - 16), "ACTUATOR FAILURE: left leg off", fill=(255, 255, 255))
+                    draw.text((4, height - 16), banner, fill=(255, 255, 255))
                 frames.append(np.asarray(img))
             t += 1
             bar.update(1)
