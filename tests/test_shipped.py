@@ -160,6 +160,30 @@ def test_shipped_preset_reproduces_the_committed_numbers(tmp_path):
         reproduce(replace(preset, episodes=3), out, progress=False, log=lambda *a: None)
 
 
+def _other_shipped_tasks() -> list[str]:
+    return [e for e in _shipped("gpdp") if e != "Walker2d-v5" and e in _shipped("dql") and e in _shipped("sac-d")]
+
+
+@pytest.mark.parametrize("env_id", _other_shipped_tasks())
+def test_shipped_preset_of_another_task_writes_its_table(env_id, tmp_path):
+    """`gpdp reproduce --env TASK` evaluates that task's shipped agents with the task's own failure, writes its
+    table and GIF (one episode per condition here: the policies act on the batch of episodes, so a shorter run
+    is not a prefix of the committed 10-episode one; the Walker2d test above checks the numbers)."""
+    from gpdp.envs import default_failed_joints
+
+    preset = replace(PRESETS["shipped"], episodes=1, gif_steps=12)
+    out = tmp_path / "out"
+    res = reproduce(preset, out, env_id=env_id, progress=False, log=lambda *a: None)
+    results = json.loads((out / "results.json").read_text())
+    assert results["env_id"] == env_id and len(res["claims"]) == 3
+    assert set(results["records"]) == {"SAC-S", "SAC-D", "GPDP", "Diffusion (no guidance)", "D-QL"}
+    table = (out / "table.md").read_text()
+    assert f"{env_id.split('-v')[0]} reproduction (shipped)" in table and "not trained here" in table
+    assert (out / "gpdp-shifted.gif").exists()
+    assert results["records"]["GPDP"][0]["conditions"]["shifted"]["shift"]["joints"] == list(
+        default_failed_joints(env_id))
+
+
 def test_the_authors_recipe_sac_is_shipped_beside_ours_as_env_at_recipe():
     """sac-d:Walker2d-v5@authors is the SAC trained as the authors' code trains (fixed alpha 0.2, every
     training episode reset with seed 2203); ours stays sac-d:Walker2d-v5."""
