@@ -33,7 +33,8 @@ def traits(path: str) -> dict:
     normalised = 2.0 * (acts - low) / (high - low) - 1.0
     lengths = np.diff(np.r_[0, ds.episode_ends])[expert & terminated]
     fall = np.percentile(lengths, [50, 5, 95]) if lengths.size else None
-    return {"fall_steps": None if fall is None else [float(x) for x in fall],"episodes": int(expert.sum()), "terminated": int(terminated[expert].sum()),
+    return {"fall_steps": None if fall is None else [float(x) for x in fall],
+            "episodes": int(expert.sum()), "terminated": int(terminated[expert].sum()),
             "min": float(returns[expert].min()), "p5": float(np.percentile(returns[expert], 5)),
             "saturated": float(np.mean(np.abs(normalised) > 0.99)), "hash": ds.content_hash()[:8]}
 
@@ -42,7 +43,8 @@ def main(paths: list[str]) -> int:
     if not paths:
         print(__doc__)
         return 2
-    print("| dataset | hash | expert episodes | of them terminated | their length: median [5th, 95th percentile] | lowest expert return | 5th percentile | "
+    print("| dataset | hash | expert episodes | of them terminated | their length: median [5th, 95th percentile] | "
+          "lowest expert return | 5th percentile | "
           "saturated expert action components |")
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for p in paths:

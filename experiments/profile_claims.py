@@ -31,9 +31,9 @@ from dataclasses import replace
 from pathlib import Path
 
 from gpdp.agents.gpdp import GUIDANCE_FIELDS, refit_guidance
+from gpdp.checkpoint import read_json
 from gpdp.data import OfflineDataset
 from gpdp.profiles import profile_values
-from gpdp.checkpoint import read_json
 from gpdp.reproduce import PRESETS, Preset, reproduce
 
 

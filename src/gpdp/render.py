@@ -60,8 +60,13 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
         raise GPDPError("render needs the video extra: pip install 'gpdp[video]'") from None
     from tqdm.auto import tqdm
 
-    from gpdp.envs import (ActuatorFailure, ActuatorFailureConfig, _without_asset_deprecation_warnings,
-                           default_failed_joints, failure_label)
+    from gpdp.envs import (
+        ActuatorFailure,
+        ActuatorFailureConfig,
+        _without_asset_deprecation_warnings,
+        default_failed_joints,
+        failure_label,
+    )
     from gpdp.evaluation import episode_seed
 
     suffix = out.suffix.lower()
