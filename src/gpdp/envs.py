@@ -60,9 +60,14 @@ DEFAULT_FAILED_JOINTS: dict[str, tuple[tuple[int, ...], str]] = {
 }
 
 
+def _task_name(env_id: str) -> str:
+    """The key of DEFAULT_FAILED_JOINTS: the id's name before `-v`, without a namespace."""
+    return env_id.split("-v")[0].split("/")[-1]
+
+
 def default_failed_joints(env_id: str) -> tuple[int, ...]:
     """The default failed actuators for `env_id` (its name before `-v`), or a GPDPError saying what to pass."""
-    name = env_id.split("-v")[0].split("/")[-1]
+    name = _task_name(env_id)
     if name not in DEFAULT_FAILED_JOINTS:
         raise GPDPError(f"no default actuator failure for {env_id} (defaults exist for "
                         f"{', '.join(DEFAULT_FAILED_JOINTS)}); pass --shift-joints I,J with action indices of "
@@ -72,8 +77,7 @@ def default_failed_joints(env_id: str) -> tuple[int, ...]:
 
 def failure_label(env_id: str, joints) -> str:
     """Words for a failure: the limb when `joints` are the task's default, else the action indices."""
-    name = env_id.split("-v")[0].split("/")[-1]
-    default = DEFAULT_FAILED_JOINTS.get(name)
+    default = DEFAULT_FAILED_JOINTS.get(_task_name(env_id))
     if default is not None and tuple(joints) == default[0]:
         return default[1].split(" (")[0]
     return "actions " + ", ".join(str(j) for j in joints)
