@@ -16,7 +16,7 @@ import numpy as np
 
 from gpdp.agents.gpdp import GPDPPolicy, Guidance, guidance_weight
 from gpdp.checkpoint import atomic_write_json, read_json
-from gpdp.envs import ActuatorFailureConfig, default_failed_joints, make_env
+from gpdp.envs import default_shift, make_env
 from gpdp.evaluation import episode_seed
 
 
@@ -27,7 +27,7 @@ def run(path: str, episodes: int, mode: str | None, variance: str = "beta", env_
     plain = GPDPPolicy.load(path, guidance=False, seed=0, sampler_variance=variance)
     sp2 = float(Guidance.load(f"{path}/guidance.npz").gp.hyper.signal_variance)
     betas = np.asarray(guided.agent.schedule.betas)
-    shift = ActuatorFailureConfig(joints=default_failed_joints(env_id))
+    shift = default_shift(env_id)
     out: dict = {"policy": path, "env_id": env_id, "guidance_mode": guided.guidance_mode, "sampler_variance": variance,
                  "signal_variance": sp2,
                  "betas": betas.tolist(), "conditions": {}}

@@ -48,10 +48,10 @@ def phases(shift) -> dict[str, slice]:
 
 
 def rollouts(policy, condition: str, episodes: int, episode_seeds: str):
-    from gpdp.envs import ActuatorFailureConfig, default_failed_joints
+    from gpdp.envs import default_shift
     from gpdp.evaluation import episode_seed, run_episodes
 
-    shift = ActuatorFailureConfig(joints=default_failed_joints(ENV)) if condition == "shifted" else None
+    shift = default_shift(ENV) if condition == "shifted" else None
     if hasattr(policy, "seed"):
         policy.seed(0)
     seeds = [episode_seed(n, 0, episode_seeds) for n in range(episodes)]

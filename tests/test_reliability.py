@@ -266,11 +266,13 @@ def test_unbounded_dataset_outside_unit_box_is_rejected_before_any_output(tmp_pa
 
 def test_each_supported_task_has_a_default_failure_and_others_say_what_to_pass(capsys):
     from gpdp.cli import main
-    from gpdp.envs import DEFAULT_FAILED_JOINTS, default_failed_joints, env_spec
+    from gpdp.envs import DEFAULT_FAILED_JOINTS, default_failed_joints, default_shift, env_spec
 
     for name, (joints, _) in DEFAULT_FAILED_JOINTS.items():
         es = env_spec(f"{name}-v5")
         assert max(joints) < es.action_dim, name
+        shift = default_shift(f"{name}-v5")  # the protocol's window on the task's own actuators
+        assert (shift.joints, shift.first_step, shift.num_steps, shift.ignore_termination) == (joints, 301, 99, True)
     assert default_failed_joints("Hopper-v5") == (1, 2)
     assert main(["evaluate", "--env", "Hopper-v5", "--condition", "both", "--episodes", "1", "--quiet"]) == 0
     assert main(["evaluate", "--env", "InvertedPendulum-v5", "--condition", "shifted", "--episodes", "1",

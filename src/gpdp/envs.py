@@ -75,6 +75,11 @@ def default_failed_joints(env_id: str) -> tuple[int, ...]:
     return DEFAULT_FAILED_JOINTS[name][0]
 
 
+def default_shift(env_id: str) -> ActuatorFailureConfig:
+    """The protocol's failure (steps 301..399, termination ignored) on `env_id`'s default actuators."""
+    return ActuatorFailureConfig(joints=default_failed_joints(env_id))
+
+
 def failure_label(env_id: str, joints) -> str:
     """Words for a failure: the limb when `joints` are the task's default, else the action indices."""
     default = DEFAULT_FAILED_JOINTS.get(_task_name(env_id))

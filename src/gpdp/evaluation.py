@@ -20,7 +20,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from gpdp.envs import ActuatorFailureConfig, default_failed_joints, make_env, normalized_score
+from gpdp.envs import ActuatorFailureConfig, default_shift, make_env, normalized_score
 from gpdp.errors import GPDPError
 
 CONDITIONS = ("normal", "shifted")
@@ -143,7 +143,7 @@ def evaluate(policy: Policy, env_id: str, condition: str = "normal", episodes: i
     if episodes < 1:
         raise GPDPError("episodes must be >= 1")
     if condition == "shifted":
-        shift = shift or ActuatorFailureConfig(joints=default_failed_joints(env_id))
+        shift = shift or default_shift(env_id)
     else:
         shift = None
     if hasattr(policy, "seed"):

@@ -62,9 +62,8 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
 
     from gpdp.envs import (
         ActuatorFailure,
-        ActuatorFailureConfig,
         _without_asset_deprecation_warnings,
-        default_failed_joints,
+        default_shift,
         failure_label,
     )
     from gpdp.evaluation import episode_seed
@@ -74,7 +73,7 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
         raise GPDPError(f"render output must end in .gif or .mp4, got {out.name!r}")
     shift_cfg = None
     if condition == "shifted":  # the task's own failure unless one is given (as the evaluation does)
-        shift_cfg = shift or ActuatorFailureConfig(joints=default_failed_joints(env_id))
+        shift_cfg = shift or default_shift(env_id)
         banner = f"ACTUATOR FAILURE: {failure_label(env_id, shift_cfg.joints)} off"
     try:
         with _without_asset_deprecation_warnings():
