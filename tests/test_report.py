@@ -163,7 +163,7 @@ def test_dql_selection_on_test_picks_the_best_normal_snapshot_per_seed(tmp_path,
               {"algorithm": "GPDP", "run": "gpdp-seed1", "updates": 50_000, **rec(1, 9999.0, 9999.0)}]
     evaluated = []
 
-    def fake_eval(f, algo, seed, make, *args):
+    def fake_eval(f, algo, seed, make, *args, **kwargs):
         evaluated.append((f.name, seed))
         make(0)  # loads the snapshot the training loop wrote
         return rec(seed, 4200.0, 1300.0)
@@ -181,6 +181,50 @@ def test_dql_selection_on_test_picks_the_best_normal_snapshot_per_seed(tmp_path,
     assert loaded == [runs / "dql-seed0" / "snapshots" / "step-0050000"] and loaded[0].is_dir()
     assert all(c["algorithm"] == "D-QL (selected on test)" for c in chosen)
     assert chosen[1]["conditions"]["shifted"]["average"] == 1600.0
+
+
+def test_a_cached_evaluation_is_redone_when_its_agent_or_settings_change(tmp_path):
+    """A run trained further (or refitted, or replaced) after its evaluation must not keep the old record: the
+    cache is keyed by the digests of the agent's files and by the evaluation's settings."""
+    from gpdp.reproduce import evaluation_cached
+
+    class Still:  # zero torques: a cheap, deterministic policy
+        def act(self, obs):
+            return np.zeros((len(obs), 3), np.float32)
+
+    made = []
+
+    def make(s):
+        made.append(s)
+        return Still()
+
+    agent = tmp_path / "run"
+    agent.mkdir()
+    (agent / "agent.msgpack").write_bytes(b"weights at 100k updates")
+    (agent / "agent.json").write_text("{}")
+    f = tmp_path / "evals" / "gpdp-seed0.json"
+    f.parent.mkdir()
+    logs = []
+
+    def cached(episodes=1, settings=None):
+        return evaluation_cached(f, "GPDP", 0, make, "Hopper-v5", episodes, "protocol", False, logs.append,
+                                 "evaluating", source=agent, settings=settings or {"guide_last_step": False})
+
+    first = cached()
+    assert len(made) == 1 and first["evaluated_on"]["agent_files"].keys() == {"agent.msgpack", "agent.json"}
+    assert cached() == first and len(made) == 1  # same agent, same settings: read back
+    (agent / "agent.msgpack").write_bytes(b"weights at 300k updates")  # trained further
+    again = cached()
+    assert len(made) == 2 and again["evaluated_on"] != first["evaluated_on"]
+    assert any("another agent" in m for m in logs)
+    cached(settings={"guide_last_step": True})  # other sampler settings
+    cached(episodes=2)  # other episodes
+    assert len(made) == 4
+    rec = json.loads(f.read_text())
+    del rec["evaluated_on"]  # a record from before the key existed cannot be trusted either
+    f.write_text(json.dumps(rec))
+    cached(episodes=2)
+    assert len(made) == 5 and len(json.loads(f.read_text())["conditions"]["shifted"]["episodes"]) == 2
 
 
 def test_dql_selection_on_test_is_refused_for_the_shipped_preset(tmp_path):

@@ -159,26 +159,31 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     # 3. evaluation
     evals = out / "evals"
     evals.mkdir(exist_ok=True)
-    policies = {"SAC-S": [(None, lambda s: SACPolicy.load(sac_dir, deterministic=False, seed=s))],
-                "SAC-D": [(None, lambda s: SACPolicy.load(sac_dir, deterministic=True, seed=s))]}
+    # (training seed, maker, the folder it loads, its sampler settings) per policy: the folder's files and the
+    # settings key the cached evaluation
+    policies = {"SAC-S": [(None, lambda s: SACPolicy.load(sac_dir, deterministic=False, seed=s), sac_dir, {})],
+                "SAC-D": [(None, lambda s: SACPolicy.load(sac_dir, deterministic=True, seed=s), sac_dir, {})]}
     # the profile's sampling settings apply to every diffusion policy, as `gpdp evaluate --profile` does
     gpdp_sampling = sampler_options(profile, GPDPConfig)
     dql_sampling = sampler_options(profile, DQLConfig)
     for seed in finished["gpdp"]:
         g = runs / f"gpdp-seed{seed}"
-        policies.setdefault("GPDP", []).append((seed, lambda s, g=g: GPDPPolicy.load(g, seed=s, **gpdp_sampling)))
+        policies.setdefault("GPDP", []).append(
+            (seed, lambda s, g=g: GPDPPolicy.load(g, seed=s, **gpdp_sampling), g, gpdp_sampling))
         policies.setdefault("Diffusion (no guidance)", []).append(
-            (seed, lambda s, g=g: GPDPPolicy.load(g, guidance=False, seed=s, **gpdp_sampling)))
+            (seed, lambda s, g=g: GPDPPolicy.load(g, guidance=False, seed=s, **gpdp_sampling), g, gpdp_sampling))
     for seed in finished["dql"]:
         q = runs / f"dql-seed{seed}"
-        policies.setdefault("D-QL", []).append((seed, lambda s, q=q: DQLPolicy.load(q, seed=s, **dql_sampling)))
+        policies.setdefault("D-QL", []).append(
+            (seed, lambda s, q=q: DQLPolicy.load(q, seed=s, **dql_sampling), q, dql_sampling))
     records: dict[str, list[dict]] = {}
     for algo, items in policies.items():
-        for seed, make in items:
+        for seed, make, source, settings in items:
             tag = algo.split(" ")[0].lower() + ("" if seed is None else f"-seed{seed}")
             f = evals / f"{tag}.json"
             rec = evaluation_cached(f, algo, seed, make, env_id, preset.episodes, episode_seeds, progress, log,
-                                    f"[3/4] evaluating {algo}" + ("" if seed is None else f" (training seed {seed})"))
+                                    f"[3/4] evaluating {algo}" + ("" if seed is None else f" (training seed {seed})"),
+                                    source=source, settings=settings)
             records.setdefault(algo, []).append(rec)
 
     # 3b. learning curves from the runs' snapshots (every 50k updates), each evaluated with the protocol
@@ -242,25 +247,63 @@ def select_on_test(final: list[dict], points: list[dict], runs: Path, env_id: st
             chosen = evaluation_cached(evals / f"dql-selected-seed{seed}-step-{snap}.json", "D-QL", seed,
                                        lambda s, d=d: DQLPolicy.load(d, seed=s, **sampling), env_id, episodes,
                                        episode_seeds, progress, log,
-                                       f"[3/4] evaluating D-QL seed {seed} at {snap} updates (selected on test)")
+                                       f"[3/4] evaluating D-QL seed {seed} at {snap} updates (selected on test)",
+                                       source=d, settings=sampling)
         out.append({**chosen, "algorithm": "D-QL (selected on test)", "updates": updates})
     return out
 
 
-def evaluation_cached(f: Path, algo: str, seed: int | None, make, env_id: str, episodes: int, episode_seeds: str,
-                      progress: bool | None, log, message: str) -> dict:
-    """The record of `make(0)` evaluated under both conditions with the protocol, read from `f` if it is there."""
+# the files an evaluated agent is loaded from (GPDP / D-QL run or snapshot folders; SAC runs): their digests key a
+# cached evaluation, so an agent trained further, refitted or replaced after its evaluation is evaluated again
+AGENT_FILES = ("agent.json", "agent.msgpack", "guidance.npz", "policy.json", "policy.msgpack")
+
+
+def evaluation_key(source: Path | None, algo: str, env_id: str, episodes: int, episode_seeds: str,
+                   settings: dict | None = None) -> dict:
+    """What a cached evaluation record depends on: the policy, the task, the episodes, the sampler settings and
+    the SHA-256 of each agent file in `source`."""
+    import hashlib
+
+    files = {}
+    for name in AGENT_FILES if source is not None else ():
+        f = Path(source) / name
+        if f.is_file():
+            files[name] = hashlib.sha256(f.read_bytes()).hexdigest()
+    return json.loads(json.dumps({"algorithm": algo, "env_id": env_id, "episodes": episodes,
+                                  "episode_seeds": episode_seeds, "settings": settings or {}, "agent_files": files}))
+
+
+def cached_record(f: Path, key: dict, log) -> dict | None:
+    """The record in `f` if it was evaluated under `key`, else None (saying why when there was a record)."""
     from gpdp.checkpoint import read_json
+
+    if not f.exists():
+        return None
+    rec = read_json(f, "evaluation record")
+    if rec.get("evaluated_on") == key:
+        return rec
+    log(f"{f} was evaluated on another agent or with other settings: evaluating again")
+    return None
+
+
+def evaluation_cached(f: Path, algo: str, seed: int | None, make, env_id: str, episodes: int, episode_seeds: str,
+                      progress: bool | None, log, message: str, source: Path | None = None,
+                      settings: dict | None = None) -> dict:
+    """The record of `make(0)` evaluated under both conditions with the protocol, read from `f` if it is there and
+    was evaluated on the same agent files in `source` with the same settings (`evaluation_key`)."""
     from gpdp.evaluation import evaluate
 
-    if f.exists():
-        return read_json(f, "evaluation record")
+    key = evaluation_key(source, algo, env_id, episodes, episode_seeds, settings)
+    rec = cached_record(f, key, log)
+    if rec is not None:
+        return rec
     log(message)
     pol = make(0)
     rec = {"algorithm": algo, "training_seed": seed,
            "sampler": pol.sampler_settings() if hasattr(pol, "sampler_settings") else None,
            "conditions": {c: evaluate(pol, env_id, c, episodes, seed=0, progress=progress,
-                                      episode_seeds=episode_seeds) for c in ("normal", "shifted")}}
+                                      episode_seeds=episode_seeds) for c in ("normal", "shifted")},
+           "evaluated_on": key}
     atomic_write_json(f, rec)
     return rec
 
@@ -310,20 +353,20 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
     dql_sampling = sampler_options(profile, DQLConfig)
     g, q, sac = dirs["gpdp"], dirs["dql"], dirs["sac-d"]
     g_seed, q_seed = shipped["gpdp"]["training_seed"], shipped["dql"]["training_seed"]
-    policies = {"SAC-S": (None, lambda s: SACPolicy.load(sac, deterministic=False, seed=s)),
-                "SAC-D": (None, lambda s: SACPolicy.load(sac, deterministic=True, seed=s)),
-                "GPDP": (g_seed, lambda s: GPDPPolicy.load(g, seed=s, **gpdp_sampling)),
+    policies = {"SAC-S": (None, lambda s: SACPolicy.load(sac, deterministic=False, seed=s), sac, {}),
+                "SAC-D": (None, lambda s: SACPolicy.load(sac, deterministic=True, seed=s), sac, {}),
+                "GPDP": (g_seed, lambda s: GPDPPolicy.load(g, seed=s, **gpdp_sampling), g, gpdp_sampling),
                 "Diffusion (no guidance)": (g_seed, lambda s: GPDPPolicy.load(g, guidance=False, seed=s,
-                                                                              **gpdp_sampling)),
-                "D-QL": (q_seed, lambda s: DQLPolicy.load(q, seed=s, **dql_sampling))}
+                                                                              **gpdp_sampling), g, gpdp_sampling),
+                "D-QL": (q_seed, lambda s: DQLPolicy.load(q, seed=s, **dql_sampling), q, dql_sampling)}
     evals = out / "evals"
     evals.mkdir(exist_ok=True)
     records: dict[str, list[dict]] = {}
-    for i, (algo, (seed, make)) in enumerate(policies.items(), 1):
+    for i, (algo, (seed, make, source, settings)) in enumerate(policies.items(), 1):
         f = evals / f"{algo.split(' ')[0].lower()}.json"
         records[algo] = [evaluation_cached(f, algo, seed, make, env_id, preset.episodes, episode_seeds, progress,
                                            log, f"[{i}/{len(policies)}] evaluating the shipped {algo} under both "
-                                           "conditions")]
+                                           "conditions", source=source, settings=settings)]
 
     notes = []
     if profile != shipped["gpdp"].get("guidance_profile", "recommended"):
@@ -372,7 +415,6 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
     agents). One record per (run, step, policy), cached in `cache`."""
     from gpdp.agents.diffusion_ql import DQLPolicy
     from gpdp.agents.gpdp import GPDPPolicy, refit_guidance
-    from gpdp.checkpoint import read_json
     from gpdp.evaluation import evaluate
 
     cache.mkdir(parents=True, exist_ok=True)
@@ -387,10 +429,12 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
                 "GPDP": lambda s=snap: GPDPPolicy.load(s, seed=0, **(gpdp_sampling or {})),
                 "Diffusion (no guidance)": lambda s=snap: GPDPPolicy.load(s, guidance=False, seed=0,
                                                                           **(gpdp_sampling or {}))}
+            settings = (dql_sampling if kind == "dql" else gpdp_sampling) or {}
             for algo, make in makers.items():
                 f = cache / f"{run.name}-{algo.split(' ')[0].lower()}-{snap.name}.json"
-                if f.exists():
-                    points.append(read_json(f, "curve point"))
+                rec = cached_record(f, evaluation_key(snap, algo, env_id, episodes, episode_seeds, settings), log)
+                if rec is not None:
+                    points.append(rec)
                     continue
                 if algo == "GPDP" and not (snap / "guidance.npz").exists():
                     log(f"[3/4] fitting the guidance of {snap}")
@@ -401,7 +445,8 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
                        "conditions": {c: {k: v for k, v in evaluate(pol, env_id, c, episodes, seed=0,
                                                                     progress=progress,
                                                                     episode_seeds=episode_seeds).items()
-                                          if k != "episodes"} for c in ("normal", "shifted")}}
+                                          if k != "episodes"} for c in ("normal", "shifted")},
+                       "evaluated_on": evaluation_key(snap, algo, env_id, episodes, episode_seeds, settings)}
                 atomic_write_json(f, rec)
                 points.append(rec)
     return points
