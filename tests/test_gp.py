@@ -185,3 +185,27 @@ def test_kmeans_inducing_is_seeded_and_inside_the_data():
     assert not np.array_equal(a, kmeans_inducing(x, 16, seed=4))
     assert np.all(a.min(0) >= x.min(0)) and np.all(a.max(0) <= x.max(0))
     np.testing.assert_array_equal(kmeans_inducing(x, 500), x)
+
+
+def test_fit_and_factorisation_do_not_depend_on_the_processes_blas_threads():
+    """A sweep worker pinned to one core runs OpenBLAS on one thread, a plain process on every core; the GP must
+    come out bit-identical in both (it once differed in hundreds of float32 posterior entries, enough to move an
+    agent's return by 5 %)."""
+    import subprocess
+    import sys
+
+    code = ("import numpy as np\n"
+            "from gpdp.gp import ExactGP\n"
+            "rng = np.random.default_rng(0)\n"
+            "x = rng.normal(size=(600, 17))\n"
+            "y = np.tanh(x[:, :6] + 0.3 * x[:, 6:12]) + 0.05 * rng.normal(size=(600, 6))\n"
+            "gp = ExactGP.fit(x, y, signal_variance=4.0, max_iter=30)\n"
+            "print(float(gp.hyper.noise_variance).hex(), float(np.asarray(gp.hyper.lengthscale)).hex(),"
+            " gp.alpha.sum().hex(), gp.chol_inv.sum().hex())\n")
+    import os
+
+    out = {n: subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                             env={**os.environ, "OPENBLAS_NUM_THREADS": str(n), "OMP_NUM_THREADS": str(n),
+                                  "MKL_NUM_THREADS": str(n)}).stdout
+           for n in (1, 2, 4)}
+    assert out[1] == out[2] == out[4] and out[1].count("0x") == 4

@@ -15,11 +15,13 @@ dL/dtheta = 1/2 tr((m Ky^-1 - alpha alpha^T) dKy/dtheta).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 import scipy.optimize
+from threadpoolctl import threadpool_limits
 
 from gpdp.errors import GPDPError
 
@@ -28,6 +30,23 @@ JITTERS = (0.0, 1e-10, 1e-8, 1e-6, 1e-4, 1e-3)  # relative to mean diagonal of K
 LOG_NOISE_VAR_BOUNDS = (np.log(1e-6), np.log(1e1))
 LOG_SIGNAL_VAR_BOUNDS = (np.log(1e-4), np.log(1e2))
 LOG_LENGTHSCALE_BOUNDS = (np.log(1e-2), np.log(1e3))
+
+
+# BLAS threads of every GP factorisation and fit, whatever the machine or process. OpenBLAS (and MKL) split a
+# Cholesky or a product into one block per thread, so the last bits of K^-1 depend on the thread count: a sweep
+# worker pinned to one core and a plain process on the same machine gave guidance posteriors that differ in
+# hundreds of float32 entries, and a GP refitted in one differed from the same GP fitted in the other (the
+# returns of one agent differed by 5 %). Two is the count every committed result was evaluated with.
+GP_BLAS_THREADS = 2
+
+
+def fixed_blas_threads(fn):
+    """Run `fn` with exactly GP_BLAS_THREADS BLAS threads (see above), restoring the count afterwards."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with threadpool_limits(limits=GP_BLAS_THREADS, user_api="blas"):
+            return fn(*args, **kwargs)
+    return wrapper
 
 
 class GPError(GPDPError):
@@ -181,6 +200,7 @@ class ExactGP:
     nll: float
 
     @classmethod
+    @fixed_blas_threads
     def from_hyperparameters(cls, x: np.ndarray, y: np.ndarray, hyper: GPHyperparameters) -> ExactGP:
         x, y, _ = _as_gp_data(x, y, None)
         n = len(x)
@@ -193,6 +213,7 @@ class ExactGP:
         return cls(x, y, hyper, alpha, chol_inv, jitter, float(nll))
 
     @classmethod
+    @fixed_blas_threads
     def fit(cls, x: np.ndarray, y: np.ndarray, ard: bool = False, max_iter: int = 200,
             init: GPHyperparameters | None = None, signal_variance: float | None = None) -> ExactGP:
         """Minimise eq. 10 over log hyper-parameters with L-BFGS-B (bounded), then factorise once.
@@ -437,6 +458,7 @@ class SparseGP:
     num_data: int
 
     @classmethod
+    @fixed_blas_threads
     def from_data(cls, x: np.ndarray, y: np.ndarray, z: np.ndarray, hyper: GPHyperparameters,
                   jitter: float | None = None) -> SparseGP:
         """The SGPR posterior for inputs x, targets y, inducing inputs z and given hyper-parameters."""
@@ -469,6 +491,7 @@ class SparseGP:
                    float(jitter), float(nll), int(num_data))
 
     @classmethod
+    @fixed_blas_threads
     def fit(cls, x: np.ndarray, y: np.ndarray, num_inducing: int, ard: bool = False, max_iter: int = 200,
             init: GPHyperparameters | None = None, signal_variance: float | None = None, seed: int = 0,
             z: np.ndarray | None = None) -> SparseGP:
