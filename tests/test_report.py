@@ -75,6 +75,18 @@ def test_reproduce_end_to_end_tiny(tiny_sac_dir, tmp_path):
     with pytest.raises(GPDPError, match="another plan"):  # other test episodes are another plan too
         reproduce(p, out, behaviour=str(tiny_sac_dir), progress=False, log=lambda *_: None, evaluate_only=True,
                   episode_seeds="authors")
+    # a sweep whose file now asks for more D-QL updates: its table follows the file and leaves out the D-QL
+    # agents trained to the old scale (a run extended later is not mistaken for one of the new scale)
+    logs = []
+    reproduce(replace(p, dql_steps=40), out, behaviour=str(tiny_sac_dir), progress=False, log=logs.append,
+              evaluate_only=True, replan=True)
+    assert any("dql-seed0 has not finished training to 40 updates (its agent has 20)" in line for line in logs)
+    assert "D-QL" not in json.loads((out / "results.json").read_text())["records"]
+    assert json.loads((out / "plan.json").read_text())["preset"]["dql_steps"] == 40
+    reproduce(p, out, behaviour=str(tiny_sac_dir), progress=False, log=lambda *_: None, evaluate_only=True,
+              replan=True)  # and back: every evaluation is reused
+    assert len(json.loads((out / "results.json").read_text())["records"]["D-QL"]) == 2
+    assert (out / "evals" / "gpdp-seed0.json").stat().st_mtime == mtime
     with pytest.raises(GPDPError, match="unknown episode seeds"):
         reproduce(p, tmp_path / "bad", behaviour=str(tiny_sac_dir), progress=False, episode_seeds="other")
     assert not (tmp_path / "bad").exists()

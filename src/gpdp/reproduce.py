@@ -58,9 +58,11 @@ PRESETS = {
 def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour: str | None = None,
               force: bool = False, progress: bool | None = None, log=print, profile: str = "recommended",
               evaluate_only: bool = False, curves: bool = True, dql_select_on_test: bool = False,
-              episode_seeds: str | None = None) -> dict:
-    """`evaluate_only`: train nothing; evaluate and report the runs that have finished (the seeds still
-    training elsewhere, e.g. by a campaign script, are left out of the table and named in the log).
+              episode_seeds: str | None = None, replan: bool = False) -> dict:
+    """`evaluate_only`: train nothing; evaluate and report the runs that have finished training to the preset's
+    updates (the seeds still training elsewhere, e.g. by a campaign script, are left out of the table and named
+    in the log). `replan` (with `evaluate_only`; for a sweep, which owns the folder and trains its runs): a
+    plan.json of another scale is replaced instead of refused, so the table follows the sweep file's scale.
     `episode_seeds`: the test episodes' reset rule (`protocol` or `authors`), instead of the profile's.
     `dql_select_on_test`: add the column "D-QL (selected on test)", per training seed the snapshot (or final
     agent) with the best normal average on the test episodes themselves, as the authors' code selects its
@@ -112,9 +114,13 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
         same = {**old, "profile": old.get("profile", "recommended"), "preset": old_preset,
                 "episode_seeds": _plan_episode_seeds(old)}
         new = json.loads(json.dumps({**plan, "preset": {**plan["preset"], "seeds": None}}))
-        if same != new:
+        if same != new and not (replan and evaluate_only):
             raise GPDPError(f"{out} holds a reproduce run with another plan ({old['preset']['name']}); "
                             "use another --out or --force")
+        if same != new:  # the sweep's table at its file's scale: only the runs trained to it are reported
+            log(f"[0/4] {plan_file} described another scale: the table is written for this one, from the runs "
+                "trained to it")
+            atomic_write_json(plan_file, plan)
     else:
         atomic_write_json(plan_file, plan)
 
@@ -140,13 +146,18 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
         for name, steps, train, cfg in (("gpdp", preset.gpdp_steps, train_gpdp, gcfg),
                                         ("dql", preset.dql_steps, train_dql, dcfg)):
             d = runs / f"{name}-seed{seed}"
-            if (d / "agent.json").exists():
+            trained = _trained_steps(d)
+            if trained == steps:
                 log(f"[2/4] reusing {d}")
                 finished[name].append(seed)
                 continue
             if evaluate_only:
-                log(f"[2/4] {d} has not finished training: left out (--evaluate-only)")
+                log(f"[2/4] {d} has not finished training to {steps} updates"
+                    + ("" if trained is None else f" (its agent has {trained})") + ": left out (--evaluate-only)")
                 continue
+            if trained is not None and trained > steps:
+                raise GPDPError(f"{d} holds an agent trained for {trained} updates, more than this preset's "
+                                f"{steps}; use another --out or --force")
             log(f"[2/4] training {name} seed {seed} for {steps} updates -> {d}")
             res = train(cfg, ds, d, steps=steps, seed=seed, resume=(d / "loop.json").exists(), progress=progress,
                         updates_per_dispatch=min(500 if name == "gpdp" else 100, steps),
@@ -284,6 +295,16 @@ def cached_record(f: Path, key: dict, log) -> dict | None:
         return rec
     log(f"{f} was evaluated on another agent or with other settings: evaluating again")
     return None
+
+
+def _trained_steps(run: Path) -> int | None:
+    """The updates of a run folder's final agent (agent.json), or None while it has none."""
+    from gpdp.checkpoint import read_json
+
+    if not (run / "agent.json").exists():
+        return None
+    meta = read_json(run / "agent.json", "agent record")
+    return int(meta.get("trained_steps") or meta.get("config", {}).get("steps") or 0)
 
 
 def evaluation_cached(f: Path, algo: str, seed: int | None, make, env_id: str, episodes: int, episode_seeds: str,

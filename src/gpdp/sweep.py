@@ -977,7 +977,7 @@ def write_tables(sweep: Sweep, log=print, progress: bool | None = False) -> list
             behaviour = str(Path(behaviour).relative_to(Path.cwd()))
         with contextlib.redirect_stdout(io.StringIO()) if log is _quiet else contextlib.nullcontext():
             res = reproduce(preset, task.out, env_id=task.env_id, behaviour=behaviour, progress=progress, log=log,
-                            evaluate_only=True, curves=sweep.report.curves)
+                            evaluate_only=True, curves=sweep.report.curves, replan=True)
         results.append({"task": task.env_id, **res})
     return results
 
