@@ -1,7 +1,10 @@
 """What the behaviour agent put into a medium-expert dataset: for each dataset, how many expert (SAC-S) episodes
 fall (terminate) and at which step (the median, 5th and 95th percentile length of the terminated ones), the
 expert half's lowest and 5th-percentile returns, and the fraction of expert steps whose
-action is saturated (|a| > 0.99 in any component counts per component, in the normalised action space).
+action is saturated (|a| > 0.99 in any component counts per component, in the normalised action space), and
+for the planar runners how many states of each half are tilted forward and still (the torso's pitch, observation
+1, above 0.75 rad and the forward speed below 0.5: where HalfCheetah's stuck shifted episodes end,
+results/tasks/README.md).
 
     python experiments/dataset_traits.py results/walker2d-v5-hours/dataset.npz \
         results/walker2d-v5-authors/dataset.npz results/walker2d-v5-authors-starts/dataset.npz
@@ -18,6 +21,9 @@ import numpy as np
 from gpdp.collect import EXPERT
 from gpdp.data import OfflineDataset
 
+# observation index of the forward (x) velocity of the planar runners (after qpos[1:] come the velocities)
+SPEED_INDEX = {"HalfCheetah": 8, "Hopper": 5, "Walker2d": 8}
+
 
 def traits(path: str) -> dict:
     ds = OfflineDataset.load(path)
@@ -33,7 +39,13 @@ def traits(path: str) -> dict:
     normalised = 2.0 * (acts - low) / (high - low) - 1.0
     lengths = np.diff(np.r_[0, ds.episode_ends])[expert & terminated]
     fall = np.percentile(lengths, [50, 5, 95]) if lengths.size else None
-    return {"fall_steps": None if fall is None else [float(x) for x in fall],
+    task = str(ds.metadata.get("env_id", "")).split("-v")[0].split("/")[-1]
+    still = None
+    if task in SPEED_INDEX:
+        o = ds.observations
+        tilted_still = (o[:, 1] > 0.75) & (np.abs(o[:, SPEED_INDEX[task]]) < 0.5)
+        still = [int(tilted_still[ds.sources == EXPERT].sum()), int(tilted_still[ds.sources != EXPERT].sum())]
+    return {"tilted_still": still,"fall_steps": None if fall is None else [float(x) for x in fall],
             "episodes": int(expert.sum()), "terminated": int(terminated[expert].sum()),
             "min": float(returns[expert].min()), "p5": float(np.percentile(returns[expert], 5)),
             "saturated": float(np.mean(np.abs(normalised) > 0.99)), "hash": ds.content_hash()[:8]}
@@ -45,13 +57,14 @@ def main(paths: list[str]) -> int:
         return 2
     print("| dataset | hash | expert episodes | of them terminated | their length: median [5th, 95th percentile] | "
           "lowest expert return | 5th percentile | "
-          "saturated expert action components |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+          "saturated expert action components | states tilted forward and still: expert / medium half |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for p in paths:
         t = traits(p)
         fall = "-" if t["fall_steps"] is None else "{:.0f} [{:.0f}, {:.0f}]".format(*t["fall_steps"])
         print(f"| {p} | {t['hash']} | {t['episodes']} | {t['terminated']} | {fall} | {t['min']:.0f} | {t['p5']:.0f} | "
-              f"{100 * t['saturated']:.1f} % |")
+              f"{100 * t['saturated']:.1f} % | "
+              + ("-" if t["tilted_still"] is None else "{:,} / {:,}".format(*t["tilted_still"])) + " |")
     return 0
 
 
