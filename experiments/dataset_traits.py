@@ -20,9 +20,7 @@ import numpy as np
 
 from gpdp.collect import EXPERT
 from gpdp.data import OfflineDataset
-
-# observation index of the forward (x) velocity of the planar runners (after qpos[1:] come the velocities)
-SPEED_INDEX = {"HalfCheetah": 8, "Hopper": 5, "Walker2d": 8}
+from gpdp.envs import FORWARD_SPEED_INDEX, _task_name
 
 
 def traits(path: str) -> dict:
@@ -39,11 +37,11 @@ def traits(path: str) -> dict:
     normalised = 2.0 * (acts - low) / (high - low) - 1.0
     lengths = np.diff(np.r_[0, ds.episode_ends])[expert & terminated]
     fall = np.percentile(lengths, [50, 5, 95]) if lengths.size else None
-    task = str(ds.metadata.get("env_id", "")).split("-v")[0].split("/")[-1]
+    task = _task_name(str(ds.metadata.get("env_id", "")))
     still = None
-    if task in SPEED_INDEX:
+    if task in FORWARD_SPEED_INDEX:
         o = ds.observations
-        tilted_still = (o[:, 1] > 0.75) & (np.abs(o[:, SPEED_INDEX[task]]) < 0.5)
+        tilted_still = (o[:, 1] > 0.75) & (np.abs(o[:, FORWARD_SPEED_INDEX[task]]) < 0.5)
         still = [int(tilted_still[ds.sources == EXPERT].sum()), int(tilted_still[ds.sources != EXPERT].sum())]
     return {"tilted_still": still,"fall_steps": None if fall is None else [float(x) for x in fall],
             "episodes": int(expert.sum()), "terminated": int(terminated[expert].sum()),

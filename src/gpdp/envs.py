@@ -60,6 +60,11 @@ DEFAULT_FAILED_JOINTS: dict[str, tuple[tuple[int, ...], str]] = {
 }
 
 
+# observation index of the forward (x) velocity of the planar runners: after qpos[1:] come the velocities, x
+# first (observation 1 is the torso's pitch in all three)
+FORWARD_SPEED_INDEX: dict[str, int] = {"HalfCheetah": 8, "Hopper": 5, "Walker2d": 8}
+
+
 def _task_name(env_id: str) -> str:
     """The key of DEFAULT_FAILED_JOINTS: the id's name before `-v`, without a namespace."""
     return env_id.split("-v")[0].split("/")[-1]

@@ -453,13 +453,15 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
             settings = (dql_sampling if kind == "dql" else gpdp_sampling) or {}
             for algo, make in makers.items():
                 f = cache / f"{run.name}-{algo.split(' ')[0].lower()}-{snap.name}.json"
-                rec = cached_record(f, evaluation_key(snap, algo, env_id, episodes, episode_seeds, settings), log)
+                key = evaluation_key(snap, algo, env_id, episodes, episode_seeds, settings)
+                rec = cached_record(f, key, log)
                 if rec is not None:
                     points.append(rec)
                     continue
                 if algo == "GPDP" and not (snap / "guidance.npz").exists():
                     log(f"[3/4] fitting the guidance of {snap}")
                     refit_guidance(snap, dataset, {})  # the run's own seed, as at the end of training
+                    key = evaluation_key(snap, algo, env_id, episodes, episode_seeds, settings)  # with its guidance
                 log(f"[3/4] evaluating {algo} of {run.name} at {step} updates")
                 pol = make()
                 rec = {"algorithm": algo, "run": run.name, "training_seed": int(seed), "updates": step,
@@ -467,7 +469,7 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
                                                                     progress=progress,
                                                                     episode_seeds=episode_seeds).items()
                                           if k != "episodes"} for c in ("normal", "shifted")},
-                       "evaluated_on": evaluation_key(snap, algo, env_id, episodes, episode_seeds, settings)}
+                       "evaluated_on": key}
                 atomic_write_json(f, rec)
                 points.append(rec)
     return points
