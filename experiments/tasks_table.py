@@ -5,8 +5,8 @@ training seeds, the paper's claims per task, the recovery split) and a figure.
     python experiments/tasks_table.py            # after gpdp sweep results/tasks/sweep.toml
 
 Walker2d-v5 is the multi-seed campaign of results/walker2d-v5-hours (GPDP 300k, D-QL 150k updates); the other
-tasks are the sweep's folders under results/tasks (100k updates each). A task whose results.json is not there
-yet is listed as not run. Trains and evaluates nothing: it only reads the reports.
+tasks are the sweep's folders under results/tasks (at the updates their blocks of sweep.toml ask for). A task
+whose results.json is not there yet is listed as not run. Trains and evaluates nothing: it only reads the reports.
 Writes results/tasks/table.md, results/tasks/tasks.json and results/tasks/fig_tasks.png.
 """
 
