@@ -20,7 +20,7 @@ import numpy as np
 
 from gpdp.collect import EXPERT
 from gpdp.data import OfflineDataset
-from gpdp.envs import FORWARD_SPEED_INDEX, _task_name
+from gpdp.envs import forward_speed_index
 
 
 def traits(path: str) -> dict:
@@ -37,11 +37,11 @@ def traits(path: str) -> dict:
     normalised = 2.0 * (acts - low) / (high - low) - 1.0
     lengths = np.diff(np.r_[0, ds.episode_ends])[expert & terminated]
     fall = np.percentile(lengths, [50, 5, 95]) if lengths.size else None
-    task = _task_name(str(ds.metadata.get("env_id", "")))
+    speed = forward_speed_index(str(ds.metadata.get("env_id", "")))
     still = None
-    if task in FORWARD_SPEED_INDEX:
+    if speed is not None:
         o = ds.observations
-        tilted_still = (o[:, 1] > 0.75) & (np.abs(o[:, FORWARD_SPEED_INDEX[task]]) < 0.5)
+        tilted_still = (o[:, 1] > 0.75) & (np.abs(o[:, speed]) < 0.5)
         still = [int(tilted_still[ds.sources == EXPERT].sum()), int(tilted_still[ds.sources != EXPERT].sum())]
     return {"tilted_still": still,"fall_steps": None if fall is None else [float(x) for x in fall],
             "episodes": int(expert.sum()), "terminated": int(terminated[expert].sum()),

@@ -20,15 +20,15 @@ import sys
 import numpy as np
 
 from gpdp.checkpoint import atomic_write_json, provenance
-from gpdp.envs import FORWARD_SPEED_INDEX, _task_name, default_shift
+from gpdp.envs import FORWARD_SPEED_INDEX, default_shift, forward_speed_index
 from gpdp.errors import GPDPError
 from gpdp.evaluation import episode_seed, run_episodes
 from gpdp.policies import load_policy
 
 
 def posture(spec: str, env_id: str, episodes: int) -> dict:
-    task = _task_name(env_id)
-    if task not in FORWARD_SPEED_INDEX:
+    speed = forward_speed_index(env_id)
+    if speed is None:
         raise GPDPError(f"posture needs a planar runner ({', '.join(FORWARD_SPEED_INDEX)}), not {env_id}")
     kind = spec.partition(":")[0]
     options = {}
@@ -53,7 +53,7 @@ def posture(spec: str, env_id: str, episodes: int) -> dict:
         out.append({"seed": res.seed, "return": res.total_return, "runs_again": bool(again),
                     "turned_over_after": bool(len(r) > b and np.mean(pitch[after] > np.pi / 2) > 0.5),
                     "max_pitch_during": float(pitch[a:b].max()), "pitch_at_end": float(obs[-1, 1]),
-                    "speed_after": float(obs[after, FORWARD_SPEED_INDEX[task]].mean()) if len(r) > b else None})
+                    "speed_after": float(obs[after, speed].mean()) if len(r) > b else None})
     n_again = sum(e["runs_again"] for e in out)
     over = [e for e in out if e["turned_over_after"]]
     return {"policy": spec, "episodes": out, "runs_again": n_again, "turned_over": len(over),

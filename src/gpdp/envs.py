@@ -70,6 +70,11 @@ def _task_name(env_id: str) -> str:
     return env_id.split("-v")[0].split("/")[-1]
 
 
+def forward_speed_index(env_id: str) -> int | None:
+    """The observation index of a planar runner's forward velocity (FORWARD_SPEED_INDEX), None for other tasks."""
+    return FORWARD_SPEED_INDEX.get(_task_name(env_id))
+
+
 def default_failed_joints(env_id: str) -> tuple[int, ...]:
     """The default failed actuators for `env_id` (its name before `-v`), or a GPDPError saying what to pass."""
     name = _task_name(env_id)
