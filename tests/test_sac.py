@@ -225,11 +225,14 @@ def test_resume_from_the_action_log_alone(tmp_path):
         train_sac(cfg, c, progress=False, resume=True)
 
 
-def test_sigterm_finishes_the_episode_checkpoints_and_resumes_exactly(tmp_path):
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
+def test_a_signal_finishes_the_episode_checkpoints_raises_and_resumes_exactly(tmp_path, signame):
     import os
     import signal
     import threading
     import time
+
+    from gpdp.interrupt import Interrupted
 
     cfg = SACConfig(total_steps=2500, warmup_steps=200, hidden=(32, 32), batch_size=32, eval_every=300,
                     eval_episodes=1, checkpoint_every=100_000)  # no periodic checkpoint before the end
@@ -239,14 +242,16 @@ def test_sigterm_finishes_the_episode_checkpoints_and_resumes_exactly(tmp_path):
     def stop_after_first_evaluation():
         while not (progress.exists() and len(progress.read_text().splitlines()) >= 2):
             time.sleep(0.02)
-        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), getattr(signal, signame))
 
     threading.Thread(target=stop_after_first_evaluation, daemon=True).start()
-    part = train_sac(cfg, tmp_path / "b", progress=False)
-    assert part["interrupted"] and not part["done"] and 300 <= part["step"] < 2500
-    assert json.loads((tmp_path / "b" / "loop.json").read_text())["step"] == part["step"]  # nothing lost
+    with pytest.raises(Interrupted, match=f"SAC training interrupted by {signame} at .* of 2,500; its checkpoint "
+                                          "is kept in .*resume with resume=True") as info:
+        train_sac(cfg, tmp_path / "b", progress=False)
+    assert info.value.exit_code == 128 + getattr(signal, signame) and 300 <= info.value.step < 2500
+    assert json.loads((tmp_path / "b" / "loop.json").read_text())["step"] == info.value.step  # nothing lost
     rest = train_sac(cfg, tmp_path / "b", progress=False, resume=True)
-    assert rest["done"] and rest["steps_this_call"] == 2500 - part["step"]
+    assert rest["done"] and rest["steps_this_call"] == 2500 - info.value.step
     ha = [ln for ln in describe_checkpoint(tmp_path / "a").splitlines() if ln.startswith("params-hash:")]
     hb = [ln for ln in describe_checkpoint(tmp_path / "b").splitlines() if ln.startswith("params-hash:")]
     assert ha == hb and len(ha) == 1

@@ -292,8 +292,8 @@ def test_parallel_sweep_stopped_by_sigterm_resumes_to_the_same_parameters(local_
     assert pinned and all(c.isdigit() for c in pinned), pinned  # each running step on one core of its own
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=300)
-    assert proc.returncode == 130, stderr
-    assert stderr.strip().splitlines()[-1] == "gpdp: interrupted"
+    assert proc.returncode == 143, stderr
+    assert stderr.strip().splitlines()[-1].startswith("gpdp: interrupted: the sweep interrupted by SIGTERM at "), stderr
     assert "(CPU 0)" in stdout and "(CPU 1)" in stdout and "interrupted " in stdout
     for pid in pids:  # no step is left running
         assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text()
@@ -304,7 +304,8 @@ def test_parallel_sweep_stopped_by_sigterm_resumes_to_the_same_parameters(local_
     _, pid = _wait_for_a_checkpointed_unfinished_run(out, proc, not_pids=pids)
     os.kill(pid, signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=300)
-    assert proc.returncode == 130 and stderr.strip().splitlines()[-1] == "gpdp: interrupted", stderr
+    assert proc.returncode == 143, stderr
+    assert stderr.strip().splitlines()[-1].startswith("gpdp: interrupted: the sweep interrupted by SIGTERM"), stderr
     res = sweep_main(f, run_command, quiet=True, jobs=2)
     assert json.loads((run / "history.json").read_text())["resumed"]
     assert len(res["records"]) == 8 and res["tables"] == []

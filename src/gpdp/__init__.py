@@ -7,6 +7,7 @@ The public API (`gpdp.api`, each function documented there)::
     train_sac, train_gpdp, train_dql         behaviour agent and the offline agents, resumable
     load_policy, evaluate                    shipped or trained policies under the normal / shifted condition
     OfflineDataset, GPDPConfig, DQLConfig, SACConfig, ActuatorFailureConfig, make_env, GPDPError
+    Interrupted                              a long step stopped by SIGINT / SIGTERM after its checkpoint
 
 Names are imported on first use, so `import gpdp` (and the `gpdp` command) does not load JAX until needed.
 """
@@ -22,7 +23,7 @@ _EXPORTS = {
     "train_dql": "gpdp.api", "load_policy": "gpdp.api", "evaluate": "gpdp.api",
     "OfflineDataset": "gpdp.data", "GPDPConfig": "gpdp.agents.gpdp", "DQLConfig": "gpdp.agents.diffusion_ql",
     "SACConfig": "gpdp.agents.sac", "ActuatorFailureConfig": "gpdp.envs", "make_env": "gpdp.envs",
-    "GPDPError": "gpdp.errors",
+    "GPDPError": "gpdp.errors", "Interrupted": "gpdp.interrupt",
 }
 __all__ = sorted(_EXPORTS) + ["__version__"]
 

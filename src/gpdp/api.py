@@ -66,6 +66,24 @@ def _dataset(dataset: OfflineDataset | str | Path) -> tuple[OfflineDataset, str 
     return ds, path
 
 
+def _positive(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise GPDPError(f"{name} must be a positive integer, got {value!r}")
+    return value
+
+
+def _steps(steps: Any) -> int:
+    return _positive(steps, "steps")
+
+
+def _loop(algorithm: str, updates_per_dispatch, checkpoint_every, log_every) -> dict[str, int]:
+    from gpdp.config import loop_settings
+
+    given = {"updates_per_dispatch": updates_per_dispatch, "checkpoint_every": checkpoint_every,
+             "log_every": log_every}
+    return loop_settings(algorithm, **{k: None if v is None else _positive(v, k) for k, v in given.items()})
+
+
 def _config(cls, profile: str | None, settings: dict[str, Any]):
     from gpdp.profiles import DEFAULT_PROFILE, config_for
 
@@ -78,33 +96,42 @@ def _config(cls, profile: str | None, settings: dict[str, Any]):
 
 def train_gpdp(dataset: OfflineDataset | str | Path, out: str | Path, steps: int = 2_000_000, seed: int = 0,
                profile: str | None = None, resume: bool = False, force: bool = False, progress: bool | None = None,
-               snapshot_every: int | None = None, **settings: Any) -> dict:
+               snapshot_every: int | None = None, updates_per_dispatch: int | None = None,
+               checkpoint_every: int | None = None, log_every: int | None = None, **settings: Any) -> dict:
     """Train GPDP (diffusion policy + IQL critic, then the GP guidance) into the folder `out`.
 
     dataset: an `OfflineDataset` or a path (`.npz`, `minari:ID`). profile: "recommended" (default), "paper" or
     "authors". settings: any `GPDPConfig` field, e.g. `hidden=(256, 256, 256)`, `gp_points=1000`.
-    `resume=True` continues an interrupted run from its last checkpoint, bit-identically. Returns a summary
+    `resume=True` continues an interrupted run from its last checkpoint, bit-identically. The loop settings
+    (`updates_per_dispatch`, `checkpoint_every`, `log_every`, `snapshot_every`) default to `gpdp train`'s
+    (gpdp.config.LOOP_DEFAULTS), so a run started here resumes from the command line and back. SIGINT or
+    SIGTERM stops it at the next dispatch, after a checkpoint, and raises `gpdp.Interrupted`. Returns a summary
     (`step`, `done`, `guidance`, ...); the agent is then `load_policy(f"gpdp:{out}")`.
     """
     from gpdp.agents.gpdp import GPDPConfig
     from gpdp.agents.gpdp import train_gpdp as _train
 
     ds, path = _dataset(dataset)
-    return _train(_config(GPDPConfig, profile, settings), ds, out, steps=steps, seed=seed, resume=resume,
-                  force=force, progress=progress, dataset_path=path, snapshot_every=snapshot_every, profile=profile)
+    loop = _loop("gpdp", updates_per_dispatch, checkpoint_every, log_every)
+    return _train(_config(GPDPConfig, profile, settings), ds, out, steps=_steps(steps), seed=seed, resume=resume,
+                  force=force, progress=progress, dataset_path=path, snapshot_every=snapshot_every, profile=profile,
+                  **loop)
 
 
 def train_dql(dataset: OfflineDataset | str | Path, out: str | Path, steps: int = 2_000_000, seed: int = 0,
               profile: str | None = None, resume: bool = False, force: bool = False, progress: bool | None = None,
-              snapshot_every: int | None = None, **settings: Any) -> dict:
+              snapshot_every: int | None = None, updates_per_dispatch: int | None = None,
+              checkpoint_every: int | None = None, log_every: int | None = None, **settings: Any) -> dict:
     """Train the Diffusion-QL baseline (Wang et al. 2023) into `out`; arguments as `train_gpdp`, settings are
     `DQLConfig` fields. The agent is then `load_policy(f"dql:{out}")`."""
     from gpdp.agents.diffusion_ql import DQLConfig
     from gpdp.agents.diffusion_ql import train_dql as _train
 
     ds, path = _dataset(dataset)
-    return _train(_config(DQLConfig, profile, settings), ds, out, steps=steps, seed=seed, resume=resume,
-                  force=force, progress=progress, dataset_path=path, snapshot_every=snapshot_every, profile=profile)
+    loop = _loop("dql", updates_per_dispatch, checkpoint_every, log_every)
+    return _train(_config(DQLConfig, profile, settings), ds, out, steps=_steps(steps), seed=seed, resume=resume,
+                  force=force, progress=progress, dataset_path=path, snapshot_every=snapshot_every, profile=profile,
+                  **loop)
 
 
 def train_sac(out: str | Path, env_id: str = "Walker2d-v5", steps: int = 1_000_000, seed: int = 0,

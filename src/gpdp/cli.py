@@ -1,7 +1,9 @@
 """The `gpdp` command: evaluate | dataset | collect | train | info | bench | reproduce | render | sweep.
 
 Every expected failure (bad input, missing file, existing output) prints one line, `gpdp: error: ...`,
-and exits with status 2; Ctrl-C exits with 130 after the last checkpoint has been kept.
+and exits with status 2. Ctrl-C (SIGINT) or SIGTERM during a long step lets it finish its current dispatch or
+episode and write its checkpoint; then one line, `gpdp: interrupted: ...`, says how far it got and how to
+resume, and the exit status is 128 + the signal (130 / 143). A second Ctrl-C aborts at once (gpdp.interrupt).
 """
 
 from __future__ import annotations
@@ -60,10 +62,12 @@ def _add_train_options(q: argparse.ArgumentParser, default_out: str) -> None:
     q.add_argument("--out", type=Path, default=Path(default_out), help="run folder")
     q.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     q.add_argument("--force", action="store_true", help="start over even if --out holds a run")
-    q.add_argument("--updates-per-dispatch", type=_positive_int, default=500,
-                   help="updates per jitted call (lax.scan)")
-    q.add_argument("--checkpoint-every", type=_positive_int, default=50_000, help="checkpoint every N updates")
-    q.add_argument("--log-every", type=_positive_int, default=5_000, help="write a progress.csv row every N updates")
+    q.add_argument("--updates-per-dispatch", type=_positive_int, default=None,
+                   help="updates per jitted call (lax.scan; default gpdp 500, dql 100: gpdp.config.LOOP_DEFAULTS)")
+    q.add_argument("--checkpoint-every", type=_positive_int, default=None,
+                   help="checkpoint every N updates (default 50000)")
+    q.add_argument("--log-every", type=_positive_int, default=None,
+                   help="write a progress.csv row every N updates (default 5000)")
     q.add_argument("--snapshot-every", type=_positive_int, default=None,
                    help="keep the acting parameters every N updates in --out/snapshots/step-N/ (learning curves)")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -529,10 +533,6 @@ def cmd_collect(args) -> int:
         res = train_sac(cfg, args.out, resume=args.resume, force=args.force, progress=False if args.quiet else None,
                         profile=args.profile)
         print(json.dumps(res))
-        if res["interrupted"] and not res["done"]:
-            print(f"interrupted at step {res['step']}; resume with --resume (from the last checkpoint)",
-                  file=sys.stderr)
-            return 130
         return 0
     if args.collect_command == "dataset":
         from gpdp.collect import collect_dataset_cli
@@ -569,9 +569,12 @@ def cmd_train(args) -> int:
 
         es = env_spec(env_id)
         ds.check_env(es.obs_dim, es.action_dim, env_id)
+    from gpdp.config import loop_settings
+
+    loop = loop_settings(args.agent, updates_per_dispatch=args.updates_per_dispatch,
+                         checkpoint_every=args.checkpoint_every, log_every=args.log_every)
     common = dict(steps=args.steps, seed=args.seed, resume=args.resume, force=args.force,
-                  progress=False if args.quiet else None, updates_per_dispatch=args.updates_per_dispatch,
-                  checkpoint_every=args.checkpoint_every, log_every=args.log_every, dataset_path=args.dataset,
+                  progress=False if args.quiet else None, **loop, dataset_path=args.dataset,
                   snapshot_every=args.snapshot_every, profile=args.profile)
     if args.agent == "gpdp":
         from gpdp.agents.gpdp import refit_guidance, train_gpdp
@@ -585,9 +588,6 @@ def cmd_train(args) -> int:
 
         res = train_dql(train_config(args), ds, args.out, **common)
     print(json.dumps(res, default=str))
-    if res.get("interrupted") and not res.get("done", True):
-        print(f"interrupted at update {res['step']}; resume with --resume", file=sys.stderr)
-        return 130
     return 0
 
 
@@ -669,14 +669,26 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     parser = build_parser()
     args = parser.parse_args(argv)
+    from gpdp.interrupt import Interrupted
+
     try:
         return HANDLERS[args.command](args)
+    except Interrupted as exc:
+        print(f"gpdp: interrupted: {_cli_resume_hint(exc)}", file=sys.stderr)
+        return exc.exit_code
     except GPDPError as exc:
         print(f"gpdp: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("gpdp: interrupted", file=sys.stderr)
+    except KeyboardInterrupt:  # outside a long step's checkpointing, or a second Ctrl-C inside one
+        print("gpdp: aborted by Ctrl-C: what was computed since the last checkpoint is lost; run the same command "
+              "with --resume to continue from that checkpoint", file=sys.stderr)
         return 130
+
+
+def _cli_resume_hint(exc) -> str:
+    """The interruption's message as the command line says it (its option, not the API's keyword)."""
+    return str(exc).replace("resume with resume=True (API) or --resume (command line)",
+                            "run the same command with --resume to continue")
 
 
 if __name__ == "__main__":

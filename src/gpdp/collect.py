@@ -27,6 +27,7 @@ from gpdp.agents.sac import AUTHORS_RESET_SEED, RESET_SEEDS, Actor, sample_actio
 from gpdp.data import OfflineDataset
 from gpdp.envs import make_env
 from gpdp.errors import GPDPError
+from gpdp.interrupt import GracefulStop, Interrupted
 
 EXPERT, MEDIUM = 0, 1
 SOURCE_NAMES = ["expert", "medium"]
@@ -102,8 +103,12 @@ def load_behaviour_policy(spec: str) -> BehaviourPolicy:
     return BehaviourPolicy(params, meta)
 
 
+class _Stopped(Exception):
+    """SIGINT / SIGTERM during a rollout; `args[0]`: the transitions of the half collected so far."""
+
+
 def _rollout_half(policy: BehaviourPolicy, env_id: str, half: int, target: int, seed: int, num_envs: int,
-                  bar=None, reset_seeds: str = "protocol") -> list[dict]:
+                  bar=None, reset_seeds: str = "protocol", stop: GracefulStop | None = None) -> list[dict]:
     envs = [make_env(env_id) for _ in range(num_envs)]
     key = expert_key(seed)
     finished: dict[int, dict] = {}
@@ -136,6 +141,8 @@ def _rollout_half(policy: BehaviourPolicy, env_id: str, half: int, target: int, 
         for i in range(num_envs):
             start(i)
         while not enough():
+            if stop is not None and stop.requested:  # a dataset is written in one piece: there is nothing to keep
+                raise _Stopped(collected)
             active = [i for i in range(num_envs) if slots[i] is not None]
             if half == EXPERT:
                 eps = np.array([slots[i].episode if slots[i] else 0 for i in range(num_envs)])
@@ -214,9 +221,16 @@ def collect_dataset(policy: BehaviourPolicy, size: int, seed: int, env_id: str |
                              "truncations", "sources")}
     switches = []
     t0 = time.perf_counter()
-    with tqdm(total=size, desc="collect", unit="tr", disable=(None if progress is None else not progress)) as bar:
+    with (tqdm(total=size, desc="collect", unit="tr", disable=(None if progress is None else not progress)) as bar,
+          GracefulStop("collecting the dataset") as stop):
         for half in (EXPERT, MEDIUM):
-            episodes = _rollout_half(policy, env_id, half, targets[half], seed, num_envs, bar, reset_seeds)
+            try:
+                episodes = _rollout_half(policy, env_id, half, targets[half], seed, num_envs, bar, reset_seeds, stop)
+            except _Stopped as exc:
+                reached = exc.args[0] + (targets[EXPERT] if half == MEDIUM else 0)
+                raise Interrupted("collecting the dataset", reached, size, None, stop.first_signal, kept=False,
+                                  resume="run the same command again: it rolls the dataset out from the start "
+                                  "(the same seed gives the same dataset)") from None
             for ep in episodes:
                 n = len(ep["rewards"])
                 parts["observations"].append(np.asarray(ep["observations"], np.float32))

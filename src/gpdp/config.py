@@ -9,6 +9,19 @@ import inspect
 import textwrap
 import typing
 
+# The offline training loop's settings (gpdp.training.run_training), one table for the API (`gpdp.train_gpdp`,
+# `gpdp.train_dql`), `gpdp train` and `gpdp sweep`, so a run started by one resumes by another. Diffusion-QL's
+# update is 2.5x GPDP's, so a tenth of the dispatch keeps its progress bar and checkpoints as frequent.
+LOOP_DEFAULTS: dict[str, dict[str, int]] = {
+    "gpdp": {"updates_per_dispatch": 500, "checkpoint_every": 50_000, "log_every": 5_000},
+    "dql": {"updates_per_dispatch": 100, "checkpoint_every": 50_000, "log_every": 5_000},
+}
+
+
+def loop_settings(algorithm: str, **given: int | None) -> dict[str, int]:
+    """The loop settings of `algorithm` (gpdp | dql): its defaults, with those given (not None) replacing them."""
+    return {**LOOP_DEFAULTS[algorithm], **{k: v for k, v in given.items() if v is not None}}
+
 
 def field_docs(cls) -> dict[str, str]:
     """The string literal after each field of a dataclass body (its attribute docstring).

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from gpdp.errors import GPDPError
+from gpdp.interrupt import GracefulStop, Interrupted, signal_name
 
 Runner = Callable[[list[str]], int]  # runs one `gpdp` command line in this process, returns its exit status
 
@@ -588,7 +589,14 @@ def is_finished(step: Step) -> bool:
 
 
 class RunInterrupted(Exception):
-    """A step stopped by SIGTERM after keeping its checkpoint (Ray retries it; it resumes from there)."""
+    """A Ray task's step stopped by SIGTERM after keeping its checkpoint (Ray retries it; it resumes from there)."""
+
+
+def _sweep_interrupted(signum: int, done: int, n: int, names: list[str]) -> Interrupted:
+    """The error a sweep stopped by a signal ends with: the steps stopped, and how to go on."""
+    stopped = f" ({', '.join(names)} stopped at a checkpoint)" if names else ""
+    return Interrupted("the sweep", done, n, "each step's folder", signum,
+                       resume=f"run the same `gpdp sweep` again to resume{stopped}")
 
 
 def execute(step: Step, runner: Runner) -> dict:
@@ -607,11 +615,11 @@ def execute(step: Step, runner: Runner) -> dict:
     output = io.StringIO()
     with contextlib.redirect_stdout(output):  # the commands' JSON summaries: kept in the record, not printed
         if isinstance(step, BehaviourStep):
-            done = _train_behaviour(step)
+            done = _train_behaviour(step)  # a signal raises gpdp.Interrupted after the checkpoint
         else:
             done = runner(step_argv(step)) == 0
     if not done:
-        raise RunInterrupted(f"{step.name} was interrupted; its checkpoint is kept in {step.out}")
+        raise GPDPError(f"{step.name} stopped before it finished; its checkpoint is kept in {step.out}")
     record = {"name": step.name, "skipped": False, "seconds": round(time.perf_counter() - t0, 1),
               "host": socket.gethostname(), "output": output.getvalue()[-2000:]}
     if isinstance(step, RunStep):
@@ -670,15 +678,20 @@ def run_local(sweep: Sweep, runner: Runner, log=print) -> list[dict]:
     """Every step, one after another, in this process."""
     records = []
     n = len(sweep.steps)
-    for i, step in enumerate(sweep.steps, 1):
-        if not is_finished(step):
-            log(f"[{i}/{n}] running {step.name} -> {_show(step.out)}")
-        try:
-            record = execute(step, runner)
-        except RunInterrupted:  # Ctrl-C or SIGTERM: the checkpoint is kept; `gpdp sweep FILE` resumes it
-            raise KeyboardInterrupt from None
-        records.append(record)
-        log(_progress_line(i, n, record))
+    with GracefulStop("the sweep") as stop:  # a signal between steps starts no further step
+        for i, step in enumerate(sweep.steps, 1):
+            if stop.requested:
+                raise _sweep_interrupted(stop.first_signal, i - 1, n, [])
+            if not is_finished(step):
+                log(f"[{i}/{n}] running {step.name} -> {_show(step.out)}")
+            try:
+                record = execute(step, runner)
+            except Interrupted as exc:  # the step kept its checkpoint; `gpdp sweep FILE` resumes it
+                log(f"[{i}/{n}] interrupted {step.name} at {exc.step:,} of {exc.total:,}; its checkpoint is kept in "
+                    f"{_show(step.out)}")
+                raise _sweep_interrupted(exc.signum, i - 1, n, [step.name]) from None
+            records.append(record)
+            log(_progress_line(i, n, record))
     return records
 
 
@@ -743,8 +756,9 @@ def _job_result(job: _Job) -> tuple[str, dict]:
     if rc == 0 and lines:
         with contextlib.suppress(ValueError):
             return "done", json.loads(lines[-1])
-    if rc == 130 or rc == -signal.SIGTERM:
-        return "interrupted", {"name": job.step.name, "skipped": False, "interrupted": True}
+    if rc in (128 + signal.SIGINT, 128 + signal.SIGTERM, -signal.SIGINT, -signal.SIGTERM):
+        return "interrupted", {"name": job.step.name, "skipped": False, "interrupted": True,
+                               "signum": abs(rc) - 128 if rc > 0 else -rc}
     said = next((line for line in reversed(err) if line.startswith("gpdp: error:")), None)
     if said is not None:
         error = said.removeprefix("gpdp: error:").strip()
@@ -756,7 +770,8 @@ def _job_result(job: _Job) -> tuple[str, dict]:
 def run_parallel(sweep: Sweep, jobs: int, log=print, poll_s: float = 0.2) -> list[dict]:
     """Every unfinished step in its own process (`gpdp sweep FILE --step NAME`), `jobs` at a time, each pinned
     to its own cores; a step starts when the steps it needs have finished. SIGTERM or Ctrl-C stops every
-    running step at its next checkpoint (they keep it; calling the sweep again resumes them)."""
+    running step at its next checkpoint (they keep it; calling the sweep again resumes them) and raises
+    gpdp.Interrupted; a second Ctrl-C aborts them at once."""
     slots = job_slots(jobs)
     n = len(sweep.steps)
     records: list[dict] = []
@@ -771,17 +786,23 @@ def run_parallel(sweep: Sweep, jobs: int, log=print, poll_s: float = 0.2) -> lis
         else:
             waiting.append(step)
     running: dict[int, _Job] = {}
-    stopping = False
+    stopping: list[int] = []  # the signals received (the first decides the exit status)
     interrupted: list[str] = []
 
-    def stop(*_):
-        nonlocal stopping
-        stopping = True
-        for job in running.values():
+    def stop(signum=signal.SIGTERM, frame=None):
+        if stopping and signum == signal.SIGINT:  # the second Ctrl-C: abort the steps at once
+            for job in running.values():
+                with contextlib.suppress(ProcessLookupError):
+                    job.proc.send_signal(signal.SIGINT)
+            raise KeyboardInterrupt
+        stopping.append(signum)
+        log(f"gpdp: {signal_name(signum)} received: the running steps stop at their next checkpoint"
+            + (" (Ctrl-C again aborts them at once)" if signum == signal.SIGINT else ""))
+        for job in running.values():  # a step started in this process group got the terminal's SIGINT too
             with contextlib.suppress(ProcessLookupError):
                 job.proc.send_signal(signal.SIGTERM)
 
-    old_term = signal.signal(signal.SIGTERM, stop)
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         while waiting or running:
             for slot, job in list(running.items()):
@@ -791,7 +812,8 @@ def run_parallel(sweep: Sweep, jobs: int, log=print, poll_s: float = 0.2) -> lis
                 state, record = _job_result(job)
                 if state == "interrupted":  # by us, or by a signal to it alone: start nothing more either way
                     interrupted.append(job.step.name)
-                    stopping = True
+                    if not stopping:
+                        stopping.append(record["signum"])
                     log(f"interrupted {job.step.name}; its checkpoint is kept in {_show(job.step.out)}")
                     continue
                 records.append(record)
@@ -818,15 +840,15 @@ def run_parallel(sweep: Sweep, jobs: int, log=print, poll_s: float = 0.2) -> lis
             if stopping and not running:
                 break
             time.sleep(poll_s)
-    except KeyboardInterrupt:  # Ctrl-C reached the steps too (one process group): let them checkpoint
-        stop()
+    except KeyboardInterrupt:  # the second Ctrl-C: the steps were told to abort; wait for them to end
         for job in running.values():
             job.proc.wait()
         raise
     finally:
-        signal.signal(signal.SIGTERM, old_term)
+        for s_, h in old.items():
+            signal.signal(s_, h)
     if stopping or interrupted:
-        raise KeyboardInterrupt
+        raise _sweep_interrupted(stopping[0], len(done), n, interrupted)
     errors = [r for r in records if r.get("error")]
     if errors:
         raise _failed(errors, n)
@@ -842,16 +864,16 @@ def run_step(sweep: Sweep, name: str, runner: Runner) -> dict:
     missing = [d for d in step.needs if not is_finished(steps[d])]
     if missing:
         raise GPDPError(f"{name} needs {', '.join(missing)}, which has not finished: run that step first")
-    try:
-        return execute(step, runner)
-    except RunInterrupted:
-        raise KeyboardInterrupt from None
+    return execute(step, runner)  # a signal: gpdp.Interrupted after the step's checkpoint (exit 130 / 143)
 
 
 def _ray_step(step: Step, runner: Runner, *needs) -> dict:
     """A Ray task: `needs` are the results of the steps it depends on (Ray starts it when they are ready); Ray
     sends `runner`, a module-level function, by reference, and the worker imports it."""
-    return execute(step, runner)
+    try:
+        return execute(step, runner)
+    except Interrupted as exc:  # stopped after its checkpoint: Ray retries it, and the retry resumes there
+        raise RunInterrupted(str(exc)) from None
 
 
 def worker_env() -> dict[str, str]:

@@ -5,8 +5,9 @@
   draws exactly the batches an uninterrupted one would;
 - `updates_per_dispatch` updates run per call through `lax.scan`, two updates per loop iteration
   (`SCAN_UNROLL`);
-- every `checkpoint_every` updates (and on Ctrl-C / SIGTERM, at the last finished dispatch) the whole
-  train state goes to `state.msgpack` + `loop.json` atomically; `--resume` continues from there;
+- every `checkpoint_every` updates the whole train state goes to `state.msgpack` + `loop.json` atomically;
+  `--resume` continues from there. Ctrl-C or SIGTERM lets the dispatch in progress finish, checkpoints it and
+  raises `gpdp.Interrupted` (gpdp.interrupt); a second Ctrl-C aborts at once;
 - a non-finite loss stops training with a message naming the loss and the step, and the last good
   checkpoint is kept.
 """
@@ -16,7 +17,6 @@ from __future__ import annotations
 import csv
 import json
 import os
-import signal
 import time
 from collections.abc import Callable
 from dataclasses import asdict, fields
@@ -40,6 +40,7 @@ from gpdp.checkpoint import (
 )
 from gpdp.data import OfflineDataset
 from gpdp.errors import CheckpointError, DatasetError, GPDPError
+from gpdp.interrupt import GracefulStop, Interrupted
 
 
 def resident_memory_mb() -> float | None:
@@ -194,13 +195,10 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
             atomic_write_json(loop_file, {"step": step, "state_hash": params_hash(sd)})
 
         root_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
-        chunk = make_chunk_fn(update, batch_size, updates_per_dispatch)
-        interrupted = {"flag": False}
-
-        def _sigterm(signum, frame):
-            interrupted["flag"] = True
-
-        old = signal.signal(signal.SIGTERM, _sigterm)
+        # every dispatch runs `updates_per_dispatch` updates, except a shorter last one when total_steps is not a
+        # multiple (chunks still start at multiples, so a resumed run dispatches exactly the same chunks)
+        chunks = {updates_per_dispatch: make_chunk_fn(update, batch_size, updates_per_dispatch)}
+        stop = GracefulStop(f"training {name}").__enter__()
         progress_path = out / "progress.csv"
         header_needed = progress_path.stat().st_size == 0 if progress_path.exists() else True
         acc: dict[str, list] = {}
@@ -211,9 +209,14 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
                    disable=(None if progress is None else not progress))
         try:
             while step < total_steps:
-                if interrupted["flag"] or (stop_after is not None and done_this_call >= stop_after):
+                if stop.requested or (stop_after is not None and done_this_call >= stop_after):
                     break
-                new_state, metrics = chunk(state, data, root_key, jnp.uint32(step))
+                # the chunk donates `state`: until `state = new_state` below, only new_state holds the run (a
+                # signal now only sets stop.requested, so nothing interrupts this block half-way)
+                n = min(updates_per_dispatch, total_steps - step)
+                if n not in chunks:
+                    chunks[n] = make_chunk_fn(update, batch_size, n)
+                new_state, metrics = chunks[n](state, data, root_key, jnp.uint32(step))
                 metrics = jax.device_get(metrics)
                 for k, v in metrics.items():
                     bad = ~np.isfinite(v)
@@ -223,9 +226,9 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
                                         f"the last good checkpoint is kept in {out}")
                     acc.setdefault(k, []).append(float(np.mean(v)))
                 state = new_state
-                step += updates_per_dispatch
-                done_this_call += updates_per_dispatch
-                bar.update(updates_per_dispatch)
+                step += n
+                done_this_call += n
+                bar.update(n)
                 if step % log_every == 0 or step >= total_steps:
                     now = time.perf_counter()
                     row = {"step": step, **{k: float(np.mean(v)) for k, v in acc.items()},
@@ -244,12 +247,11 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
                     on_snapshot(state, step)  # before the checkpoint: a resumed run never skips a snapshot
                 if step % checkpoint_every == 0 or step >= total_steps:
                     checkpoint(state, step)
-        except KeyboardInterrupt:
-            interrupted["flag"] = True
         finally:
             bar.close()
-            signal.signal(signal.SIGTERM, old)
-        if interrupted["flag"] and step < total_steps:
+            stop.__exit__(None, None, None)
+        if stop.requested and step < total_steps:
             checkpoint(state, step)  # `state` is the result of the last finished dispatch: a clean point
-        return {"state": state, "step": step, "done": step >= total_steps, "interrupted": interrupted["flag"],
+            raise Interrupted(f"training {name}", step, total_steps, out, stop.first_signal)
+        return {"state": state, "step": step, "done": step >= total_steps, "interrupted": False,
                 "elapsed_s": time.perf_counter() - t0, "steps_this_call": done_this_call, "history": history}

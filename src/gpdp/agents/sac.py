@@ -21,7 +21,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import signal
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -50,6 +49,7 @@ from gpdp.checkpoint import (
 )
 from gpdp.envs import make_env
 from gpdp.errors import CheckpointError, GPDPError
+from gpdp.interrupt import GracefulStop, Interrupted
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 KIND = "sac"
@@ -466,9 +466,9 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
               progress: bool | None = None, stop_after: int | None = None, profile: str | None = None) -> dict:
     """Train SAC online; checkpoints into `out` and resumes exactly from the last checkpoint.
 
-    `stop_after` stops the process after that many steps of this call (for tests of resume). SIGTERM stops it
-    at the end of the episode in progress, after a checkpoint (at most one episode later: seconds); Ctrl-C
-    stops at once, from the last periodic checkpoint.
+    `stop_after` stops the process after that many steps of this call (for tests of resume). SIGINT or SIGTERM
+    stops it at the end of the episode in progress, after a checkpoint (at most one episode later: seconds), and
+    raises `gpdp.Interrupted`; a second Ctrl-C aborts at once, from the last periodic checkpoint.
     Each periodic evaluation runs the deterministic policy twice: `eval_episodes` episodes from their own start
     states (the protocol's rule, seeds 10000 + step + ...) and one episode from the single start state that
     `reset_seeds="authors"` trains on (seed + 2203), the authors' test condition.
@@ -596,12 +596,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
             with open(progress_path, newline="") as f:
                 fields = next(csv.reader(f), fields)
 
-        interrupted = {"flag": False}
-
-        def _sigterm(signum, frame):
-            interrupted["flag"] = True
-
-        old_term = signal.signal(signal.SIGTERM, _sigterm)
+        stop = GracefulStop("SAC training").__enter__()
 
         obs, _ = env.reset(seed=_episode_seed(config.seed, loop.episode, config.reset_seeds))
         act_params = state.actor
@@ -675,27 +670,27 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
                 bar.update(1)
                 if loop.step == config.warmup_steps + 1000:  # throughput clock starts after warm-up + compilation
                     t_speed, step_speed = time.perf_counter(), loop.step
-                if interrupted["flag"] and episode_end:
-                    # SIGTERM: the episode in progress is finished, then checkpointed (checkpoints are taken at
-                    # episode ends, where a resume acts exactly as the uninterrupted run), so nothing is lost
+                if stop.requested and episode_end:
+                    # SIGINT / SIGTERM: the episode in progress is finished, then checkpointed (checkpoints are
+                    # taken at episode ends, where a resume acts exactly as the uninterrupted run): nothing is lost
                     if loop.step < config.total_steps:
                         checkpoint()
                     break
                 if stop_after is not None and steps_this_call >= stop_after:
                     break
-        except KeyboardInterrupt:
-            interrupted["flag"] = True
         finally:
             bar.close()
-            signal.signal(signal.SIGTERM, old_term)
+            stop.__exit__(None, None, None)
             env.close()
         if loop.step >= config.total_steps:
             checkpoint()
         done = loop.step >= config.total_steps
+        if stop.requested and not done:
+            raise Interrupted("SAC training", loop.step, config.total_steps, out, stop.first_signal)
         t_end = time.perf_counter()
         speed = ((loop.step - step_speed) / (t_end - t_speed) if step_speed is not None and loop.step > step_speed
                  else None)
-        return {"step": loop.step, "done": done, "interrupted": interrupted["flag"],
+        return {"step": loop.step, "done": done, "interrupted": False,
                 "elapsed_s": t_end - t0, "steps_this_call": steps_this_call, "steps_per_s_after_warmup": speed}
 
 
