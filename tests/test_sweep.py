@@ -93,7 +93,8 @@ GRID = 'out = "o"\ntasks = ["Walker2d-v5"]\n[[runs]]\nalgorithms = ["gpdp"]\nsee
 def test_validation_names_the_bad_key_or_value():
     bad("tasks = [", "s.toml: not valid TOML")
     bad("colour = 1\n" + GRID, r"s.toml: colour: unknown key \(known: out, tasks")
-    bad(GRID.replace("Walker2d-v5", "Walker9-v5"), r"tasks: unknown task 'Walker9-v5'")
+    bad(GRID.replace("Walker2d-v5", "Walker9-v5"), r"tasks: 'Walker9-v5' is not a registered Gymnasium environment "
+        r"id; name its environment with \[task.Walker9-v5\] env")
     bad(GRID.replace('["gpdp"]', '["gpdp", "cql"]'), r"\[runs\]\[0\] algorithms: unknown value 'cql'; choose one "
         "of gpdp, dql")
     bad(GRID + 'profiles = ["fastest"]\n', r"\[runs\]\[0\] profiles: unknown value 'fastest'")
@@ -109,6 +110,82 @@ def test_validation_names_the_bad_key_or_value():
     bad(GRID.replace('tasks = ["Walker2d-v5"]', 'tasks = ["Ant-v5"]'), "no SAC agent is shipped for Ant-v5")
     bad(GRID + "[[runs]]\nalgorithms = ['gpdp']\nseeds = [0]\nsteps = 5\n", "two blocks train into")
     bad(GRID.replace("steps = 100", "steps = {dql = 100}"), r"steps: expected a value for each of gpdp")
+
+
+def test_validation_catches_at_parse_time_what_used_to_fail_after_training():
+    # a run checkpoints, logs and stops only between dispatches: 30 updates in dispatches of 20 trained 40
+    bad(GRID.replace("steps = 100", "steps = 30\nupdates_per_dispatch = 20"),
+        r"\[runs\]\[0\] steps: gpdp: 30 is not a multiple of updates_per_dispatch = 20")
+    bad(GRID + "checkpoint_every = 30\nupdates_per_dispatch = 20\n", r"checkpoint_every: gpdp: 30 is not a multiple")
+    # options of the wrong type or range, before the dataset is built
+    bad(GRID + 'options = { gp_points = "many" }\n', r"\[runs\]\[0\]\[options\] gp_points: expected int, got 'many'")
+    bad(GRID + "options = { hidden = 256 }\n", r"\[options\] hidden: expected a list of integers, got 256")
+    bad(GRID + "options = { expectile = 1.5 }\n", r"\[runs\]\[0\]\[options\]: gpdp: expectile must be in \(0, 1\)")
+    # a task with no default failing limb cannot be tabled: said now, not after everything has trained
+    bad(GRID.replace('tasks = ["Walker2d-v5"]', 'tasks = ["Swimmer-v5"]'),
+        r"\[task.Swimmer-v5\] env: Swimmer-v5 has no default failure for the shifted condition")
+    # labelled tasks of one environment
+    bad(GRID.replace('tasks = ["Walker2d-v5"]', 'tasks = ["a", "b"]') + '[task.a]\nenv = "Walker2d-v5"\n'
+        'out = "x"\n[task.b]\nenv = "Walker2d-v5"\nout = "x"\n', r"b and a write to the same folder")
+    bad(GRID.replace('tasks = ["Walker2d-v5"]', 'tasks = ["a"]') + '[task.a]\nenv = "Walker9-v5"\n',
+        r"\[task.a\] env: unknown task 'Walker9-v5'")
+
+
+def test_labelled_tasks_share_an_environment_and_a_task_table_replaces_the_top_level_behaviour(tmp_path):
+    text = f"""
+out = "{tmp_path / 'o'}"
+tasks = ["auto-sac1", "fixed-sac1", "shipped"]
+
+[behaviour]
+agent = "train"
+steps = 500
+alpha = 0.2
+
+[task.auto-sac1]
+env = "Walker2d-v5"
+behaviour = {{ seed = 1, alpha = "auto" }}
+
+[task.fixed-sac1]
+env = "Walker2d-v5"
+behaviour = {{ seed = 1, reset_seeds = "authors" }}
+
+[task.shipped]
+env = "Walker2d-v5"
+behaviour = {{ agent = "Walker2d-v5" }}
+
+[[runs]]
+algorithms = ["gpdp"]
+seeds = [0]
+steps = 100
+"""
+    sweep = parse_sweep(text, Path("s.toml"))
+    assert [t.name for t in sweep.tasks] == ["auto-sac1", "fixed-sac1", "shipped"]
+    assert {t.env_id for t in sweep.tasks} == {"Walker2d-v5"}
+    assert [t.out.name for t in sweep.tasks] == ["auto-sac1", "fixed-sac1", "shipped"]
+    behaviours = [s for s in sweep.steps if type(s).__name__ == "BehaviourStep"]
+    assert [(b.task, b.env, b.seed, b.alpha, b.reset_seeds) for b in behaviours] == [
+        ("auto-sac1", "Walker2d-v5", 1, "auto", None), ("fixed-sac1", "Walker2d-v5", 1, 0.2, "authors")]
+    shipped = sweep.tasks[2]
+    assert shipped.behaviour == "Walker2d-v5"  # the env id names the shipped agent, as in every command
+    runs = [s for s in sweep.steps if isinstance(s, RunStep)]
+    assert [r.name for r in runs] == ["auto-sac1 gpdp-seed0", "fixed-sac1 gpdp-seed0", "shipped gpdp-seed0"]
+    assert runs[0].needs == ("auto-sac1 dataset",)
+
+
+def test_committed_recipe_sweep_prints_each_behaviour_agents_command(capsys, monkeypatch):
+    monkeypatch.chdir(Path(__file__).parents[1])
+    assert main(["sweep", "results/walker2d-v5-recipes/sweep.toml", "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    for label, settings in (("ours-sac1", "--seed 1 --out results/walker2d-v5-recipes/ours-sac1/sac --alpha auto "
+                                          "--reset-seeds protocol"),
+                            ("authors-sac2", "--seed 2 --out results/walker2d-v5-recipes/authors-sac2/sac --alpha 0.2 "
+                                             "--reset-seeds authors"),
+                            ("alpha-0.2-sac0", "--seed 0 --out results/walker2d-v5-recipes/alpha-0.2-sac0/sac "
+                                               "--alpha 0.2 --reset-seeds protocol")):
+        assert f"gpdp collect sac --env Walker2d-v5 --steps 1000000 {settings} --eval-every 20000" in text, label
+    assert "ours-sac0 behaviour" not in text and "--policy Walker2d-v5 --env Walker2d-v5" in text
+    assert "--policy src/gpdp/assets/Walker2d-v5/sac-authors" in text
+    assert text.count(" gpdp-seed0 [") == 9 and text.count(" dql-seed0 [") == 3
 
 
 def test_expansion_gives_stable_names_and_dependencies(tmp_path):
@@ -136,7 +213,7 @@ options = {hidden = [32, 32]}
         "hopper-v5/runs/gpdp-seed1", "hopper-v5/runs/gpdp-authors-seed3", "hopper-v5/runs/gpdp-paper-seed3",
         "walker2d-v5/runs/dql-wide-seed0", "hopper-v5/runs/dql-wide-seed0"]
     assert runs[0].needs == ("Walker2d-v5 dataset",) and sweep.steps[2].needs == ("Walker2d-v5 behaviour",)
-    assert dict(runs[-1].options) == {"hidden": [32, 32]}  # gp_points etc. are not D-QL settings
+    assert dict(runs[-1].options) == {"hidden": (32, 32)}  # gp_points etc. are not D-QL settings
     assert runs[-1].updates_per_dispatch == 100 and runs[0].updates_per_dispatch == 20
     assert parse_sweep(text, Path("s.toml")) == sweep  # the same file, the same expansion
 
@@ -188,6 +265,43 @@ def test_local_sweep_runs_everything_then_trains_nothing_the_second_time(local_s
     assert all(r["skipped"] for r in again["records"]) and len(again["records"]) == 8
     assert file_states(out) == before
     assert table_numbers(out) == numbers
+
+
+def test_outputs_made_with_other_settings_are_not_finished(local_sweep, tmp_path, capsys):
+    """After the file's dataset size or a run's options change, --dry-run names each difference instead of
+    listing the step as finished, and a real sweep stops with one error line before it changes anything."""
+    import shutil
+
+    out = tmp_path / "changed"
+    shutil.copytree(local_sweep["out"], out)
+    text = TINY.replace("size = 2000", "size = 5000").replace("gp_points = 50", "gp_points = 80")
+    f = write_sweep(tmp_path, out, text)
+    assert main(["sweep", str(f), "--dry-run"]) == 0
+    listed = capsys.readouterr().out
+    assert "Walker2d-v5 dataset [made with other settings: size = 2000 on disk, 5000 in the sweep file]" in listed
+    assert "Hopper-v5 gpdp-seed1 [made with other settings: gp_points = 50 on disk, 80 in the sweep file]" in listed
+    assert "[finished]" in listed.split("Walker2d-v5 dataset")[0]  # the behaviour agents did not change
+    before = file_states(out)
+    assert main(["sweep", str(f)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("gpdp: error: Walker2d-v5 dataset: the dataset in ") and \
+        "size = 2000 on disk, 5000 in the sweep file" in err[0], err
+    assert file_states(out) == before
+    f = write_sweep(tmp_path, out, TINY.replace("steps = 300", "steps = 300\nalpha = 0.1"))
+    assert main(["sweep", str(f), "--dry-run"]) == 0
+    assert "Walker2d-v5 behaviour [made with other settings: alpha = None on disk, 0.1 in the sweep file]" in \
+        capsys.readouterr().out
+
+
+def test_bad_values_at_dry_run_are_one_error_line_and_write_nothing(tmp_path, capsys):
+    out = tmp_path / "never"
+    for text, said in ((TINY.replace("steps = 1000\n", "steps = 30\n"), "30 is not a multiple of updates_per_dispatch"),
+                       (TINY.replace("gp_points = 50", 'gp_points = "many"'), "gp_points: expected int, got 'many'")):
+        f = write_sweep(tmp_path, out, text)
+        assert main(["sweep", str(f), "--dry-run"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("gpdp: error: ") and said in err[0], err
+    assert not out.exists()
 
 
 def _kill_one_worker_mid_run(out: Path, killed: dict, stop: threading.Event) -> None:

@@ -66,6 +66,8 @@ class BehaviourStep:
     name: str
     """Label in progress lines and Ray task names."""
     task: str
+    """The sweep's name of the task (its Gymnasium id unless the file gives the task an `env`)."""
+    env: str
     """Gymnasium environment id."""
     out: Path
     """Checkpoint folder (TASK/sac)."""
@@ -104,6 +106,8 @@ class DatasetStep:
     name: str
     """Label in progress lines and Ray task names."""
     task: str
+    """The sweep's name of the task."""
+    env: str
     """Gymnasium environment id."""
     out: Path
     """The dataset file (TASK/dataset.npz)."""
@@ -132,7 +136,7 @@ class RunStep:
     name: str
     """Label in progress lines and Ray task names."""
     task: str
-    """Gymnasium environment id."""
+    """The sweep's name of the task."""
     algorithm: str
     """gpdp or dql."""
     profile: str
@@ -161,6 +165,9 @@ class RunStep:
     """GPUs the run asks Ray for."""
     needs: tuple[str, ...] = ()
     """Names of the steps that must finish first (the task's dataset)."""
+    config: tuple[tuple[str, Any], ...] = ()
+    """The agent's whole resolved config (profile, then options), as (field, JSON value): what a finished run
+    on disk must have been trained with."""
 
 
 Step = BehaviourStep | DatasetStep | RunStep
@@ -170,6 +177,9 @@ Step = BehaviourStep | DatasetStep | RunStep
 class Task:
     """One task of the sweep and where its outputs go."""
 
+    name: str
+    """The task's name in the file: its Gymnasium id, or any label with `[task.NAME] env = "ID"` (several
+    tasks of one environment, e.g. one per behaviour agent)."""
     env_id: str
     """Gymnasium environment id."""
     out: Path
@@ -216,7 +226,7 @@ TOP_KEYS = ("out", "tasks", "retries", "behaviour", "dataset", "task", "runs", "
 BEHAVIOUR_KEYS = ("agent", "steps", "seed", "profile", "alpha", "reset_seeds", "warmup_steps", "eval_every",
                   "eval_episodes", "checkpoint_every", "config", "num_cpus", "num_gpus")
 DATASET_KEYS = ("size", "seed", "reset_seeds", "num_envs", "num_cpus", "num_gpus")
-TASK_KEYS = ("out", "behaviour", "dataset")
+TASK_KEYS = ("out", "env", "behaviour", "dataset")
 RUNS_KEYS = ("algorithms", "seeds", "profiles", "steps", "tasks", "name", "options", "updates_per_dispatch",
              "checkpoint_every", "log_every", "snapshot_every", "num_cpus", "num_gpus")
 REPORT_KEYS = ("tables", "episodes", "curves")
@@ -317,7 +327,8 @@ def _option_value(value: Any, key: str, where: _Where) -> str:
     """A `gpdp train` option's value as its command line takes it."""
     if isinstance(value, bool):
         return "true" if value else "false"
-    if isinstance(value, list) and value and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+    if isinstance(value, list | tuple) and value and all(isinstance(v, int) and not isinstance(v, bool)
+                                                         for v in value):
         return ",".join(map(str, value))
     if isinstance(value, int | float | str):
         return str(value)
@@ -335,37 +346,84 @@ def agent_config_class(algorithm: str):
 
 
 def _options(value: Any, where: _Where, algorithms: tuple[str, ...]) -> tuple[tuple[str, Any], ...]:
-    """Agent settings beside the profile: each must be a field of one of the block's algorithms."""
+    """Agent settings beside the profile: each must be a field of one of the block's algorithms, of its type."""
+    import typing
+
     where = where.at("[options]")
     if not isinstance(value, dict):
         raise where.error("", f"expected a table of agent settings, got {value!r}")
-    fields = {a: {f.name for f in dataclasses.fields(agent_config_class(a))} for a in algorithms}
+    classes = [agent_config_class(a) for a in algorithms]
+    fields = {f.name: typing.get_type_hints(c)[f.name] for c in classes for f in dataclasses.fields(c)}
+    typed = []
     for key, v in value.items():
-        if not any(key in names for names in fields.values()):
+        if key not in fields:
             raise where.error(key, f"not a setting of {' or '.join(algorithms)} (the fields of GPDPConfig / "
                               "DQLConfig, as `gpdp train ALGORITHM --help` lists them with - for _)")
         _option_value(v, key, where)
-    return tuple(value.items())
+        typed.append((key, _typed_option(v, fields[key], key, where)))
+    return tuple(typed)
+
+
+def _typed_option(value: Any, hint, key: str, where: _Where) -> Any:
+    """An option's TOML value as its config field holds it; a value of another type is an error naming the key."""
+    import typing
+
+    ok = {bool: lambda v: isinstance(v, bool),
+          int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+          float: lambda v: isinstance(v, int | float) and not isinstance(v, bool),
+          str: lambda v: isinstance(v, str)}
+    if typing.get_origin(hint) is tuple:
+        if isinstance(value, list) and value and all(ok[int](x) for x in value):
+            return tuple(value)
+        raise where.error(key, f"expected a list of integers, got {value!r}")
+    check = ok.get(hint)
+    if check is not None and not check(value):
+        raise where.error(key, f"expected {getattr(hint, '__name__', hint)}, got {value!r}")
+    return float(value) if hint is float else value
+
+
+def _resolved_config(algorithm: str, profile: str, options: tuple[tuple[str, Any], ...],
+                     where: _Where) -> tuple[tuple[str, Any], ...]:
+    """The run's whole config (profile, then options) as JSON values; a value its config refuses (a range) is
+    an error now, not after the dataset has been built."""
+    from gpdp.profiles import config_for
+
+    try:
+        cfg = config_for(agent_config_class(algorithm), profile, dict(options))
+    except (GPDPError, ValueError, TypeError) as exc:
+        raise where.at("[options]").error("", f"{algorithm}: {exc}") from None
+    return tuple(json.loads(json.dumps(dataclasses.asdict(cfg))).items())
 
 
 def _merged(defaults: dict, override: Any, where: _Where, known: tuple[str, ...]) -> dict:
     return {**defaults, **_check_keys(override, known, where)}
 
 
-def _behaviour(spec: dict, task: str, out: Path, where: _Where) -> BehaviourStep | str:
+def _merged_behaviour(defaults: dict, override: Any, where: _Where) -> dict:
+    """A task's behaviour table over the top-level one. A task that names another agent than the top level's
+    replaces the top-level table (its training settings do not apply to an agent it does not train)."""
+    own = _check_keys(override, BEHAVIOUR_KEYS, where)
+    if "agent" in own and own["agent"] != defaults.get("agent", "shipped"):
+        return dict(own)
+    return {**defaults, **own}
+
+
+def _behaviour(spec: dict, task: str, env: str, out: Path, where: _Where) -> BehaviourStep | str:
     """A BehaviourStep when the sweep trains the agent, else the agent's folder (or the env id: shipped)."""
     from gpdp.policies import shipped_agent_dir
 
     agent = _str(spec.get("agent", "shipped"), "agent", where)
+    if agent == env:  # the env id names the shipped agent, as every command takes it
+        agent = "shipped"
     if agent != "train":
         extra = [k for k in spec if k not in ("agent", "num_cpus", "num_gpus")]
         if extra:
             raise where.error(extra[0], f"only applies with agent = 'train' (agent is {agent!r})")
         if agent == "shipped":
-            if shipped_agent_dir(task) is None:
-                raise where.error("agent", f"no SAC agent is shipped for {task}; use agent = 'train' or the path "
+            if shipped_agent_dir(env) is None:
+                raise where.error("agent", f"no SAC agent is shipped for {env}; use agent = 'train' or the path "
                                   "of a SAC checkpoint folder")
-            return task
+            return env
         return str(Path(agent).absolute())
     sac = _sac()
     own = {f.name for f in dataclasses.fields(sac.SACConfig)} - set(BEHAVIOUR_OWN_FIELDS)
@@ -381,7 +439,8 @@ def _behaviour(spec: dict, task: str, out: Path, where: _Where) -> BehaviourStep
         _number(alpha, "alpha", where)
     reset = spec.get("reset_seeds")
     return BehaviourStep(
-        name=f"{task} behaviour", task=task, out=out / "sac", steps=_int(spec.get("steps", 1_000_000), "steps", where),
+        name=f"{task} behaviour", task=task, env=env, out=out / "sac",
+        steps=_int(spec.get("steps", 1_000_000), "steps", where),
         seed=_seed(spec.get("seed", 0), "seed", where),
         profile=None if spec.get("profile") is None else _profile(spec["profile"], "profile", where),
         alpha=alpha, reset_seeds=None if reset is None else _str(reset, "reset_seeds", where, sac.RESET_SEEDS),
@@ -394,9 +453,10 @@ def _behaviour(spec: dict, task: str, out: Path, where: _Where) -> BehaviourStep
         num_gpus=_number(spec.get("num_gpus", 0), "num_gpus", where))
 
 
-def _dataset(spec: dict, task: str, out: Path, policy: str, needs: tuple[str, ...], where: _Where) -> DatasetStep:
+def _dataset(spec: dict, task: str, env: str, out: Path, policy: str, needs: tuple[str, ...],
+             where: _Where) -> DatasetStep:
     reset = _str(spec.get("reset_seeds", "protocol"), "reset_seeds", where, _sac().RESET_SEEDS)
-    return DatasetStep(name=f"{task} dataset", task=task, out=out / "dataset.npz", policy=policy,
+    return DatasetStep(name=f"{task} dataset", task=task, env=env, out=out / "dataset.npz", policy=policy,
                        size=_int(spec.get("size", 1_000_000), "size", where),
                        seed=_seed(spec.get("seed", 0), "seed", where), reset_seeds=reset,
                        num_envs=_int(spec.get("num_envs", 16), "num_envs", where),
@@ -440,12 +500,21 @@ def _runs(block: Any, index: int, tasks: dict[str, Task], where: _Where) -> list
     options = _options(block.get("options", {}), where, algorithms)
     cpus = _number(block.get("num_cpus", 1), "num_cpus", where)
     gpus = _number(block.get("num_gpus", 0), "num_gpus", where)
+    for algo in algorithms:
+        dispatch = min(upd[algo], steps[algo])
+        for key, value in (("steps", steps[algo]), ("checkpoint_every", ckpt[algo]), ("log_every", log_every[algo]),
+                           ("snapshot_every", snap[algo])):
+            if value is not None and value % dispatch:
+                raise where.error(key, f"{algo}: {value} is not a multiple of updates_per_dispatch = {dispatch} (a "
+                                  "run checkpoints, logs and stops only between dispatches)")
     runs = []
     for t in names:
         task = tasks[t]
         for algo in algorithms:
             own = {f.name for f in dataclasses.fields(agent_config_class(algo))}
+            mine = tuple((k, v) for k, v in options if k in own)
             for profile in profiles:
+                resolved = _resolved_config(algo, profile, mine, where)
                 for seed in seeds:
                     out = task.out / "runs" / f"{run_stem(algo, profile, name)}-seed{seed}"
                     runs.append(RunStep(
@@ -453,9 +522,19 @@ def _runs(block: Any, index: int, tasks: dict[str, Task], where: _Where) -> list
                         out=out, dataset=task.out / "dataset.npz",
                         updates_per_dispatch=min(upd[algo], steps[algo]),
                         checkpoint_every=ckpt[algo], log_every=log_every[algo], snapshot_every=snap[algo],
-                        options=tuple((k, v) for k, v in options if k in own), num_cpus=cpus, num_gpus=gpus,
-                        needs=(f"{t} dataset",)))
+                        options=mine, num_cpus=cpus, num_gpus=gpus, needs=(f"{t} dataset",), config=resolved))
     return runs
+
+
+def _check_failure(env: str, where: _Where) -> None:
+    """Every table evaluates the shifted condition: a task without a default failing limb cannot be tabled."""
+    from gpdp.envs import default_failed_joints
+
+    try:
+        default_failed_joints(env)
+    except GPDPError as exc:
+        raise where.error("env", f"{env} has no default failure for the shifted condition ({exc}); sweep tables "
+                          "need one (gpdp.envs.DEFAULT_FAILED_JOINTS)") from None
 
 
 def parse_sweep(text: str, source: Path) -> Sweep:
@@ -470,7 +549,7 @@ def parse_sweep(text: str, source: Path) -> Sweep:
         raise where.error("tasks", "missing (the list of Gymnasium environment ids)")
     if not raw.get("runs"):
         raise where.error("runs", "missing: at least one [[runs]] block (algorithms, seeds, steps)")
-    task_ids = _list(raw["tasks"], "tasks", where, _task_id)
+    task_ids = _list(raw["tasks"], "tasks", where, _str)
     per_task = _check_keys(raw.get("task", {}), task_ids, where.at("[task]"))
     behaviour_defaults = _check_keys(raw.get("behaviour", {}), BEHAVIOUR_KEYS, where.at("[behaviour]"))
     dataset_defaults = _check_keys(raw.get("dataset", {}), DATASET_KEYS, where.at("[dataset]"))
@@ -481,6 +560,16 @@ def parse_sweep(text: str, source: Path) -> Sweep:
     for t in task_ids:
         w = where.at(f"[task.{t}]")
         own = _check_keys(per_task.get(t, {}), TASK_KEYS, w)
+        if "env" in own:
+            env = _task_id(own["env"], "env", w)
+        else:
+            import gymnasium
+
+            if t not in gymnasium.registry:
+                raise where.error("tasks", f"{t!r} is not a registered Gymnasium environment id; name its "
+                                  f"environment with [task.{t}] env = \"ID\"")
+            env = t
+        _check_failure(env, w)
         if "out" in own:
             out = Path(_str(own["out"], "out", w))
         elif root is not None:
@@ -489,16 +578,21 @@ def parse_sweep(text: str, source: Path) -> Sweep:
             raise where.error("out", f"missing (the sweep's output folder), and [task.{t}] names no out")
         out = out.absolute()  # a Ray worker's current directory is not ours
         bw = w.at("[behaviour]") if "behaviour" in own else where.at("[behaviour]")
-        behaviour = _behaviour(_merged(behaviour_defaults, own.get("behaviour", {}), bw, BEHAVIOUR_KEYS), t, out, bw)
+        behaviour = _behaviour(_merged_behaviour(behaviour_defaults, own.get("behaviour", {}), bw), t, env, out, bw)
         needs: tuple[str, ...] = ()
         if isinstance(behaviour, BehaviourStep):
             shared.append(behaviour)
             needs, behaviour = (behaviour.name,), str(behaviour.out)
         dw = w.at("[dataset]") if "dataset" in own else where.at("[dataset]")
-        ds = _dataset(_merged(dataset_defaults, own.get("dataset", {}), dw, DATASET_KEYS), t, out, behaviour, needs,
-                      dw)
+        ds = _dataset(_merged(dataset_defaults, own.get("dataset", {}), dw, DATASET_KEYS), t, env, out, behaviour,
+                      needs, dw)
         datasets.append(ds)
-        tasks[t] = Task(env_id=t, out=out, behaviour=behaviour, dataset_size=ds.size)
+        tasks[t] = Task(name=t, env_id=env, out=out, behaviour=behaviour, dataset_size=ds.size)
+    outs: dict[Path, str] = {}
+    for t in tasks.values():
+        if t.out in outs:
+            raise where.error("task", f"{t.name} and {outs[t.out]} write to the same folder {t.out}: give one an out")
+        outs[t.out] = t.name
     blocks = raw["runs"]
     if not isinstance(blocks, list):
         raise where.error("runs", "expected [[runs]] blocks (an array of tables)")
@@ -533,7 +627,7 @@ def load_sweep(path: str | Path) -> Sweep:
 def behaviour_command(step: BehaviourStep) -> str:
     """The `gpdp collect sac` command a behaviour step amounts to (SACConfig fields it has no option for
     are named after it)."""
-    argv = ["gpdp", "collect", "sac", "--env", step.task, "--steps", str(step.steps), "--seed", str(step.seed),
+    argv = ["gpdp", "collect", "sac", "--env", step.env, "--steps", str(step.steps), "--seed", str(step.seed),
             "--out", str(step.out)]
     for option, value in (("--profile", step.profile), ("--alpha", step.alpha), ("--reset-seeds", step.reset_seeds),
                           ("--warmup-steps", step.warmup_steps)):
@@ -548,7 +642,7 @@ def behaviour_command(step: BehaviourStep) -> str:
 def step_argv(step: Step) -> list[str] | None:
     """The `gpdp` command line a step runs (None for a behaviour agent: it is trained through train_sac)."""
     if isinstance(step, DatasetStep):
-        return ["collect", "dataset", "--policy", step.policy, "--env", step.task, "--size", str(step.size),
+        return ["collect", "dataset", "--policy", step.policy, "--env", step.env, "--size", str(step.size),
                 "--seed", str(step.seed), "--reset-seeds", step.reset_seeds, "--num-envs", str(step.num_envs),
                 "--out", str(step.out), "--quiet"]
     if isinstance(step, RunStep):
@@ -573,19 +667,121 @@ def _read_json(path: Path) -> dict | None:
 
 
 def is_finished(step: Step) -> bool:
-    """Its output is complete: nothing of it is left to compute."""
+    """Its output is complete and was made with the step's settings: nothing of it is left to compute. Output
+    made with other settings (the file changed after it ran) is a GPDPError naming each difference, never
+    "finished": the sweep would otherwise table a run it does not describe."""
     if isinstance(step, DatasetStep):
-        return step.out.is_file()
+        if not step.out.is_file():
+            return False
+        _check_same(step, _dataset_differences(step))
+        return True
     if isinstance(step, BehaviourStep):
+        saved = _read_json(step.out / "config.json")
+        if saved is None:
+            return False
+        _check_same(step, _differences(saved, _behaviour_wanted(step), _behaviour_defaults()))
         loop = _read_json(step.out / "loop.json")
+        if loop is not None and loop.get("step", 0) > step.steps:
+            raise GPDPError(f"{step.out} was trained for {loop['step']} environment steps, more than the sweep's "
+                            f"{step.steps}")
         return loop is not None and loop.get("step", 0) >= step.steps and (step.out / "policy.json").exists()
     header = _read_json(step.out / "agent.json")
+    saved = header["config"] | {"seed": header.get("seed")} if header is not None else _read_json(
+        step.out / "config.json")
+    if saved is None:
+        return False
+    wanted = dict(step.config) | {"seed": step.seed}
+    if wanted.get("matmul_precision") == "auto":  # resolved per machine when the run started: any value is it
+        wanted.pop("matmul_precision")
+    _check_same(step, _differences(saved, wanted, _agent_defaults(step.algorithm)))
     if header is None:
         return False
     trained = int(header.get("trained_steps", 0))
     if trained > step.steps:
         raise GPDPError(f"{step.out} was trained for {trained} updates, more than the sweep's {step.steps}")
     return trained == step.steps
+
+
+def _differences(saved: dict, wanted: dict, defaults: dict) -> list[str]:
+    """`key: X on disk, Y in the sweep file` for each wanted setting the saved one differs from (a setting the
+    saved record lacks was added to gpdp later, with the default that keeps the old behaviour)."""
+    out = []
+    for key, value in wanted.items():
+        have = saved.get(key, defaults.get(key))
+        if have != value and not (isinstance(have, int | float) and isinstance(value, int | float) and have == value):
+            out.append(f"{key} = {have!r} on disk, {value!r} in the sweep file")
+    return out
+
+
+class SettingsDiffer(GPDPError):
+    """A step's output on disk was made with other settings than the sweep file's; `differences` names them."""
+
+    def __init__(self, message: str, differences: list[str]):
+        super().__init__(message)
+        self.differences = differences
+
+
+def _check_same(step: Step, differences: list[str]) -> None:
+    if differences:
+        what = {BehaviourStep: "behaviour agent", DatasetStep: "dataset", RunStep: "run"}[type(step)]
+        raise SettingsDiffer(f"{step.name}: the {what} in {_show(step.out)} was made with other settings than the "
+                             f"sweep file's ({'; '.join(differences)}); restore the file's settings, or move that "
+                             "output away to make it again", differences)
+
+
+def _agent_defaults(algorithm: str) -> dict:
+    return json.loads(json.dumps({f.name: f.default for f in dataclasses.fields(agent_config_class(algorithm))},
+                                 default=str))
+
+
+def _behaviour_defaults() -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(_sac().SACConfig())))
+
+
+def _behaviour_config(step: BehaviourStep):
+    """The SACConfig a behaviour step trains (its profile's settings, then the file's)."""
+    from gpdp.profiles import behaviour_options
+
+    sac = _sac()
+    settings = behaviour_options(step.profile, {"alpha": step.alpha, "reset_seeds": step.reset_seeds,
+                                                "warmup_steps": step.warmup_steps})
+    alpha = None if settings["alpha"] == "auto" else float(settings["alpha"])
+    return sac.SACConfig(env_id=step.env, total_steps=step.steps, seed=step.seed, alpha=alpha,
+                         reset_seeds=settings["reset_seeds"], warmup_steps=int(settings["warmup_steps"]),
+                         eval_every=step.eval_every, eval_episodes=step.eval_episodes,
+                         checkpoint_every=step.checkpoint_every, **dict(step.config))
+
+
+def _behaviour_wanted(step: BehaviourStep) -> dict:
+    wanted = json.loads(json.dumps(dataclasses.asdict(_behaviour_config(step))))
+    wanted.pop("total_steps")  # a run may be extended: more steps is not another agent
+    return wanted
+
+
+def _dataset_differences(step: DatasetStep) -> list[str]:
+    import numpy as np
+
+    try:
+        with np.load(step.out, allow_pickle=False) as z:
+            meta = json.loads(z["__metadata__"].tobytes().decode())
+    except (OSError, ValueError, KeyError) as exc:
+        return [f"its metadata cannot be read ({type(exc).__name__})"]
+    wanted = {"env_id": step.env, "size": step.size, "seed": step.seed, "reset_seeds": step.reset_seeds,
+              "num_envs": step.num_envs}
+    out = _differences(meta, wanted, {"reset_seeds": "protocol"})
+    policy = _read_json(_behaviour_policy_file(step.policy))
+    made_by = meta.get("behaviour_policy_hash")
+    if policy is not None and made_by and policy.get("params_hash") and policy["params_hash"] != made_by:
+        out.append(f"behaviour agent params-hash {made_by[:16]} on disk, {policy['params_hash'][:16]} for "
+                   f"{_show(Path(step.policy))}")
+    return out
+
+
+def _behaviour_policy_file(policy: str) -> Path:
+    from gpdp.policies import shipped_agent_dir
+
+    shipped = shipped_agent_dir(policy) if "/" not in policy else None
+    return (Path(shipped) if shipped is not None else Path(policy)) / "policy.json"
 
 
 class RunInterrupted(Exception):
@@ -633,17 +829,7 @@ def execute(step: Step, runner: Runner) -> dict:
 def _train_behaviour(step: BehaviourStep) -> bool:
     """`gpdp collect sac --resume` with the step's settings (and the SACConfig fields the command has no option
     for); True when it has trained all its steps."""
-    from gpdp.profiles import behaviour_options
-
-    sac = _sac()
-    settings = behaviour_options(step.profile, {"alpha": step.alpha, "reset_seeds": step.reset_seeds,
-                                                "warmup_steps": step.warmup_steps})
-    alpha = None if settings["alpha"] == "auto" else float(settings["alpha"])
-    cfg = sac.SACConfig(env_id=step.task, total_steps=step.steps, seed=step.seed, alpha=alpha,
-                        reset_seeds=settings["reset_seeds"], warmup_steps=int(settings["warmup_steps"]),
-                        eval_every=step.eval_every, eval_episodes=step.eval_episodes,
-                        checkpoint_every=step.checkpoint_every, **dict(step.config))
-    res = sac.train_sac(cfg, step.out, resume=True, progress=False, profile=step.profile)
+    res = _sac().train_sac(_behaviour_config(step), step.out, resume=True, progress=False, profile=step.profile)
     return bool(res["done"])
 
 
@@ -666,12 +852,15 @@ def _progress_line(i: int, n: int, record: dict) -> str:
 
 
 def check_inputs(sweep: Sweep) -> None:
-    """Behaviour agents named by path must exist before anything runs."""
+    """Before anything runs: behaviour agents named by path exist, and no output on disk was made with other
+    settings than the file's (is_finished raises, naming them)."""
     for task in sweep.tasks:
-        trained = any(isinstance(s, BehaviourStep) and s.task == task.env_id for s in sweep.steps)
+        trained = any(isinstance(s, BehaviourStep) and s.task == task.name for s in sweep.steps)
         if not trained and task.behaviour != task.env_id and not (Path(task.behaviour) / "policy.json").exists():
-            raise GPDPError(f"{task.env_id}: the behaviour agent {_show(Path(task.behaviour))} is not a SAC "
+            raise GPDPError(f"{task.name}: the behaviour agent {_show(Path(task.behaviour))} is not a SAC "
                             "checkpoint folder (no policy.json); train it first or set behaviour agent = 'train'")
+    for step in sweep.steps:
+        is_finished(step)
 
 
 def run_local(sweep: Sweep, runner: Runner, log=print) -> list[dict]:
@@ -966,7 +1155,7 @@ def table_preset(sweep: Sweep, task: Task):
     `sweep`; None when the task has no plain runs."""
     from gpdp.reproduce import PRESETS, Preset
 
-    plain = [s for s in sweep.steps if isinstance(s, RunStep) and s.task == task.env_id
+    plain = [s for s in sweep.steps if isinstance(s, RunStep) and s.task == task.name
              and s.out.name == f"{s.algorithm}-seed{s.seed}"]
     if not plain:
         return None
@@ -990,9 +1179,9 @@ def write_tables(sweep: Sweep, log=print, progress: bool | None = False) -> list
     for task in sweep.tasks:
         preset = table_preset(sweep, task)
         if preset is None:
-            log(f"{task.env_id}: no runs with the plain names (gpdp-seedN, dql-seedN): no table")
+            log(f"{task.name}: no runs with the plain names (gpdp-seedN, dql-seedN): no table")
             continue
-        log(f"{task.env_id}: evaluating the finished runs for the table ({preset.episodes} episodes per condition)")
+        log(f"{task.name}: evaluating the finished runs for the table ({preset.episodes} episodes per condition)")
         behaviour = None if task.behaviour == task.env_id else task.behaviour
         if behaviour is not None and Path(behaviour).is_relative_to(Path.cwd()):
             # the table's plan.json is committed: it names the agent as the sweep file does, not by this machine's path
@@ -1000,7 +1189,7 @@ def write_tables(sweep: Sweep, log=print, progress: bool | None = False) -> list
         with contextlib.redirect_stdout(io.StringIO()) if log is _quiet else contextlib.nullcontext():
             res = reproduce(preset, task.out, env_id=task.env_id, behaviour=behaviour, progress=progress, log=log,
                             evaluate_only=True, curves=sweep.report.curves, replan=True)
-        results.append({"task": task.env_id, **res})
+        results.append({"task": task.name, **res})
     return results
 
 
@@ -1012,13 +1201,18 @@ def describe(sweep: Sweep) -> str:
     """The expanded sweep, one line per step (`--dry-run`)."""
     lines = [f"{sweep.source}: {len(sweep.tasks)} task(s), {len(sweep.steps)} step(s)"]
     for step in sweep.steps:
-        state = "finished" if is_finished(step) else "to run"
+        try:
+            state = "finished" if is_finished(step) else "to run"
+        except SettingsDiffer as exc:  # listed, not raised: --dry-run shows every such step
+            state = f"made with other settings: {'; '.join(exc.differences)}"
+        except GPDPError as exc:
+            state = f"cannot run: {exc}"
         argv = step_argv(step)
         command = "gpdp " + " ".join(argv) if argv else behaviour_command(step)
         lines.append(f"{step.name} [{state}] -> {_show(step.out)}\n    {command.replace(f'{Path.cwd()}/', '')}")
     for task in sweep.tasks:
         if table_preset(sweep, task) is not None and sweep.report.tables:
-            lines.append(f"{task.env_id} table -> {_show(task.out / 'table.md')}")
+            lines.append(f"{task.name} table -> {_show(task.out / 'table.md')}")
     return "\n".join(lines)
 
 
