@@ -245,3 +245,22 @@ def test_auto_precision_is_bfloat16_only_where_accelerated():
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().splitlines()[-1] == "float32"  # emulated bfloat16 would be slower: not chosen
+
+
+def test_bench_names_the_machine_and_the_matmul_limit_and_refuses_unknown_keys(capsys):
+    from gpdp.bench import format_bench, run_bench
+    from gpdp.checkpoint import cpu_model, instruction_set_path
+    from gpdp.cli import main
+    from gpdp.errors import GPDPError
+
+    with pytest.raises(GPDPError, match="unknown key 'nonsense_key'; the keys: gpdp_update_steps_per_s"):
+        run_bench(quick=True, only=("nonsense_key",))
+    assert main(["bench", "--only", "nonsense_key"]) == 2
+    assert capsys.readouterr().err.startswith("gpdp: error: gpdp bench --only: unknown key 'nonsense_key'")
+    res = run_bench(quick=True, only=("matmul_gflops_256_float32", "gpdp_update_gflop"))
+    assert res["matmul_gflops_256_float32"] > 0
+    assert 0.9 < res["gpdp_update_gflop"] < 1.3  # XLA's count for the paper's networks at batch 256: ~1.08
+    m = res["machine"]
+    assert m["cpu_model"] == cpu_model() and m["instruction_set"] == instruction_set_path() != ""
+    assert res["packages"]["jax"] and res["packages"]["numpy"]
+    assert m["cpu_model"] in format_bench(res) and m["instruction_set"] in format_bench(res)

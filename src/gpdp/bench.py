@@ -7,12 +7,15 @@ action for 1 / 10 environments, numpy in and out, GP with 1000 points), gp_fit_s
 (hyper-parameter fit + factorisation, 17-d states, 6 outputs), dql_update_steps_per_s,
 sgpr_fit_s_50000_m1000 (sparse GP, 50k states, 1000 inducing points, sigma_p^2 held at 4 as the recommended
 profile does), gpdp_action_ms_1_m1000 / _10_m1000 (one guided action with that sparse GP).
+
+The limit the updates run against: matmul_gflops_256_float32 (a 256 x 256 x 256 float32 product in XLA, the
+shape of a hidden layer at batch 256) and gpdp_update_gflop (XLA's count of one GPDP update's floating-point
+work); gpdp_update_gflops_float32 = updates/s x GFLOP per update, and its share of the matmul rate says how near
+the update runs to what this CPU's products allow.
 """
 
 from __future__ import annotations
 
-import os
-import platform
 import statistics
 import time
 
@@ -113,16 +116,52 @@ def sgpr_fit_s(n: int, m: int, repeats: int) -> float:
     return _median_time(lambda: SparseGP.fit(x, y, m, signal_variance=4.0), repeats)
 
 
+KEYS = ("gpdp_update_steps_per_s", "dql_update_steps_per_s", "gpdp_action_ms_1", "gpdp_action_ms_10",
+        "gp_fit_s_1000", "gp_fit_s_5000", "sgpr_fit_s_50000_m1000", "gpdp_action_ms_1_m1000",
+        "gpdp_action_ms_10_m1000", "matmul_gflops_256_float32", "gpdp_update_gflop")
+
+
+def matmul_gflops(n: int = 256, calls: int = 200, repeats: int = 5) -> float:
+    """GFLOP/s of an n x n x n float32 product in XLA on this device, `calls` chained products per timing."""
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)) / np.sqrt(n), jnp.float32)
+
+    @jax.jit
+    def chain(x):
+        return jax.lax.fori_loop(0, calls, lambda _, y: jnp.tanh(y @ a), x)
+
+    jax.block_until_ready(chain(a))
+    return 2 * n**3 * calls / _median_time(lambda: jax.block_until_ready(chain(a)), repeats) / 1e9
+
+
+def update_gflop(agent, batch_size: int = 256) -> float | None:
+    """XLA's floating-point operation count of one update (cost analysis of the compiled chunk of one)."""
+    from gpdp.training import chunk_fn
+
+    data = _random_data(10_000)
+    state = agent.init(jax.random.PRNGKey(0))
+    compiled = jax.jit(chunk_fn(agent.update, batch_size, 1)).lower(state, data, jax.random.PRNGKey(1),
+                                                                     jnp.uint32(0)).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list | tuple) else cost
+    flops = (cost or {}).get("flops")
+    return None if flops is None else float(flops) / 1e9
+
+
 def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
     from gpdp import kernels
     from gpdp.agents.diffusion_ql import DQL, DQLConfig
     from gpdp.agents.gpdp import GPDP, GPDPConfig
+    from gpdp.checkpoint import all_packages
+    from gpdp.checkpoint import machine as describe_machine
+    from gpdp.errors import GPDPError
 
+    unknown = [o for o in only if not any(o == k or o.startswith(k + "_") for k in KEYS)]
+    if unknown:
+        raise GPDPError(f"gpdp bench --only: unknown key {unknown[0]!r}; the keys: {', '.join(KEYS)}")
     want = (lambda k: not only or any(o == k or o.startswith(k + "_") for o in only))
-    machine = {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-               "jax_backend": jax.default_backend(), "jax": jax.__version__,
+    machine = {**describe_machine(), "jax_backend": jax.default_backend(), "jax": jax.__version__,
                "device": f"{len(jax.devices())} x {jax.devices()[0].device_kind}"}
-    res: dict = {"quick": quick, "machine": machine}
+    res: dict = {"quick": quick, "machine": machine, "packages": all_packages()}
     reps = 3 if quick else 7
     for key, agent_cls, config_cls, updates in (("gpdp_update_steps_per_s", GPDP, GPDPConfig, 100 if quick else 500),
                                                 ("dql_update_steps_per_s", DQL, DQLConfig, 20 if quick else 100)):
@@ -150,6 +189,16 @@ def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
         if want(f"gpdp_action_ms_{envs}_m1000"):
             res[f"gpdp_action_ms_{envs}_m1000"] = round(gpdp_action_ms(envs, calls=100 if quick else 500,
                                                                        sparse=True), 3)
+    if want("matmul_gflops_256_float32"):
+        res["matmul_gflops_256_float32"] = round(matmul_gflops(calls=50 if quick else 200), 1)
+    if want("gpdp_update_gflop"):
+        flop = update_gflop(GPDP(GPDPConfig(matmul_precision="float32"), 17, 6))
+        res["gpdp_update_gflop"] = None if flop is None else round(flop, 3)
+    if res.get("gpdp_update_gflop") and "gpdp_update_steps_per_s_float32" in res:
+        res["gpdp_update_gflops_float32"] = round(res["gpdp_update_gflop"] * res["gpdp_update_steps_per_s_float32"], 1)
+        if res.get("matmul_gflops_256_float32"):
+            res["gpdp_update_share_of_matmul_rate"] = round(res["gpdp_update_gflops_float32"]
+                                                            / res["matmul_gflops_256_float32"], 3)
     if "gpdp_update_steps_per_s" in res and "dql_update_steps_per_s" in res:
         res["dql_to_gpdp_update_ratio"] = round(res["dql_update_steps_per_s"] / res["gpdp_update_steps_per_s"], 3)
     return res
@@ -158,11 +207,12 @@ def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
 def format_bench(res: dict) -> str:
     lines = ["| metric | value |", "|---|---:|"]
     for k, v in res.items():
-        if k in ("machine", "quick", "matmul_precision"):
+        if k in ("machine", "quick", "matmul_precision", "packages"):
             continue
         lines.append(f"| {k} | {'skipped (--quick)' if v is None else v} |")
     m = res["machine"]
-    lines.append(f"\n{m['cpus']} CPUs, {m['processor']}, JAX {m['jax']} on {m['jax_backend']} ({m.get('device')})"
+    lines.append(f"\n{m['cpus']} CPUs, {m.get('cpu_model', m['processor'])}; {m.get('instruction_set')}; "
+                 f"JAX {m['jax']} on {m['jax_backend']} ({m.get('device')})"
                  + (f"; default matmul precision {res['matmul_precision']}" if "matmul_precision" in res else "")
                  + (f", bfloat16 matmuls: {m['bf16_matmul']}" if "bf16_matmul" in m else "")
                  + (" (quick)" if res["quick"] else ""))

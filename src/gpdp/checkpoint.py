@@ -167,13 +167,59 @@ def versions() -> dict[str, str]:
     return out
 
 
+def all_packages() -> dict[str, str]:
+    """name -> version of every distribution installed in this environment (what `pip freeze` would pin)."""
+    import importlib.metadata as md
+
+    return dict(sorted((d.metadata["Name"].lower(), d.version) for d in md.distributions() if d.metadata["Name"]))
+
+
+def _cpuinfo() -> dict[str, str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            first = f.read().split("\n\n")[0]
+    except OSError:
+        return {}
+    return {k.strip(): v.strip() for k, _, v in (line.partition(":") for line in first.splitlines())}
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), else what the platform says."""
+    return _cpuinfo().get("model name") or platform.processor() or platform.machine()
+
+
+def instruction_set_path() -> str:
+    """Which matmul route this machine's training takes: GPU, AMX bf16 (gpdp.kernels), or the widest CPU vector
+    extension XLA's float32 products use here (AVX-512, AVX2 + FMA). Read from the CPU flags, without building
+    the AMX kernel; the records' `bf16_matmul` says whether it loaded."""
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return f"GPU ({jax.devices()[0].device_kind})"
+    flags = set(_cpuinfo().get("flags", "").split())
+    if {"amx_bf16", "amx_tile", "avx512_bf16"} <= flags:
+        return "AMX-BF16 (bfloat16 matmuls in gpdp.kernels; float32 with AVX-512)"
+    if "avx512f" in flags:
+        return "AVX-512, float32"
+    if {"avx2", "fma"} <= flags:
+        return "AVX2 + FMA, float32 (no AVX-512, no AMX)"
+    return f"{platform.machine()}, float32"
+
+
+def machine() -> dict[str, Any]:
+    """The machine a number was made on: what `gpdp bench` and every record name."""
+    return {"cpus": os.cpu_count(), "processor": platform.machine(), "cpu_model": cpu_model(),
+            "instruction_set": instruction_set_path()}
+
+
 def provenance() -> dict[str, Any]:
     return {
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "git_commit": git_commit(),
         "versions": versions(),
-        "machine": {"cpus": os.cpu_count(), "processor": platform.machine()},
+        "machine": machine(),
         "bf16_matmul": _bf16_matmul_status(),
+        "packages": all_packages(),
     }
 
 
