@@ -4,7 +4,16 @@ import numpy as np
 import pytest
 
 from gpdp.errors import GPDPError
-from gpdp.report import aggregate, bootstrap_ci, claims, probability_of_improvement, table1_markdown
+from gpdp.report import (
+    aggregate,
+    bootstrap_ci,
+    claims,
+    paired_difference,
+    poi_markdown,
+    probability_of_improvement,
+    t_interval,
+    table1_markdown,
+)
 
 
 def test_probability_of_improvement_by_hand():
@@ -26,6 +35,49 @@ def test_bootstrap_ci_by_hand():
     assert lo < 49.5 < hi and hi - lo == pytest.approx(2 * 1.96 * np.std(np.arange(100.0)) / 10, rel=0.1)
 
 
+@pytest.mark.parametrize("n", [3, 5])
+def test_the_seed_interval_covers_what_it_says_and_the_bootstrap_would_not(n):
+    """Normal seed averages: the nominal 95 % Student t interval covers the true mean 93-97 % of the time; the
+    percentile bootstrap of the mean, what the tables used before, covers far less with a handful of seeds."""
+    rng = np.random.default_rng(n)
+    trials = 2000
+    samples = rng.normal(4000.0, 150.0, size=(trials, n))
+    t_cover = np.mean([lo <= 4000.0 <= hi for lo, hi in map(t_interval, samples)])
+    assert 0.93 <= t_cover <= 0.97, t_cover
+    boot_cover = np.mean([lo <= 4000.0 <= hi for lo, hi in (bootstrap_ci(x, num_resamples=2000) for x in samples[:400])])
+    assert boot_cover < 0.9, boot_cover  # about 75 % at n = 3
+    lo, hi = t_interval([4232.0, 4257.3, 4152.9])  # the committed example: wider than [lowest, highest] seed
+    assert lo < 4152.9 and hi > 4257.3
+    with pytest.raises(ValueError):
+        t_interval([1.0])
+
+
+def test_paired_difference_by_hand():
+    pd = paired_difference([10.0, 20.0, 30.0], [8.0, 21.0, 25.0])  # differences 2, -1, 5
+    assert pd["pairs"] == 3 and pd["mean"] == pytest.approx(2.0) and pd["share_above"] == pytest.approx(2 / 3)
+    lo, hi = pd["ci95"]
+    assert lo == pytest.approx(2.0 - 4.302653 * 3.0 / np.sqrt(3), rel=1e-5) and hi > 2.0
+
+
+def _seed(avg, rets):
+    return {"conditions": {c: {"average": avg, "episodes": [{"return": r} for r in rets]}
+                           for c in ("normal", "shifted")}}
+
+
+def test_improvement_over_seeds_only_where_both_sides_have_several_runs():
+    records = {"GPDP": [_seed(10.0, [9, 11]), _seed(20.0, [19, 21]), _seed(30.0, [29, 31])],
+               "SAC-D": [_seed(15.0, [14, 16])],
+               "D-QL": [_seed(5.0, [4, 6]), _seed(25.0, [24, 26])],
+               "Diffusion (no guidance)": [_seed(8.0, [7, 9]), _seed(21.0, [20, 22]), _seed(25.0, [24, 26])]}
+    md = poi_markdown(records)
+    row = md.splitlines()[2].split(" | ")
+    # SAC-D is one run: GPDP's six episodes against its two, 8 of 12 pairs higher
+    assert f"{8 / 12:.2f} (episodes, vs one run)" in row[2]
+    assert row[3] == f"{probability_of_improvement([10, 20, 30], [5, 25]):.2f}"  # over seeds: 4 of 6 pairs
+    assert row[4].startswith("0.67 of seeds, +2 [") and row[4].endswith("(paired) |")
+    assert "over training seeds" in md and "vs one run" in md and "seed by seed" in md
+
+
 def _run(avg, mx, rets):
     return {"average": avg, "maximum": mx, "episodes": [{"return": r} for r in rets]}
 
@@ -38,6 +90,8 @@ def test_aggregate_and_claims_on_a_fixed_example():
     g = agg["GPDP"]["normal"]
     assert g["average"] == 100.0 and g["maximum"] == 115.0 and g["best_episode"] == 130.0
     assert g["ci_over"] == "training seeds" and agg["SAC-S"]["normal"]["ci_over"].startswith("evaluation")
+    assert g["ci_method"] == "Student t over 2 training-seed averages" and g["ci95"] == t_interval([90.0, 110.0])
+    assert g["seed_range"] == (90.0, 110.0)
     c = {x["claim"][:3]: x["holds"] for x in claims(agg)}
     assert c == {"(1)": False, "(2)": True, "(3)": False}  # 50 vs 50; 100 >= 95; 100 is not above 100
     md = table1_markdown(agg)

@@ -1,9 +1,17 @@
 """Statistics, the Table-1 layout and figures from evaluation records.
 
 Statistics beyond the paper (which trained one agent per algorithm):
-- `bootstrap_ci(x)`: percentile bootstrap 95 % interval of the mean of x (Efron & Tibshirani 1993);
+- `t_interval(x)`: the Student t 95 % interval of the mean of a handful of training-seed averages (mean +- t_{n-1}
+  s / sqrt(n)); its coverage is 95 % for normal seed averages at any n >= 2 (the tests simulate n = 3 and 5).
+  The percentile bootstrap of the mean is not used over seeds: with 3 seeds it can only return [lowest, highest]
+  (resampling the lowest three times has probability 1/27 > 2.5 %), an interval that covers about 75 %;
+- `bootstrap_ci(x)`: percentile bootstrap 95 % interval of the mean of x (Efron & Tibshirani 1993), used over the
+  evaluation episodes of one training run (10-30 values);
 - `probability_of_improvement(x, y)`: P(X > Y) = 1/(n m) sum_ij [x_i > y_j] + 1/2 [x_i = y_j], the
-  Mann-Whitney form used by rliable (Agarwal et al. 2021) for one task, over training runs.
+  Mann-Whitney form used by rliable (Agarwal et al. 2021) for one task, over training runs when both sides have
+  several, and over evaluation episodes (labelled so) when a side is one run;
+- `paired_difference(x, y)`: GPDP against its own networks without guidance, seed by seed (the same runs): the
+  mean difference with its t interval, and the share of seeds where the guided policy is higher.
 """
 
 from __future__ import annotations
@@ -40,6 +48,29 @@ def bootstrap_ci(x, level: float = 0.95, num_resamples: int = 10_000, seed: int 
     return float(lo), float(hi)
 
 
+def t_interval(x, level: float = 0.95) -> tuple[float, float]:
+    """Student t interval of the mean of x (n >= 2 values, e.g. one average per training seed)."""
+    from scipy import stats
+
+    x = np.asarray(x, np.float64)
+    if x.size < 2:
+        raise ValueError("t_interval needs at least two values")
+    half = stats.t.ppf(0.5 + level / 2, df=x.size - 1) * x.std(ddof=1) / np.sqrt(x.size)
+    return float(x.mean() - half), float(x.mean() + half)
+
+
+def paired_difference(x, y, level: float = 0.95) -> dict[str, Any]:
+    """x_i - y_i over pairs (the same training seed with and without guidance): mean, t interval (n >= 2), and the
+    share of pairs with x_i > y_i (ties count one half)."""
+    d = np.asarray(x, np.float64) - np.asarray(y, np.float64)
+    if d.size == 0:
+        raise ValueError("paired_difference needs at least one pair")
+    out = {"pairs": int(d.size), "mean": float(d.mean()), "share_above": float(np.mean((d > 0) + 0.5 * (d == 0)))}
+    if d.size >= 2:
+        out["ci95"] = t_interval(d, level)
+    return out
+
+
 def probability_of_improvement(x, y) -> float:
     """P(X > Y) with ties counting one half, over all pairs (x_i, y_j)."""
     x = np.asarray(x, np.float64)[:, None]
@@ -58,11 +89,14 @@ def aggregate(runs: list[dict]) -> dict[str, Any]:
            "maximum": float(np.mean(maxs)), "best_episode": float(np.max(episodes)),
            "std_over_episodes": float(np.std(episodes))}
     if len(runs) >= 2:
-        out["ci95"] = bootstrap_ci(avgs)
+        out["ci95"] = t_interval(avgs)
         out["ci_over"] = "training seeds"
+        out["ci_method"] = f"Student t over {len(runs)} training-seed averages"
+        out["seed_range"] = (float(np.min(avgs)), float(np.max(avgs)))
     else:
         out["ci95"] = bootstrap_ci(episodes)
         out["ci_over"] = "evaluation episodes (one training run)"
+        out["ci_method"] = f"percentile bootstrap over {len(episodes)} evaluation episodes"
     return out
 
 
@@ -116,20 +150,45 @@ def table1_markdown(agg: dict[str, dict[str, dict]], with_paper: bool = True) ->
     return "\n".join(lines)
 
 
-def poi_markdown(agg_runs: dict[str, dict[str, list[float]]]) -> str:
-    lines = ["| condition | P(GPDP > SAC-S) | P(GPDP > SAC-D) | P(GPDP > D-QL) | P(GPDP > Diffusion) |",
-             "|---|---:|---:|---:|---:|"]
-    if "GPDP" not in agg_runs:
+def poi_markdown(records: dict[str, list[dict]]) -> str:
+    """P(GPDP > X) per condition: over training seeds where both sides have several runs; over evaluation episodes,
+    marked `(episodes, vs one run)`, where one side is a single run (three values against one would only give
+    0, 1/3, 2/3 or 1); and for GPDP's own unguided networks, paired by seed."""
+    if "GPDP" not in records:
         return ""
+    others = ("SAC-S", "SAC-D", "D-QL", "Diffusion (no guidance)")
+    lines = ["| condition | " + " | ".join(f"P(GPDP > {b})" for b in others) + " |", "|---|" + "---:|" * len(others)]
+    gpdp = records["GPDP"]
+    notes = set()
     for cond in ("normal", "shifted"):
         cells = []
-        for b in ("SAC-S", "SAC-D", "D-QL", "Diffusion (no guidance)"):
-            if b in agg_runs and cond in agg_runs[b] and cond in agg_runs["GPDP"]:
-                cells.append(f"{probability_of_improvement(agg_runs['GPDP'][cond], agg_runs[b][cond]):.2f}")
-            else:
+        for b in others:
+            recs = records.get(b)
+            if not recs:
                 cells.append("")
+                continue
+            g_avgs = [r["conditions"][cond]["average"] for r in gpdp]
+            b_avgs = [r["conditions"][cond]["average"] for r in recs]
+            if b == "Diffusion (no guidance)" and len(recs) == len(gpdp) and len(gpdp) >= 2:
+                pd = paired_difference(g_avgs, b_avgs)
+                lo, hi = pd["ci95"]
+                cells.append(f"{pd['share_above']:.2f} of seeds, {pd['mean']:+.0f} [{lo:+.0f}, {hi:+.0f}] (paired)")
+                notes.add("paired")
+            elif len(recs) >= 2 and len(gpdp) >= 2:
+                cells.append(f"{probability_of_improvement(g_avgs, b_avgs):.2f}")
+                notes.add("seeds")
+            else:
+                g_eps = [e["return"] for r in gpdp for e in r["conditions"][cond]["episodes"]]
+                b_eps = [e["return"] for r in recs for e in r["conditions"][cond]["episodes"]]
+                cells.append(f"{probability_of_improvement(g_eps, b_eps):.2f} (episodes, vs one run)")
+                notes.add("episodes")
         lines.append(f"| {cond} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    said = {"seeds": "a plain number is rliable's P(X > Y) over training seeds",
+            "episodes": "(episodes, vs one run): one side is one training run, so the pairs are evaluation "
+                        "episodes (all seeds' episodes pooled on the other side)",
+            "paired": "(paired): GPDP and its own networks without guidance, seed by seed: the share of seeds "
+                      "where the guidance scores more, and the mean difference [95 % Student t interval]"}
+    return "\n".join(lines) + "\n\n" + "; ".join(said[k] for k in ("seeds", "episodes", "paired") if k in notes) + "."
 
 
 def plot_shifted_rewards(records: dict[str, dict], path, shift: ActuatorFailureConfig | None = None,

@@ -493,20 +493,15 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
            for a, recs in records.items()}
     one_run = all(len(recs) == 1 for a, recs in records.items())
     if one_run:  # one training run per algorithm: P(X > Y) over evaluation episodes, labelled as such
-        run_avgs = {a: {c: [e["return"] for e in recs[0]["conditions"][c]["episodes"]] for c in ("normal", "shifted")}
-                    for a, recs in records.items()}
-        poi_title = ("Probability of improvement over evaluation episodes (one training run per algorithm, so this "
-                     "is not rliable's across-seed P(X > Y)):")
-        cells = ("Cells: ours [95 % bootstrap CI of the average over the evaluation episodes] (paper). One training "
-                 "run per algorithm: the interval says how sure the average of this run is, not how another training "
-                 "seed would do.")
+        poi_title = "Probability of improvement (one training run per algorithm, so over evaluation episodes):"
+        cells = ("Cells: ours [95 % percentile bootstrap interval of the average over the evaluation episodes] "
+                 "(paper). One training run per algorithm: the interval says how sure the average of this run is, "
+                 "not how another training seed would do.")
     else:
-        run_avgs = {a: {c: [r["conditions"][c]["average"] for r in recs] for c in ("normal", "shifted")}
-                    for a, recs in records.items()}
-        poi_title = "Probability of improvement over training seeds (rliable's P(X > Y)):"
-        cells = ("Cells: ours [95 % bootstrap CI of the average] (paper). Average = mean over training seeds of the "
-                 "per-seed 10-episode average; maximum = mean over seeds of the per-seed maximum. The SAC rows are "
-                 "one behaviour agent, so their interval is over evaluation episodes.")
+        poi_title = "Probability of improvement:"
+        cells = ("Cells: ours [95 % Student t interval over training seeds] (paper). Average = mean over training "
+                 "seeds of the per-seed average; maximum = mean over seeds of the per-seed maximum. The SAC rows are "
+                 "one behaviour agent, so their interval is a percentile bootstrap over evaluation episodes.")
     checked = claims(agg)
     prov = provenance()
     scale = scale or (f"preset `{preset.name}`: {preset.dataset_size} transitions, GPDP {preset.gpdp_steps} and D-QL "
@@ -524,7 +519,7 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
           f"wall time {elapsed / 60:.1f} min (this call; reused steps not counted).", "",
           *[f"Note: {n}." for n in (notes or [])], *([""] if notes else []),
           cells, "", table1_markdown(agg, with_paper=paper), "", poi_title, "",
-          poi_markdown(run_avgs), "", "Claims of the paper at this scale:", ""]
+          poi_markdown(records), "", "Claims of the paper at this scale:", ""]
     for c in checked:
         md.append(f"- {'HOLDS' if c['holds'] else 'DOES NOT HOLD'}: {c['claim']} ({c['detail']})")
     md += ["", "Recovery under the shift (return per phase of the shifted episodes, all seeds and episodes; "
