@@ -474,3 +474,23 @@ tables = false
     assert "failed Walker2d-v5 broken-seed0" in captured.out
     assert all((out / "walker2d-v5" / "runs" / f"gpdp-seed{s}" / "agent.json").exists() for s in (0, 1))
     assert not (out / "walker2d-v5" / "runs" / "broken-seed0" / "agent.json").exists()
+
+
+def test_ray_tasks_get_the_single_core_settings_of_jobs_workers_and_no_gpu_preallocation(tmp_path):
+    from gpdp.sweep import ray_task_env
+    from gpdp.xla import SINGLE_THREAD_MATMUL
+
+    sweep = parse_sweep(TINY.format(out=tmp_path / "o").replace("[[runs]]", "[[runs]]\nnum_gpus = 0.5"), Path("s.toml"))
+    run = next(s for s in sweep.steps if isinstance(s, RunStep))
+    env = ray_task_env(run, {"JAX_PLATFORMS": "cpu"})
+    assert SINGLE_THREAD_MATMUL in env["XLA_FLAGS"] and env["GPDP_AMX_THREADS"] == "1"
+    assert env["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false" and env["JAX_PLATFORMS"] == "cpu"
+    wide = ray_task_env(dataclasses_replace(run, num_cpus=4, num_gpus=1), {})
+    assert "XLA_FLAGS" not in wide and "XLA_PYTHON_CLIENT_PREALLOCATE" not in wide
+    assert ray_task_env(run, {"GPDP_AMX_THREADS": "2"})["GPDP_AMX_THREADS"] == "2"  # the user's setting wins
+
+
+def dataclasses_replace(obj, **changes):
+    import dataclasses
+
+    return dataclasses.replace(obj, **changes)

@@ -45,7 +45,7 @@ Runner = Callable[[list[str]], int]  # runs one `gpdp` command line in this proc
 ALGORITHMS = ("gpdp", "dql")
 DEFAULT_UPDATES_PER_DISPATCH = {"gpdp": 500, "dql": 100}  # those of `gpdp reproduce` and the campaigns
 # environment variables that change how a step computes: a Ray worker gets the driver's values
-WORKER_ENV_PREFIXES = ("XLA_", "JAX_", "GPDP_", "TF_CPP_MIN_LOG_LEVEL", "MUJOCO_GL")
+WORKER_ENV_PREFIXES = ("XLA_", "JAX_", "GPDP_", "TF_CPP_MIN_LOG_LEVEL", "MUJOCO_GL", "OMP_NUM_THREADS")
 
 
 def _sac():
@@ -1110,9 +1110,26 @@ def _check_reachable(address: str) -> None:
                         "or use --ray auto for this machine") from None
 
 
+def ray_task_env(step: Step, driver: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a step's Ray task: the driver's XLA / JAX / GPDP variables, then what a `--jobs` worker
+    of the same size gets (one CPU: single-threaded XLA matmuls and one thread in the bfloat16 kernel, measured
+    2.2-3.1x faster per core in docs/sweeps.md), and JAX's GPU memory preallocation off for a fraction of a GPU
+    (the default takes 75 % of the device, so two tasks sharing one would fail). A variable the driver sets wins."""
+    env = dict(worker_env() if driver is None else driver)
+    if step.num_cpus <= 1:
+        env.setdefault("GPDP_AMX_THREADS", "1")
+        env.setdefault("OMP_NUM_THREADS", "1")
+        from gpdp.xla import add_single_threaded_matmuls
+
+        add_single_threaded_matmuls(env)
+    if 0 < step.num_gpus < 1:
+        env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    return env
+
+
 def _submit_and_wait(ray, sweep: Sweep, runner: Runner, log) -> list[dict]:
     remote = ray.remote(_ray_step)
-    env = worker_env()
+    driver = worker_env()
     n = len(sweep.steps)
     records, refs, names = [], {}, {}
     for step in sweep.steps:
@@ -1121,9 +1138,8 @@ def _submit_and_wait(ray, sweep: Sweep, runner: Runner, log) -> list[dict]:
             log(_progress_line(len(records), n, records[-1]))
             continue
         options = dict(num_cpus=step.num_cpus, num_gpus=step.num_gpus, max_retries=sweep.retries,
-                       retry_exceptions=[RunInterrupted], name=step.name)
-        if env:
-            options["runtime_env"] = {"env_vars": env}
+                       retry_exceptions=[RunInterrupted], name=step.name,
+                       runtime_env={"env_vars": ray_task_env(step, driver)})
         ref = remote.options(**options).remote(step, runner, *[refs[d] for d in step.needs if d in refs])
         refs[step.name], names[ref] = ref, step.name
     log(f"submitted {len(refs)} steps to Ray ({n - len(refs)} finished before)")
