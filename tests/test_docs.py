@@ -66,15 +66,32 @@ def test_no_tracked_file_tells_history_by_who_worked_when_or_links_the_workshop(
     assert not bad, bad
 
 
-# The README's example at test size: each substitution must apply, so an edited example fails here loudly.
+def test_the_readme_quick_start_runs_exactly_as_written(tmp_path):
+    """No substitutions: what a new user copies into a file is what runs here (about a minute on 2 cores)."""
+    (example,) = fenced_blocks(README.read_text(), "python")
+    script = tmp_path / "quickstart.py"
+    script.write_text(example)
+    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stdout.strip().splitlines()
+    assert [ln.split(":")[0] for ln in lines] == ["shipped GPDP", "tiny GPDP"], proc.stdout
+    for ln in lines:  # two finite returns each, and the shipped agent walks (it scores about 4200 normal)
+        normal, shifted = (float(part.split()[-1]) for part in ln.split(":", 1)[1].split(","))
+        assert normal == normal and shifted == shifted
+    assert float(lines[0].split("normal ")[1].split(",")[0]) > 3000
+    assert (tmp_path / "runs" / "quickstart-gpdp" / "agent.json").exists()
+
+
+# docs/python.md's full-scale example at test size: each substitution must apply, so an edited example fails here
+# loudly.
 SMALL = [("steps=1_000_000", "steps=1_500"), ("size=1_000_000", "size=3_000"),
          ('"runs/gpdp-hopper", steps=100_000', '"runs/gpdp-hopper", steps=100'),
          ('"runs/dql-hopper", steps=100_000', '"runs/dql-hopper", steps=100'), ("episodes=10", "episodes=1")]
 
 
 @pytest.mark.slow
-def test_the_readme_python_example_runs_as_written(tmp_path):
-    (example,) = fenced_blocks(README.read_text(), "python")
+def test_the_full_scale_python_example_runs_at_test_size(tmp_path):
+    (example,) = fenced_blocks((ROOT / "docs" / "python.md").read_text(), "python")
     for old, new in SMALL:
         assert example.count(old) == 1, old
         example = example.replace(old, new)
