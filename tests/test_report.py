@@ -44,7 +44,8 @@ def test_the_seed_interval_covers_what_it_says_and_the_bootstrap_would_not(n):
     samples = rng.normal(4000.0, 150.0, size=(trials, n))
     t_cover = np.mean([lo <= 4000.0 <= hi for lo, hi in map(t_interval, samples)])
     assert 0.93 <= t_cover <= 0.97, t_cover
-    boot_cover = np.mean([lo <= 4000.0 <= hi for lo, hi in (bootstrap_ci(x, num_resamples=2000) for x in samples[:400])])
+    boot = (bootstrap_ci(x, num_resamples=2000) for x in samples[:400])
+    boot_cover = np.mean([lo <= 4000.0 <= hi for lo, hi in boot])
     assert boot_cover < 0.9, boot_cover  # about 75 % at n = 3
     lo, hi = t_interval([4232.0, 4257.3, 4152.9])  # the committed example: wider than [lowest, highest] seed
     assert lo < 4152.9 and hi > 4257.3
