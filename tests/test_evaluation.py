@@ -81,6 +81,12 @@ def test_cli_rejects_bad_policy_and_shift(capsys):
     assert "no SAC checkpoint" in capsys.readouterr().err
     assert main(["evaluate", "--episodes", "1", "--condition", "shifted", "--shift-joints", "9"]) == 2
     assert "outside the action dimension" in capsys.readouterr().err
+    # a window past the time limit used to score the normal return under the shifted condition's name
+    assert main(["evaluate", "--policy", "sac-d:Walker2d-v5", "--episodes", "1", "--condition", "shifted",
+                 "--shift-start", "2000"]) == 2
+    assert capsys.readouterr().err.strip() == ("gpdp: error: the failure starts at step 2000, but Walker2d-v5's "
+                                               "episodes end after 1000 steps: nothing would fail (--shift-start "
+                                               "must be below 1000)")
 
 
 def test_authors_episode_seeds_reset_every_episode_alike():

@@ -182,6 +182,15 @@ def _without_asset_deprecation_warnings():
         mujoco.set_mju_user_warning(previous)
 
 
+def check_failure(shift: ActuatorFailureConfig, env: gym.Env) -> None:
+    """A failure window that starts inside the episode: one past the time limit would score the normal condition
+    under the shifted one's name. (ActuatorFailure checks the joints.)"""
+    horizon = env.spec.max_episode_steps if env.spec is not None else None
+    if horizon is not None and shift.first_step >= horizon:
+        raise GPDPError(f"the failure starts at step {shift.first_step}, but {env.spec.id}'s episodes end after "
+                        f"{horizon} steps: nothing would fail (--shift-start must be below {horizon})")
+
+
 def make_env(env_id: str, seed: int | None = None, shift: ActuatorFailureConfig | None = None,
              **kwargs) -> gym.Env:
     """Make a continuous-control Gymnasium environment, optionally with the actuator-failure shift.
@@ -199,6 +208,11 @@ def make_env(env_id: str, seed: int | None = None, shift: ActuatorFailureConfig 
         env.close()
         raise GPDPError(f"{env_id} is not a continuous-control task (needs Box observations and actions)")
     if shift is not None:
+        try:
+            check_failure(shift, env)
+        except GPDPError:
+            env.close()
+            raise
         env = ActuatorFailure(env, shift)
     if seed is not None:
         env.action_space.seed(seed)
