@@ -174,6 +174,14 @@ def poi_markdown(records: dict[str, list[dict]]) -> str:
                 lo, hi = pd["ci95"]
                 cells.append(f"{pd['share_above']:.2f} of seeds, {pd['mean']:+.0f} [{lo:+.0f}, {hi:+.0f}] (paired)")
                 notes.add("paired")
+            elif b == "Diffusion (no guidance)" and len(recs) == len(gpdp) == 1 and (
+                    len(g_eps := [e["return"] for e in gpdp[0]["conditions"][cond]["episodes"]])
+                    == len(b_eps := [e["return"] for e in recs[0]["conditions"][cond]["episodes"]]) >= 2):
+                pd = paired_difference(g_eps, b_eps)  # the same networks and episode seeds, with and without guidance
+                lo, hi = pd["ci95"]
+                cells.append(f"{pd['share_above']:.2f} of episodes, {pd['mean']:+.0f} [{lo:+.0f}, {hi:+.0f}] "
+                             "(paired)")
+                notes.add("paired-episodes")
             elif len(recs) >= 2 and len(gpdp) >= 2:
                 cells.append(f"{probability_of_improvement(g_avgs, b_avgs):.2f}")
                 notes.add("seeds")
@@ -187,8 +195,12 @@ def poi_markdown(records: dict[str, list[dict]]) -> str:
             "episodes": "(episodes, vs one run): one side is one training run, so the pairs are evaluation "
                         "episodes (all seeds' episodes pooled on the other side)",
             "paired": "(paired): GPDP and its own networks without guidance, seed by seed: the share of seeds "
-                      "where the guidance scores more, and the mean difference [95 % Student t interval]"}
-    return "\n".join(lines) + "\n\n" + "; ".join(said[k] for k in ("seeds", "episodes", "paired") if k in notes) + "."
+                      "where the guidance scores more, and the mean difference [95 % Student t interval]",
+            "paired-episodes": "(paired): GPDP and its own networks without guidance on the same episode seeds, "
+                               "episode by episode: the share of episodes where the guidance scores more, and the "
+                               "mean difference [95 % Student t interval over episodes]"}
+    keys = ("seeds", "episodes", "paired", "paired-episodes")
+    return "\n".join(lines) + "\n\n" + "; ".join(said[k] for k in keys if k in notes) + "."
 
 
 def plot_shifted_rewards(records: dict[str, dict], path, shift: ActuatorFailureConfig | None = None,

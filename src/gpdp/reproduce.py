@@ -515,7 +515,9 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
         cells = cells.replace(" (paper)", "")
     md = [f"# {env_id.split('-')[0]} reproduction ({preset.name})", "",
           f"{preset.description}.", "", f"Scale: {scale}.", "",
-          f"Machine: {prov['machine']['cpus']} CPUs ({prov['machine']['processor']}); commit {prov['git_commit']}; "
+          f"Machine: {prov['machine']['cpus']} CPUs, {prov['machine']['cpu_model']} "
+          f"({prov['machine']['instruction_set']}); MuJoCo {prov['versions'].get('mujoco')}, JAX "
+          f"{prov['versions'].get('jax')}; commit {prov['git_commit']}; "
           f"wall time {elapsed / 60:.1f} min (this call; reused steps not counted).", "",
           *[f"Note: {n}." for n in (notes or [])], *([""] if notes else []),
           cells, "", table1_markdown(agg, with_paper=paper), "", poi_title, "",
