@@ -129,9 +129,35 @@ def test_shipped_diffusion_is_the_gpdp_networks_without_guidance():
     assert params_hash(g.params) == params_hash(u.params)
 
 
-def _same_software_as_committed(results_json: Path) -> bool:
-    v = json.loads(results_json.read_text())["versions"]
-    return (v["jax"], v["mujoco"], v["gymnasium"]) == (jax.__version__, mujoco.__version__, gymnasium.__version__)
+# Where the committed evaluations of the shipped Walker2d agents were made, and so where they repeat bit for bit:
+# the agents' shipped.json records on the 2-core Intel Xeon with AMX-BF16 (their records name only "x86_64"; the
+# machine is in the closing notes of the campaigns that made them), and results/walker2d-v5-shipped-avx2 on an
+# AMD EPYC with AVX2 only, both with requirements/lock.txt (MuJoCo 4.0.1, JAX 0.10.2).
+AVX2_RECORD = REPO / "results/walker2d-v5-shipped-avx2/results.json"
+
+
+def _committed_numbers() -> tuple[dict | None, str]:
+    """{algorithm: {condition: average}} committed for this CPU route and these versions, or None and why not."""
+    from gpdp.checkpoint import instruction_set_path
+
+    route = instruction_set_path()
+    here = (jax.__version__, mujoco.__version__, gymnasium.__version__)
+    if route.startswith("AMX"):
+        v = json.loads((REPO / "results/walker2d-v5-hours/results.json").read_text())["versions"]
+        if (v["jax"], v["mujoco"], v["gymnasium"]) != here:
+            return None, f"the AMX record was made with JAX/MuJoCo/Gymnasium {v['jax']}/{v['mujoco']}/{v['gymnasium']}"
+        out = {}
+        for kind, algo in (("gpdp", "GPDP"), ("dql", "D-QL")):
+            rec = json.loads((shipped_agent_dir("Walker2d-v5", kind) / "shipped.json").read_text())
+            out[algo] = {c: rec["evaluation"][c]["average"] for c in ("normal", "shifted")}
+        return out, ""
+    rec = json.loads(AVX2_RECORD.read_text())
+    v = rec["versions"]
+    if route != rec["machine"]["instruction_set"] or (v["jax"], v["mujoco"], v["gymnasium"]) != here:
+        return None, (f"no committed record for this CPU route ({route}) with JAX/MuJoCo/Gymnasium {'/'.join(here)} "
+                      "(install with -c requirements/lock.txt on an AMX Xeon or an AVX2-only CPU)")
+    return {a: {c: recs[0]["conditions"][c]["average"] for c in ("normal", "shifted")}
+            for a, recs in rec["records"].items()}, ""
 
 
 def test_shipped_preset_reproduces_the_committed_numbers(tmp_path):
@@ -148,16 +174,25 @@ def test_shipped_preset_reproduces_the_committed_numbers(tmp_path):
     assert (out / "fig_returns.png").exists() and (out / "fig_shifted_rewards.png").exists()
     assert (out / "gpdp-shifted.gif").exists() or "no GIF" in table
     assert len(res["claims"]) == 3
-    if _same_software_as_committed(REPO / "results/walker2d-v5-hours/results.json"):
-        for kind, algo in (("gpdp", "GPDP"), ("dql", "D-QL")):
-            rec = json.loads((shipped_agent_dir("Walker2d-v5", kind) / "shipped.json").read_text())
-            for c in ("normal", "shifted"):
+    committed, why = _committed_numbers()
+    if committed is not None:  # the committed numbers repeat exactly on the CPU route and versions that made them
+        for algo, conds in committed.items():
+            for c, average in conds.items():
                 got = results["records"][algo][0]["conditions"][c]["average"]
-                assert got == pytest.approx(rec["evaluation"][c]["average"], rel=1e-9), (algo, c)
+                assert got == pytest.approx(average, rel=1e-9), (algo, c)
     # a second call reuses every evaluation and refuses another plan in the same folder
     reproduce(preset, out, progress=False, log=lambda *a: None)
     with pytest.raises(Exception, match="another plan"):
         reproduce(replace(preset, episodes=3), out, progress=False, log=lambda *a: None)
+
+
+def test_the_committed_numbers_are_checked_where_they_were_made():
+    """Says, as a skip with its reason, when this machine cannot check the committed numbers exactly (another CPU
+    route or other versions), instead of passing without checking."""
+    committed, why = _committed_numbers()
+    if committed is None:
+        pytest.skip(why)
+    assert set(committed) >= {"GPDP", "D-QL"}
 
 
 def _other_shipped_tasks() -> list[str]:
