@@ -50,15 +50,21 @@ def traits(path: str) -> dict:
 
 
 def main(paths: list[str]) -> int:
-    if not paths:
+    from gpdp.errors import GPDPError
+
+    if not paths or any(p in ("-h", "--help") for p in paths):
         print(__doc__)
+        return 0 if paths else 2
+    try:
+        rows = [(p, traits(p)) for p in paths]  # every dataset read before the table starts
+    except GPDPError as exc:
+        print(f"dataset_traits: error: {exc}", file=sys.stderr)
         return 2
     print("| dataset | hash | expert episodes | of them terminated | their length: median [5th, 95th percentile] | "
           "lowest expert return | 5th percentile | "
           "saturated expert action components | states tilted forward and still: expert / medium half |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
-    for p in paths:
-        t = traits(p)
+    for p, t in rows:
         fall = "-" if t["fall_steps"] is None else "{:.0f} [{:.0f}, {:.0f}]".format(*t["fall_steps"])
         print(f"| {p} | {t['hash']} | {t['episodes']} | {t['terminated']} | {fall} | {t['min']:.0f} | {t['p5']:.0f} | "
               f"{100 * t['saturated']:.1f} % | "
