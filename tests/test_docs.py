@@ -105,3 +105,30 @@ def test_the_full_scale_python_example_runs_at_test_size(tmp_path):
     for ln in lines:  # two finite returns each
         assert all(float(x) == float(x) for x in ln.split(" ")[1:3])
     assert (tmp_path / "hopper.npz").exists() and (tmp_path / "runs" / "gpdp-hopper" / "agent.json").exists()
+
+
+def test_no_finished_run_keeps_its_resumable_state_in_the_repository():
+    """A finished run's agent, curve and history are results; its optimiser state, action log and replay buffer
+    are only for resuming, so they are tracked while a run is unfinished (to carry it across checkouts) and not
+    after."""
+    import json
+
+    try:
+        tracked = subprocess.run(["git", "ls-files", "results"], cwd=ROOT, capture_output=True, text=True,
+                                 check=True).stdout.splitlines()
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    finished_state = []
+    for name in tracked:
+        path = ROOT / name
+        if path.name not in ("state.msgpack", "actions.npz", "replay.npz"):
+            continue
+        run = path.parent
+        if (run / "agent.json").exists():  # an offline run with its final agent
+            finished_state.append(name)
+        elif (run / "loop.json").exists() and (run / "config.json").exists():  # a SAC behaviour agent
+            step = json.loads((run / "loop.json").read_text())["step"]
+            if step >= json.loads((run / "config.json").read_text())["total_steps"]:
+                finished_state.append(name)
+    assert not finished_state, finished_state
+    assert not [n for n in tracked if n.endswith("replay.npz")]
