@@ -144,14 +144,10 @@ def train_sac(out: str | Path, env_id: str = "Walker2d-v5", steps: int = 1_000_0
     `load_policy(f"sac-d:{out}")` (its mean action) or `"sac-s:..."` (stochastic), and a `behaviour` for
     `collect_dataset`.
     """
-    from gpdp.agents.sac import SACConfig
+    from gpdp.agents.sac import behaviour_config
     from gpdp.agents.sac import train_sac as _train
-    from gpdp.profiles import behaviour_options
 
-    named = behaviour_options(profile, {k: settings.pop(k) for k in ("alpha", "reset_seeds", "warmup_steps")
-                                        if k in settings})
-    named["alpha"] = None if named["alpha"] in ("auto", None) else float(named["alpha"])
-    cfg = _config(SACConfig, None, {**settings, **named, "env_id": env_id, "total_steps": steps, "seed": seed})
+    cfg = behaviour_config(profile, **{**settings, "env_id": env_id, "total_steps": _steps(steps), "seed": seed})
     return _train(cfg, out, resume=resume, force=force, progress=progress, profile=profile)
 
 

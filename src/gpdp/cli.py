@@ -520,16 +520,12 @@ def cmd_collect(args) -> int:
         from gpdp.xla import prefer_single_threaded_matmuls
 
         prefer_single_threaded_matmuls()  # ~10 % faster SAC updates, same numbers (gpdp/xla.py)
-        from gpdp.agents.sac import SACConfig, train_sac
-        from gpdp.profiles import behaviour_options
+        from gpdp.agents.sac import behaviour_config, train_sac
 
-        settings = behaviour_options(args.profile, {"alpha": args.alpha, "reset_seeds": args.reset_seeds,
-                                                    "warmup_steps": args.warmup_steps})
-        alpha = None if settings["alpha"] == "auto" else float(settings["alpha"])
-        cfg = SACConfig(env_id=args.env, total_steps=args.steps, seed=args.seed, alpha=alpha,
-                        reset_seeds=settings["reset_seeds"], warmup_steps=int(settings["warmup_steps"]),
-                        eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                        checkpoint_every=args.checkpoint_every)
+        cfg = behaviour_config(args.profile, alpha=args.alpha, reset_seeds=args.reset_seeds,
+                               warmup_steps=args.warmup_steps, env_id=args.env, total_steps=args.steps,
+                               seed=args.seed, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                               checkpoint_every=args.checkpoint_every)
         res = train_sac(cfg, args.out, resume=args.resume, force=args.force, progress=False if args.quiet else None,
                         profile=args.profile)
         print(json.dumps(res))

@@ -740,16 +740,10 @@ def _behaviour_defaults() -> dict:
 
 def _behaviour_config(step: BehaviourStep):
     """The SACConfig a behaviour step trains (its profile's settings, then the file's)."""
-    from gpdp.profiles import behaviour_options
-
-    sac = _sac()
-    settings = behaviour_options(step.profile, {"alpha": step.alpha, "reset_seeds": step.reset_seeds,
-                                                "warmup_steps": step.warmup_steps})
-    alpha = None if settings["alpha"] == "auto" else float(settings["alpha"])
-    return sac.SACConfig(env_id=step.env, total_steps=step.steps, seed=step.seed, alpha=alpha,
-                         reset_seeds=settings["reset_seeds"], warmup_steps=int(settings["warmup_steps"]),
-                         eval_every=step.eval_every, eval_episodes=step.eval_episodes,
-                         checkpoint_every=step.checkpoint_every, **dict(step.config))
+    return _sac().behaviour_config(step.profile, alpha=step.alpha, reset_seeds=step.reset_seeds,
+                                   warmup_steps=step.warmup_steps, env_id=step.env, total_steps=step.steps,
+                                   seed=step.seed, eval_every=step.eval_every, eval_episodes=step.eval_episodes,
+                                   checkpoint_every=step.checkpoint_every, **dict(step.config))
 
 
 def _behaviour_wanted(step: BehaviourStep) -> dict:

@@ -19,6 +19,7 @@ replay sampling; the action of step t uses the actor from two updates before (se
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import json
 import time
@@ -400,6 +401,23 @@ RESET_SEEDS = ("protocol", "authors")
 # the authors' off_policy_training_walker2d.py and dataset_creation_walker2d.py: module-level seed = 2203 reaches
 # every env.reset (training episodes here, dataset episodes in gpdp.collect)
 AUTHORS_RESET_SEED = 2203
+
+
+def behaviour_config(profile: str | None = None, *, alpha: float | str | None = None, reset_seeds: str | None = None,
+                     warmup_steps: int | None = None, **fields) -> SACConfig:
+    """The SACConfig of a behaviour agent: a profile's behaviour settings (default: recommended), each replaced by
+    the one given (not None), then any other SACConfig fields. The one place a profile's alpha is resolved:
+    'auto' becomes None, tuned toward the target entropy (`gpdp collect sac`, `gpdp.train_sac` and `gpdp sweep`
+    all build their config here)."""
+    from gpdp.profiles import behaviour_options
+
+    unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(SACConfig)})
+    if unknown:
+        raise GPDPError(f"unknown SACConfig setting(s) {', '.join(unknown)}; see help(SACConfig)")
+    settings = behaviour_options(profile, {"alpha": alpha, "reset_seeds": reset_seeds, "warmup_steps": warmup_steps})
+    value = settings["alpha"]
+    return SACConfig(alpha=None if value in ("auto", None) else float(value), reset_seeds=settings["reset_seeds"],
+                     warmup_steps=int(settings["warmup_steps"]), **fields)
 
 
 def check_sac_config(config: SACConfig) -> None:
