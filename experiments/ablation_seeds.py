@@ -47,4 +47,12 @@ def main(dirs: list[Path]) -> None:
 
 
 if __name__ == "__main__":
-    main([Path(a) for a in sys.argv[1:]])
+    args = sys.argv[1:]
+    if not args or any(a in ("-h", "--help") for a in args):
+        print(__doc__)
+        sys.exit(0 if args else 2)
+    missing = [a for a in args if not Path(a).is_dir()]
+    if missing:
+        print(f"ablation_seeds: error: not a folder of ablation records: {missing[0]}", file=sys.stderr)
+        sys.exit(2)
+    main([Path(a) for a in args])

@@ -25,6 +25,13 @@ def row(path: Path) -> str:
 
 
 if __name__ == "__main__":
+    if not sys.argv[1:] or any(a in ("-h", "--help") for a in sys.argv[1:]):
+        print(__doc__)
+        sys.exit(0 if sys.argv[1:] else 2)
+    missing = [a for a in sys.argv[1:] if not Path(a).is_file()]
+    if missing:
+        print(f"ablation_table: error: no such record: {missing[0]}", file=sys.stderr)
+        sys.exit(2)
     print("| record | policy | options | normal avg / max | shifted avg / max |")
     print("|---|---|---|---:|---:|")
     for p in sorted(Path(a) for a in sys.argv[1:]):

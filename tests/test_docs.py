@@ -132,3 +132,11 @@ def test_no_finished_run_keeps_its_resumable_state_in_the_repository():
                 finished_state.append(name)
     assert not finished_state, finished_state
     assert not [n for n in tracked if n.endswith("replay.npz")]
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in (ROOT / "experiments").glob("*.py")))
+def test_every_experiment_script_answers_help(script):
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / script), "--help"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert len(proc.stdout.strip().splitlines()) >= 2, proc.stdout
