@@ -261,10 +261,15 @@ def test_local_sweep_runs_everything_then_trains_nothing_the_second_time(local_s
     assert [t["task"] for t in first["tables"]] == ["Walker2d-v5", "Hopper-v5"]
     assert all((out / t / "table.md").exists() for t in ("walker2d-v5", "hopper-v5"))
     before, numbers = file_states(out), table_numbers(out)
+    tables = {p: p.stat().st_mtime_ns for t in ("walker2d-v5", "hopper-v5")
+              for p in (out / t / "table.md", out / t / "results.json")}
     again = sweep_main(local_sweep["file"], run_command, quiet=True)
     assert all(r["skipped"] for r in again["records"]) and len(again["records"]) == 8
     assert file_states(out) == before
     assert table_numbers(out) == numbers
+    # unchanged evaluations: the tables are not rewritten (no new `created` or commit in a committed table)
+    assert {p: p.stat().st_mtime_ns for p in tables} == tables
+    assert all(t.get("unchanged") for t in again["tables"])
 
 
 def test_outputs_made_with_other_settings_are_not_finished(local_sweep, tmp_path, capsys):

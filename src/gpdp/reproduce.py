@@ -537,10 +537,14 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
     if gif:
         md += ["`gpdp-shifted.gif`: GPDP's first shifted episode (the protocol's episode 0), the failure window "
                "marked in red.", ""]
-    atomic_write_bytes(out / "table.md", "\n".join(md).encode())
     result = {"kind": "gpdp-reproduce", "preset": asdict(preset), "profile": profile, "env_id": env_id,
               "episode_seeds": episode_seeds, **prov,
               "aggregate": agg, "claims": checked, "records": records, "curves": curves or []}
+    if _same_results(out, result):  # the same evaluations and statistics: keep the committed files as they are
+        print((out / "table.md").read_text())
+        return {"table": str(out / "table.md"), "results": str(out / "results.json"), "claims": checked,
+                "unchanged": True}
+    atomic_write_bytes(out / "table.md", "\n".join(md).encode())
     atomic_write_json(out / "results.json", result)
     first = {a: recs[0]["conditions"]["shifted"] for a, recs in records.items()}
     plot_shifted_rewards(first, out / "fig_shifted_rewards.png")
@@ -549,6 +553,22 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
     plot_return_distributions(per_algo, out / "fig_returns.png")
     print("\n".join(md))
     return {"table": str(out / "table.md"), "results": str(out / "results.json"), "claims": checked}
+
+
+RESULT_KEYS = ("kind", "preset", "profile", "env_id", "episode_seeds", "aggregate", "claims", "records", "curves")
+
+
+def _same_results(out: Path, result: dict) -> bool:
+    """Whether out/results.json already holds these results (everything but when, where and by which commit they
+    were written): a table step called again over unchanged evaluations then rewrites nothing."""
+    try:
+        old = json.loads((out / "results.json").read_text())
+    except (OSError, ValueError):
+        return False
+    if not (out / "table.md").exists():
+        return False
+    new = json.loads(json.dumps({k: result.get(k) for k in RESULT_KEYS}))
+    return all(old.get(k) == new[k] for k in RESULT_KEYS)
 
 
 def preset_from_args(name: str, seeds: tuple[int, ...] | None) -> Preset:
