@@ -35,6 +35,15 @@ def _hash(out) -> str:
     return params_hash(params)
 
 
+@pytest.fixture(autouse=True)
+def ctrl_c_delivered():
+    """A test run in a shell's background (CI under nohup) starts with SIGINT ignored, which GracefulStop respects
+    and children inherit; these tests press Ctrl-C, so they hear it (and a child started meanwhile does too)."""
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     d = tmp_path_factory.mktemp("interrupt")
@@ -149,7 +158,17 @@ def test_the_first_signal_is_recorded_and_a_second_ctrl_c_aborts():
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.5)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored on exit
+
+
+def test_a_signal_the_process_ignores_stays_ignored():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # as under nohup; the fixture restores it
+    with GracefulStop("a test") as stop:
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        assert not stop.requested
+    assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
 
 
 def test_nested_stops_share_the_first_signal():

@@ -245,9 +245,14 @@ def test_a_signal_finishes_the_episode_checkpoints_raises_and_resumes_exactly(tm
         os.kill(os.getpid(), getattr(signal, signame))
 
     threading.Thread(target=stop_after_first_evaluation, daemon=True).start()
-    with pytest.raises(Interrupted, match=f"SAC training interrupted by {signame} at .* of 2,500; its checkpoint "
-                                          "is kept in .*resume with resume=True") as info:
-        train_sac(cfg, tmp_path / "b", progress=False)
+    # Ctrl-C reaches this process even when the tests run in a shell's background (SIGINT ignored there)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(Interrupted, match=f"SAC training interrupted by {signame} at .* of 2,500; its "
+                                              "checkpoint is kept in .*resume with resume=True") as info:
+            train_sac(cfg, tmp_path / "b", progress=False)
+    finally:
+        signal.signal(signal.SIGINT, old)
     assert info.value.exit_code == 128 + getattr(signal, signame) and 300 <= info.value.step < 2500
     assert json.loads((tmp_path / "b" / "loop.json").read_text())["step"] == info.value.step  # nothing lost
     rest = train_sac(cfg, tmp_path / "b", progress=False, resume=True)

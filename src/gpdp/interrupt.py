@@ -85,6 +85,8 @@ class GracefulStop:
         if threading.current_thread() is not threading.main_thread():
             return self
         for s in HANDLED:
+            if signal.getsignal(s) is signal.SIG_IGN:  # `nohup` / a background job: the caller asked not to hear it
+                continue
             self._old[s] = signal.signal(s, self._handle)
         GracefulStop._active = self
         return self
