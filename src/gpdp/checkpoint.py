@@ -196,8 +196,10 @@ def instruction_set_path() -> str:
 
     if jax.default_backend() != "cpu":
         return f"GPU ({jax.devices()[0].device_kind})"
+    from gpdp.kernels import cpu_has_amx
+
     flags = set(_cpuinfo().get("flags", "").split())
-    if {"amx_bf16", "amx_tile", "avx512_bf16"} <= flags:
+    if cpu_has_amx():  # the kernels' own test, so the record and the route agree
         return "AMX-BF16 (bfloat16 matmuls in gpdp.kernels; float32 with AVX-512)"
     if "avx512f" in flags:
         return "AVX-512, float32"
