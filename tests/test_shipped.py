@@ -16,6 +16,7 @@ from gpdp.checkpoint import load_params, params_hash
 from gpdp.cli import main
 from gpdp.policies import load_policy, resolve_agent_path, shipped_agent_dir
 from gpdp.reproduce import PRESETS, preset_from_args, reproduce
+from gpdp.rows import POLICY_ROWS
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -130,9 +131,10 @@ def test_shipped_diffusion_is_the_gpdp_networks_without_guidance():
 
 
 # Where the committed evaluations of the shipped Walker2d agents were made, and so where they repeat bit for bit:
-# the agents' shipped.json records on the 2-core Intel Xeon with AMX-BF16 (their records name only "x86_64"; the
-# machine is in the closing notes of the campaigns that made them), and results/walker2d-v5-shipped-avx2 on an
-# AMD EPYC with AVX2 only, both with requirements/lock.txt (MuJoCo 4.0.1, JAX 0.10.2).
+# results/walker2d-v5-shipped-avx2 on an AMD EPYC with AVX2 only, with requirements/lock.txt (MuJoCo 4.0.1,
+# JAX 0.10.2). The agents' shipped.json records were made on a 2-core Intel Xeon with AMX-BF16 before the row
+# rule of gpdp.rows, when an episode depended on the number of episodes beside it: no evaluation at this
+# commit repeats them, on any CPU, and the test says so in its skip reason until an AMX Xeon makes a new one.
 AVX2_RECORD = REPO / "results/walker2d-v5-shipped-avx2/results.json"
 
 
@@ -149,10 +151,15 @@ def _committed_numbers() -> tuple[dict | None, str]:
         out = {}
         for kind, algo in (("gpdp", "GPDP"), ("dql", "D-QL")):
             rec = json.loads((shipped_agent_dir("Walker2d-v5", kind) / "shipped.json").read_text())
+            if rec["evaluation"]["normal"].get("policy_rows") != POLICY_ROWS:
+                return None, ("the AMX record (shipped.json) was evaluated before the row rule of gpdp.rows; "
+                              "no AMX record of this commit's evaluation is committed")
             out[algo] = {c: rec["evaluation"][c]["average"] for c in ("normal", "shifted")}
         return out, ""
     rec = json.loads(AVX2_RECORD.read_text())
     v = rec["versions"]
+    if any(r[0]["conditions"]["normal"].get("policy_rows") != POLICY_ROWS for r in rec["records"].values()):
+        return None, f"{AVX2_RECORD} was evaluated before the row rule of gpdp.rows"
     if route != rec["machine"]["instruction_set"] or (v["jax"], v["mujoco"], v["gymnasium"]) != here:
         return None, (f"no committed record for this CPU route ({route}) with JAX/MuJoCo/Gymnasium {'/'.join(here)} "
                       "(install with -c requirements/lock.txt on an AMX Xeon or an AVX2-only CPU)")
@@ -202,8 +209,8 @@ def _other_shipped_tasks() -> list[str]:
 @pytest.mark.parametrize("env_id", _other_shipped_tasks())
 def test_shipped_preset_of_another_task_writes_its_table(env_id, tmp_path):
     """`gpdp reproduce --env TASK` evaluates that task's shipped agents with the task's own failure, writes its
-    table and GIF (one episode per condition here: the policies act on the batch of episodes, so a shorter run
-    is not a prefix of the committed 10-episode one; the Walker2d test above checks the numbers)."""
+    table and GIF (one episode per condition, to keep it short: episode 0 of the 10-episode run, gpdp.rows; the
+    Walker2d test above checks the numbers)."""
     from gpdp.envs import default_failed_joints
 
     preset = replace(PRESETS["shipped"], episodes=1, gif_steps=12)

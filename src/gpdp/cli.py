@@ -369,7 +369,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="KIND:PATH as for evaluate")
     p.add_argument("--env", default=None, help="Gymnasium environment id (default: the policy's)")
     p.add_argument("--condition", choices=("normal", "shifted"), default="shifted", help="condition")
-    p.add_argument("--seed", type=int, default=0, help="run seed (episode 0 of evaluate with this seed)")
+    p.add_argument("--seed", type=int, default=0, help="run seed: the video is episode 0 of `gpdp evaluate` "
+                   "with this seed, and its return that record's episode 0")
+    p.add_argument("--episode-seeds", choices=("protocol", "authors"), default="protocol",
+                   help="reset rule, as for evaluate")
     p.add_argument("--out", type=Path, default=Path("walker.gif"), help="output .gif or .mp4")
     p.add_argument("--force", action="store_true", help="overwrite --out")
     p.add_argument("--no-guidance", action="store_true", help="gpdp policies: without GP guidance")
@@ -624,7 +627,7 @@ def cmd_render(args) -> int:
     shift = _shift_from_args(args) if args.condition == "shifted" else None
     res = render_episode(policy, args.env, args.condition, args.seed, args.out, shift=shift,
                          width=args.width, height=args.height, every=args.every, max_steps=args.max_steps,
-                         progress=False if args.quiet else None)
+                         progress=False if args.quiet else None, episode_seeds=args.episode_seeds)
     print(json.dumps(res))
     return 0
 

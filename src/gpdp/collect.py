@@ -4,8 +4,9 @@
 - medium half: the deterministic policy (SAC-D) acts until a switch step drawn uniformly in
   [100, 800), then uniformly random actions until the episode ends.
 
-Each half runs `num_envs` environments in lock-step with one batched policy call per step. The dataset
-is a pure function of (policy, size, seed): episode e of half h resets with a seed derived from
+Each half runs `num_envs` environments in lock-step with one batched policy call per step, made in calls of
+`gpdp.rows.POLICY_ROWS` rows whatever `num_envs` is. The dataset is a pure function of (policy, size, seed),
+the same for any `num_envs`: episode e of half h resets with a seed derived from
 (seed, h, e); the expert's noise for step t of episode e is `normal(fold_in(fold_in(key, e), t))`; the
 medium episode's switch step and random actions come from a generator seeded with (seed, h, e). So
 any transition can be recomputed on its own, which the tests do.
@@ -28,6 +29,7 @@ from gpdp.data import OfflineDataset
 from gpdp.envs import make_env
 from gpdp.errors import GPDPError
 from gpdp.interrupt import GracefulStop, Interrupted
+from gpdp.rows import in_rows
 
 EXPERT, MEDIUM = 0, 1
 SOURCE_NAMES = ["expert", "medium"]
@@ -86,13 +88,22 @@ class BehaviourPolicy:
 
         self._det, self._sto = jax.jit(det), jax.jit(sto)
 
+    # both run on POLICY_ROWS rows per call (gpdp.rows), so a dataset does not depend on num_envs
+
     def deterministic(self, obs: np.ndarray) -> np.ndarray:
-        return to_env(np.asarray(self._det(self.params, jnp.asarray(obs, jnp.float32))), self.low, self.high)
+        a = in_rows(lambda x, index: self._det(self.params, x), np.asarray(obs, np.float32))
+        return to_env(a, self.low, self.high)
 
     def stochastic(self, obs: np.ndarray, key, episodes: np.ndarray, steps: np.ndarray) -> np.ndarray:
-        a = self._sto(self.params, jnp.asarray(obs, jnp.float32), key, jnp.asarray(episodes, jnp.uint32),
-                      jnp.asarray(steps, jnp.uint32))
-        return to_env(np.asarray(a), self.low, self.high)
+        obs = np.asarray(obs, np.float32)
+        eps, ts = np.asarray(episodes, np.uint32), np.asarray(steps, np.uint32)
+        last = len(obs) - 1
+
+        def call(x, index):
+            i = np.minimum(index, last)  # padding rows repeat the last row
+            return self._sto(self.params, x, key, eps[i], ts[i])
+
+        return to_env(in_rows(call, obs), self.low, self.high)
 
 
 def load_behaviour_policy(spec: str) -> BehaviourPolicy:

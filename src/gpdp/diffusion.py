@@ -164,7 +164,8 @@ def sample(eps_fn: EpsFn, schedule: Schedule, obs: jax.Array, key, action_dim: i
            guide_last_step: bool = False, clip_each_step: bool = False) -> jax.Array:
     """Batched reverse process (paper eqs. 2-3, guided by eq. 5-6 when `guidance` is given).
 
-    obs: (batch, obs_dim) -> actions (batch, action_dim). Differentiable (Diffusion-QL needs the gradient
+    obs: (batch, obs_dim) -> actions (batch, action_dim). `key`: one PRNG key for the batch (training), or a
+    (batch, 2) array of raw keys, one per row (acting: gpdp.rows). Differentiable (Diffusion-QL needs the gradient
     of Q(s, a) through the whole chain). `guidance(mu, step)` returns Sigma g for that step; it is called for
     the noisy steps i = N..2 only, and for the noise-free last step too when `guide_last_step`.
     `variance` picks the noise added per step (`step_variances`). `clip_each_step` clips every guided mean
@@ -172,9 +173,17 @@ def sample(eps_fn: EpsFn, schedule: Schedule, obs: jax.Array, key, action_dim: i
     """
     sigmas = jnp.sqrt(step_variances(schedule, variance))
     n = schedule.num_steps
-    k0, key = jax.random.split(key)
-    a = jax.random.normal(k0, (obs.shape[0], action_dim))
-    noises = jax.random.normal(key, (n, obs.shape[0], action_dim))
+    if jnp.ndim(key) == 2:  # (batch, 2): one raw key per row, so a row's draws do not depend on the batch
+        def draws(k):
+            k0, k1 = jax.random.split(k)
+            return jax.random.normal(k0, (action_dim,)), jax.random.normal(k1, (n, action_dim))
+
+        a, noises = jax.vmap(draws)(key)
+        noises = jnp.swapaxes(noises, 0, 1)
+    else:
+        k0, key = jax.random.split(key)
+        a = jax.random.normal(k0, (obs.shape[0], action_dim))
+        noises = jax.random.normal(key, (n, obs.shape[0], action_dim))
 
     for step in range(n - 1, -1, -1):  # unrolled: N is small (5) and each step has its own constants
         steps = jnp.full((obs.shape[0],), step, jnp.int32)

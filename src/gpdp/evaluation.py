@@ -3,6 +3,10 @@
 All episodes of a condition step together: one batched `policy.act(observations)` call per time step
 on the observations of every episode (finished episodes keep their last observation, so the batch
 shape never changes and a jitted policy compiles once); only the still-running episodes are stepped.
+gpdp's policies act on that batch in calls of `gpdp.rows.POLICY_ROWS` rows and draw episode n's noise from
+its own key, so an episode does not depend on how many run beside it: `episodes=1` repeats episode 0 of
+`episodes=10` exactly. Each condition record says so (`policy_rows`); a record without it was made before
+this rule, when episodes depended on the batch size.
 
 Episode n (0-based) of a run with seed `s` resets its environment with `s + 2203 + n * 7**n`: with
 `s = 0` these are the seeds of the authors' evaluation code (`episode_seeds="protocol"`, ours). Their code
@@ -22,6 +26,7 @@ import numpy as np
 
 from gpdp.envs import ActuatorFailureConfig, default_shift, make_env, normalized_score
 from gpdp.errors import GPDPError
+from gpdp.rows import POLICY_ROWS
 
 CONDITIONS = ("normal", "shifted")
 EPISODE_SEEDS = ("protocol", "authors")
@@ -43,19 +48,23 @@ def episode_seed(n: int, seed: int = 0, episode_seeds: str = "protocol") -> int:
 
 
 class RandomPolicy:
-    """Uniform random actions in the action space's bounds."""
+    """Uniform random actions in the action space's bounds; row i draws from its own generator, seeded with
+    (seed, i), so an episode's actions do not depend on the episodes beside it."""
 
     def __init__(self, low: np.ndarray, high: np.ndarray, seed: int = 0):
         self.low = np.asarray(low, dtype=np.float32)
         self.high = np.asarray(high, dtype=np.float32)
-        self.rng = np.random.default_rng(seed)
+        self.seed(seed)
 
     def seed(self, seed: int) -> None:
-        self.rng = np.random.default_rng(seed)
+        self._seed = seed
+        self._rows: list[np.random.Generator] = []
 
     def act(self, observations: np.ndarray) -> np.ndarray:
-        shape = (observations.shape[0], self.low.shape[0])
-        return self.rng.uniform(self.low, self.high, size=shape).astype(np.float32)
+        n = observations.shape[0]
+        while len(self._rows) < n:
+            self._rows.append(np.random.default_rng([self._seed, len(self._rows)]))
+        return np.stack([self._rows[i].uniform(self.low, self.high) for i in range(n)]).astype(np.float32)
 
 
 @dataclass
@@ -154,6 +163,7 @@ def evaluate(policy: Policy, env_id: str, condition: str = "normal", episodes: i
     rec["episodes"] = [e.to_dict() for e in results]
     rec["shift"] = shift.to_dict() if shift else None
     rec["episode_seeds"] = episode_seeds
+    rec["policy_rows"] = POLICY_ROWS
     return rec
 
 

@@ -49,7 +49,9 @@ def _frame_source(env, width: int, height: int):
 
 def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, shift=None, width: int = 320,
                    height: int = 240, every: int = 2, fps: int = 30, max_steps: int | None = None,
-                   progress: bool | None = None) -> dict:
+                   progress: bool | None = None, episode_seeds: str = "protocol") -> dict:
+    """Episode 0 of `gpdp evaluate --seed SEED --episode-seeds EPISODE_SEEDS` for this condition, as a video:
+    its return is that record's episode 0 (gpdp.rows: an episode does not depend on the episodes beside it)."""
     ensure_headless_gl()
     import gymnasium as gym
 
@@ -84,7 +86,7 @@ def render_episode(policy, env_id: str, condition: str, seed: int, out: Path, sh
         env = ActuatorFailure(env, shift_cfg)
     if hasattr(policy, "seed"):
         policy.seed(seed)
-    obs, _ = env.reset(seed=episode_seed(0, seed))
+    obs, _ = env.reset(seed=episode_seed(0, seed, episode_seeds))
     try:
         grab, close_renderer = _frame_source(env, width, height)
     except Exception as exc:  # rendering back-ends fail in many ways

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, provenance
 from gpdp.errors import GPDPError
+from gpdp.rows import POLICY_ROWS
 
 
 @dataclass(frozen=True)
@@ -271,8 +272,9 @@ AGENT_FILES = ("agent.json", "agent.msgpack", "guidance.npz", "policy.json", "po
 
 def evaluation_key(source: Path | None, algo: str, env_id: str, episodes: int, episode_seeds: str,
                    settings: dict | None = None) -> dict:
-    """What a cached evaluation record depends on: the policy, the task, the episodes, the sampler settings and
-    the SHA-256 of each agent file in `source`."""
+    """What a cached evaluation record depends on: the policy, the task, the episodes, the sampler settings,
+    the SHA-256 of each agent file in `source`, and the row rule of gpdp.rows (a record made before it, when an
+    episode depended on the number of episodes beside it, is evaluated again)."""
     import hashlib
 
     files = {}
@@ -281,7 +283,8 @@ def evaluation_key(source: Path | None, algo: str, env_id: str, episodes: int, e
         if f.is_file():
             files[name] = hashlib.sha256(f.read_bytes()).hexdigest()
     return json.loads(json.dumps({"algorithm": algo, "env_id": env_id, "episodes": episodes,
-                                  "episode_seeds": episode_seeds, "settings": settings or {}, "agent_files": files}))
+                                  "episode_seeds": episode_seeds, "settings": settings or {}, "agent_files": files,
+                                  "policy_rows": POLICY_ROWS}))
 
 
 def cached_record(f: Path, key: dict, log) -> dict | None:
@@ -401,7 +404,8 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
         log(f"rendering GPDP's first shifted episode ({preset.gif_steps} steps) -> {gif}")
         try:
             render_episode(GPDPPolicy.load(g, seed=0, **gpdp_sampling), env_id, "shifted", 0, gif,
-                           max_steps=preset.gif_steps, every=4, width=256, height=192, progress=progress)
+                           max_steps=preset.gif_steps, every=4, width=256, height=192, progress=progress,
+                           episode_seeds=episode_seeds)
         except GPDPError as exc:  # no GL back-end or no video extra: the table does not depend on the GIF
             notes.append(f"no GIF: {exc}")
             log(f"warning: no GIF ({exc})")

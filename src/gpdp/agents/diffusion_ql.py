@@ -38,6 +38,7 @@ from gpdp.data import OfflineDataset
 from gpdp.diffusion import NoiseNet, epsilon_loss, make_schedule, sample
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.iql import TwinQ, soft_update
+from gpdp.rows import in_rows, row_keys
 from gpdp.training import Batch, run_training
 
 KIND = "dql"
@@ -207,13 +208,17 @@ class DQLPolicy:
         m = agent.config.num_candidates
         argmax = self.selection == "argmax"
 
-        def act(params, obs, key, t):
-            k_sample, k_pick = jax.random.split(jax.random.fold_in(key, t))
+        def act(params, obs, key, t, index):
+            # row i's candidates and pick from its own key (gpdp.rows): candidate j of row i samples with
+            # fold_in(k_sample_i, j)
+            k_sample, k_pick = jax.vmap(jax.random.split, out_axes=1)(row_keys(key, t, index))
             b = obs.shape[0]
             rep = jnp.repeat(obs, m, axis=0)
-            acts = agent.sample_actions(params["ema_actor"], rep, k_sample, sampler_variance)
+            cand = jax.vmap(lambda k: jax.vmap(lambda j: jax.random.fold_in(k, j))(jnp.arange(m)))(k_sample)
+            acts = agent.sample_actions(params["ema_actor"], rep, cand.reshape(b * m, -1), sampler_variance)
             q = agent.q_net.apply({"params": params["target_q"]}, rep, acts).min(axis=0).reshape(b, m)
-            idx = jnp.argmax(q, axis=1) if argmax else jax.random.categorical(k_pick, q, axis=1)
+            idx = (jnp.argmax(q, axis=1) if argmax
+                   else jax.vmap(lambda k, row: jax.random.categorical(k, row))(k_pick, q))
             return acts.reshape(b, m, -1)[jnp.arange(b), idx]
 
         self._act = jax.jit(act)
@@ -228,7 +233,8 @@ class DQLPolicy:
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise GPDPError(f"D-QL policy expects observations of shape (batch, {self.obs_dim}), "
                             f"got {tuple(obs.shape)}")
-        a = np.asarray(self._act(self.params, obs, self._key, np.uint32(self._t)))
+        t = np.uint32(self._t)
+        a = in_rows(lambda x, index: self._act(self.params, x, self._key, t, index), obs)
         self._t += 1
         return self.low + (a + 1.0) * 0.5 * (self.high - self.low)
 

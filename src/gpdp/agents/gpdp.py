@@ -42,6 +42,7 @@ from gpdp.diffusion import NoiseNet, Schedule, epsilon_loss, make_schedule, samp
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.gp import ExactGP, GPHyperparameters, SparseGP
 from gpdp.iql import TwinQ, ValueNet, bellman_target, expectile_loss, soft_update
+from gpdp.rows import in_rows, row_keys
 from gpdp.training import Batch, action_bounds, normalise_actions, run_training
 
 KIND = "gpdp"
@@ -517,8 +518,8 @@ class GPDPPolicy:
             var = jnp.maximum(sp2 - jnp.sum(v * v, axis=1), 0.0)
             return mu, var
 
-        def act(params, g, obs, key, t):
-            key = jax.random.fold_in(key, t)  # inside the jit: no extra dispatch per action
+        def act(params, g, obs, key, t, index):
+            key = row_keys(key, t, index)  # row i's noise from its own key (gpdp.rows); inside the jit
             eps_fn = agent.eps_fn(params["noise"])
             if g is None:
                 return sample(eps_fn, schedule, obs, key, agent.action_dim, variance=sampler_variance)
@@ -545,17 +546,19 @@ class GPDPPolicy:
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise GPDPError(f"GPDP policy expects observations of shape (batch, {self.obs_dim}), "
                             f"got {tuple(obs.shape)}")
-        a = self._act(self.params, self.gp_arrays if self.guided else None, obs, self._key, np.uint32(self._t))
+        t, g = np.uint32(self._t), self.gp_arrays if self.guided else None
+        a = in_rows(lambda x, index: self._act(self.params, g, x, self._key, t, index), obs)
         self._t += 1
-        a = np.asarray(a)
         return self.low + (a + 1.0) * 0.5 * (self.high - self.low)
 
     def gp_posterior(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """GP mean (batch, action_dim) and variance (batch,) at these states, as the policy sees them."""
         if not self.guided:
             raise GPDPError("this policy has no guidance")
-        mu, var = self._gp_predict(self.gp_arrays, jnp.asarray(observations, jnp.float32))
-        return np.asarray(mu), np.asarray(var)
+        obs = np.asarray(observations, np.float32)
+        both = in_rows(lambda x, index: np.concatenate([np.asarray(v).reshape(len(x), -1)
+                                                         for v in self._gp_predict(self.gp_arrays, x)], 1), obs)
+        return both[:, :-1], both[:, -1]
 
     def sampler_settings(self) -> dict:
         """The sampling options in effect, for results records."""

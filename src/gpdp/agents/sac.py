@@ -51,6 +51,7 @@ from gpdp.checkpoint import (
 from gpdp.envs import make_env
 from gpdp.errors import CheckpointError, GPDPError
 from gpdp.interrupt import GracefulStop, Interrupted
+from gpdp.rows import in_rows, row_keys
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 KIND = "sac"
@@ -294,9 +295,10 @@ class SACPolicy:
             mean, _ = self.net.apply({"params": p}, obs)
             return jnp.tanh(mean)
 
-        def _sto(p, obs, key, t):
+        def _sto(p, obs, key, t, index):  # row i's noise from its own key (gpdp.rows)
             mean, log_std = self.net.apply({"params": p}, obs)
-            return sample_action(mean, log_std, jax.random.fold_in(key, t))[0]
+            keys = row_keys(key, t, index)
+            return jax.vmap(lambda m, s, k: sample_action(m[None], s[None], k)[0][0])(mean, log_std, keys)
 
         self._det, self._sto = jax.jit(_det), jax.jit(_sto)
         self.seed(seed)
@@ -311,11 +313,12 @@ class SACPolicy:
             raise GPDPError(f"{self.name} policy expects observations of shape (batch, {self.obs_dim}), "
                             f"got {tuple(obs.shape)}")
         if self.deterministic:
-            a = self._det(self.params, obs)
+            a = in_rows(lambda x, index: self._det(self.params, x), obs)
         else:
-            a = self._sto(self.params, obs, self._key, np.uint32(self._t))
+            t = np.uint32(self._t)
+            a = in_rows(lambda x, index: self._sto(self.params, x, self._key, t, index), obs)
             self._t += 1
-        return to_env(np.asarray(a), self.low, self.high)
+        return to_env(a, self.low, self.high)
 
     @classmethod
     def load(cls, path: str | Path, deterministic: bool, seed: int = 0) -> SACPolicy:
