@@ -174,9 +174,15 @@ def test_reproduce_end_to_end_tiny(tiny_sac_dir, tmp_path):
     assert "Not run yet" in md and "Hopper-v5" in md.split("Not run yet")[1].splitlines()[0]
     summary = json.loads((tasks / "tasks.json").read_text())["tasks"]
     assert summary["Hopper-v5"] is None
-    agg = json.loads((out / "results.json").read_text())["aggregate"]
-    assert summary["Walker2d-v5"]["poi"]["D-QL"]["shifted"] == probability_of_improvement(
-        agg["GPDP"]["shifted"]["run_averages"], agg["D-QL"]["shifted"]["run_averages"])
+    res = json.loads((out / "results.json").read_text())
+    agg = res["aggregate"]
+    poi = summary["Walker2d-v5"]["poi"]["D-QL"]["shifted"]
+    assert poi["kind"] == "seeds" and float(poi["text"]) == pytest.approx(probability_of_improvement(
+        agg["GPDP"]["shifted"]["run_averages"], agg["D-QL"]["shifted"]["run_averages"]), abs=0.005)
+    assert summary["Walker2d-v5"]["poi"]["SAC-D"]["shifted"]["kind"] == "episodes"  # one behaviour agent
+    cell = summary["Walker2d-v5"]["algorithms"]["GPDP"]["shifted"]
+    assert cell["ci95"] == pytest.approx(t_interval(agg["GPDP"]["shifted"]["run_averages"]))
+    assert cell["ci_method"].startswith("Student t over 2 training-seed averages")
     gpdp_row = next(ln for ln in (out / "table.md").read_text().splitlines() if ln.startswith("| GPDP | ")
                     and ln.count("|") == 7)
     r = summary["Walker2d-v5"]["algorithms"]["GPDP"]["recovery"]
@@ -203,9 +209,29 @@ def test_recovery_table_splits_the_shifted_episode_at_the_failure_window():
 
     walk = [4.0] * 301 + [1.0] * 99 + [4.0] * 600  # recovers
     fall = [4.0] * 301 + [1.0] * 99 + [0.0] * 600  # stays down
-    recs = {"A": [{"conditions": {"shifted": {"episodes": [{"rewards": walk}, {"rewards": fall}]}}}]}
+    window = {"joints": [3, 4, 5], "first_step": 301, "num_steps": 99}
+    recs = {"A": [{"conditions": {"shifted": {"episodes": [{"rewards": walk}, {"rewards": fall}], "shift": window}}}]}
     row = recovery_markdown(recs).splitlines()[2]
     assert row == "| A | 1204 | 99 | 1200 | 2400 | 1/2 |"
+
+
+def test_recovery_split_and_figure_use_the_records_own_failure_window(tmp_path):
+    """A run evaluated with `--shift-start 101 --shift-steps 49` is split at steps 101 and 150, not at the
+    default 301 / 400; records of two windows cannot be split at one."""
+    from gpdp.report import plot_shifted_rewards, recovery_markdown, recovery_split
+
+    window = {"joints": [3, 4, 5], "first_step": 101, "num_steps": 49}
+    ep = [3.0] * 101 + [1.0] * 49 + [2.0] * 850
+    shifted = {"episodes": [{"rewards": ep, "return": sum(ep), "seed": 1}], "shift": window}
+    r = recovery_split([{"conditions": {"shifted": shifted}}])
+    assert (r["before"], r["during"], r["after"]) == (303.0, 49.0, 1700.0) and r["recovered"] == 1
+    assert "| before (t < 101) | during (101 <= t < 150) |" in recovery_markdown({"A": [{"conditions": {
+        "shifted": shifted}}]})
+    plot_shifted_rewards({"A": shifted}, tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 0
+    other = dict(shifted, shift=dict(window, first_step=301))
+    with pytest.raises(GPDPError, match="2 different failures"):
+        recovery_split([{"conditions": {"shifted": shifted}}, {"conditions": {"shifted": other}}])
 
 
 def test_dql_selection_on_test_picks_the_best_normal_snapshot_per_seed(tmp_path, monkeypatch):

@@ -16,11 +16,13 @@ Statistics beyond the paper (which trained one agent per algorithm):
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
 
 from gpdp.envs import ActuatorFailureConfig
+from gpdp.errors import GPDPError
 
 PAPER_TABLE1 = {  # docs/protocol.md (Walker2d, 10 episodes)
     "SAC-S": {"normal": (4580.59, 5170.57), "shifted": (1899.57, 2518.87)},
@@ -150,68 +152,73 @@ def table1_markdown(agg: dict[str, dict[str, dict]], with_paper: bool = True) ->
     return "\n".join(lines)
 
 
+POI_OTHERS = ("SAC-S", "SAC-D", "D-QL", "Diffusion (no guidance)")
+POI_NOTES = {"seeds": "a plain number is rliable's P(X > Y) over training seeds",
+             "episodes": "(episodes, vs one run): one side is one training run, so the pairs are evaluation "
+                         "episodes (all seeds' episodes pooled on the other side)",
+             "paired": "(paired): GPDP and its own networks without guidance, seed by seed: the share of seeds "
+                       "where the guidance scores more, and the mean difference [95 % Student t interval]",
+             "paired-episodes": "(paired): GPDP and its own networks without guidance on the same episode seeds, "
+                                "episode by episode: the share of episodes where the guidance scores more, and the "
+                                "mean difference [95 % Student t interval over episodes]"}
+
+
+def poi_cell(records: dict[str, list[dict]], other: str, cond: str) -> tuple[str, str]:
+    """One cell of `poi_markdown`: (text, kind), kind a key of POI_NOTES; ("", "") without that algorithm."""
+    gpdp, recs = records.get("GPDP"), records.get(other)
+    if not gpdp or not recs:
+        return "", ""
+    g_avgs = [r["conditions"][cond]["average"] for r in gpdp]
+    b_avgs = [r["conditions"][cond]["average"] for r in recs]
+    if other == "Diffusion (no guidance)" and len(recs) == len(gpdp) and len(gpdp) >= 2:
+        pd = paired_difference(g_avgs, b_avgs)
+        lo, hi = pd["ci95"]
+        return f"{pd['share_above']:.2f} of seeds, {pd['mean']:+.0f} [{lo:+.0f}, {hi:+.0f}] (paired)", "paired"
+    if other == "Diffusion (no guidance)" and len(recs) == len(gpdp) == 1 and (
+            len(g_eps := [e["return"] for e in gpdp[0]["conditions"][cond]["episodes"]])
+            == len(b_eps := [e["return"] for e in recs[0]["conditions"][cond]["episodes"]]) >= 2):
+        pd = paired_difference(g_eps, b_eps)  # the same networks and episode seeds, with and without guidance
+        lo, hi = pd["ci95"]
+        return (f"{pd['share_above']:.2f} of episodes, {pd['mean']:+.0f} [{lo:+.0f}, {hi:+.0f}] (paired)",
+                "paired-episodes")
+    if len(recs) >= 2 and len(gpdp) >= 2:
+        return f"{probability_of_improvement(g_avgs, b_avgs):.2f}", "seeds"
+    g_eps = [e["return"] for r in gpdp for e in r["conditions"][cond]["episodes"]]
+    b_eps = [e["return"] for r in recs for e in r["conditions"][cond]["episodes"]]
+    return f"{probability_of_improvement(g_eps, b_eps):.2f} (episodes, vs one run)", "episodes"
+
+
+def poi_notes(kinds: set[str]) -> str:
+    """The legend of the cells of these kinds."""
+    return "; ".join(POI_NOTES[k] for k in POI_NOTES if k in kinds) + "."
+
+
 def poi_markdown(records: dict[str, list[dict]]) -> str:
     """P(GPDP > X) per condition: over training seeds where both sides have several runs; over evaluation episodes,
     marked `(episodes, vs one run)`, where one side is a single run (three values against one would only give
     0, 1/3, 2/3 or 1); and for GPDP's own unguided networks, paired by seed."""
     if "GPDP" not in records:
         return ""
-    others = ("SAC-S", "SAC-D", "D-QL", "Diffusion (no guidance)")
-    lines = ["| condition | " + " | ".join(f"P(GPDP > {b})" for b in others) + " |", "|---|" + "---:|" * len(others)]
-    gpdp = records["GPDP"]
+    lines = ["| condition | " + " | ".join(f"P(GPDP > {b})" for b in POI_OTHERS) + " |",
+             "|---|" + "---:|" * len(POI_OTHERS)]
     notes = set()
     for cond in ("normal", "shifted"):
-        cells = []
-        for b in others:
-            recs = records.get(b)
-            if not recs:
-                cells.append("")
-                continue
-            g_avgs = [r["conditions"][cond]["average"] for r in gpdp]
-            b_avgs = [r["conditions"][cond]["average"] for r in recs]
-            if b == "Diffusion (no guidance)" and len(recs) == len(gpdp) and len(gpdp) >= 2:
-                pd = paired_difference(g_avgs, b_avgs)
-                lo, hi = pd["ci95"]
-                cells.append(f"{pd['share_above']:.2f} of seeds, {pd['mean']:+.0f} [{lo:+.0f}, {hi:+.0f}] (paired)")
-                notes.add("paired")
-            elif b == "Diffusion (no guidance)" and len(recs) == len(gpdp) == 1 and (
-                    len(g_eps := [e["return"] for e in gpdp[0]["conditions"][cond]["episodes"]])
-                    == len(b_eps := [e["return"] for e in recs[0]["conditions"][cond]["episodes"]]) >= 2):
-                pd = paired_difference(g_eps, b_eps)  # the same networks and episode seeds, with and without guidance
-                lo, hi = pd["ci95"]
-                cells.append(f"{pd['share_above']:.2f} of episodes, {pd['mean']:+.0f} [{lo:+.0f}, {hi:+.0f}] "
-                             "(paired)")
-                notes.add("paired-episodes")
-            elif len(recs) >= 2 and len(gpdp) >= 2:
-                cells.append(f"{probability_of_improvement(g_avgs, b_avgs):.2f}")
-                notes.add("seeds")
-            else:
-                g_eps = [e["return"] for r in gpdp for e in r["conditions"][cond]["episodes"]]
-                b_eps = [e["return"] for r in recs for e in r["conditions"][cond]["episodes"]]
-                cells.append(f"{probability_of_improvement(g_eps, b_eps):.2f} (episodes, vs one run)")
-                notes.add("episodes")
-        lines.append(f"| {cond} | " + " | ".join(cells) + " |")
-    said = {"seeds": "a plain number is rliable's P(X > Y) over training seeds",
-            "episodes": "(episodes, vs one run): one side is one training run, so the pairs are evaluation "
-                        "episodes (all seeds' episodes pooled on the other side)",
-            "paired": "(paired): GPDP and its own networks without guidance, seed by seed: the share of seeds "
-                      "where the guidance scores more, and the mean difference [95 % Student t interval]",
-            "paired-episodes": "(paired): GPDP and its own networks without guidance on the same episode seeds, "
-                               "episode by episode: the share of episodes where the guidance scores more, and the "
-                               "mean difference [95 % Student t interval over episodes]"}
-    keys = ("seeds", "episodes", "paired", "paired-episodes")
-    return "\n".join(lines) + "\n\n" + "; ".join(said[k] for k in keys if k in notes) + "."
+        cells = [poi_cell(records, b, cond) for b in POI_OTHERS]
+        notes |= {kind for _, kind in cells if kind}
+        lines.append(f"| {cond} | " + " | ".join(text for text, _ in cells) + " |")
+    return "\n".join(lines) + "\n\n" + poi_notes(notes)
 
 
 def plot_shifted_rewards(records: dict[str, dict], path, shift: ActuatorFailureConfig | None = None,
                          episode: int = 0) -> None:
-    """Paper Fig. 1 (right): per-step reward of one shifted episode per algorithm, failure window shaded."""
+    """Paper Fig. 1 (right): per-step reward of one shifted episode per algorithm, the records' failure window
+    shaded (or `shift`'s)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    shift = shift or ActuatorFailureConfig()
+    shift = shift or condition_shift(list(records.values()))
     fig, ax = plt.subplots(figsize=(8, 3.6), dpi=120)
     ax.axvspan(shift.first_step, shift.first_step + shift.num_steps, color="tab:red", alpha=0.15,
                label=f"actuator failure (steps {shift.first_step}-{shift.first_step + shift.num_steps - 1})")
@@ -332,11 +339,24 @@ def plot_curves(points: list[dict], path) -> None:
     plt.close(fig)
 
 
+def condition_shift(conditions: list[dict]) -> ActuatorFailureConfig:
+    """The failure the shifted-condition records were evaluated under (each record's own `shift`), so that a
+    split or a shaded window follows the evaluation and not the default; records of several failures, or
+    without one, are an error."""
+    seen = {json.dumps(c.get("shift"), sort_keys=True) for c in conditions}
+    if len(seen) != 1 or None in [c.get("shift") for c in conditions]:
+        raise GPDPError(f"shifted records of {len(seen)} different failures (or none) cannot be split at one "
+                        "failure window")
+    d = conditions[0]["shift"]
+    return ActuatorFailureConfig(joints=tuple(d["joints"]), first_step=d["first_step"], num_steps=d["num_steps"],
+                                 ignore_termination=d.get("ignore_termination", True), value=d.get("value", 0.0))
+
+
 def recovery_split(recs: list[dict], shift: ActuatorFailureConfig | None = None) -> dict[str, float | int]:
     """One algorithm's shifted episodes (all training seeds): mean return before, during and after the failure
-    window, the best episode's return after it, and how many episodes earn at least half their pre-failure
-    reward rate afterwards (each over its own remaining steps)."""
-    shift = shift or ActuatorFailureConfig()
+    window (the records' own unless `shift` is given), the best episode's return after it, and how many
+    episodes earn at least half their pre-failure reward rate afterwards (each over its own remaining steps)."""
+    shift = shift or condition_shift([r["conditions"]["shifted"] for r in recs])
     a, b = shift.first_step, shift.first_step + shift.num_steps
     eps = [e for r in recs for e in r["conditions"]["shifted"]["episodes"]]
     pre = np.array([np.sum(e["rewards"][:a]) for e in eps])
@@ -351,7 +371,7 @@ def recovery_split(recs: list[dict], shift: ActuatorFailureConfig | None = None)
 def recovery_markdown(records: dict[str, list[dict]], shift: ActuatorFailureConfig | None = None) -> str:
     """Shifted condition, per algorithm (mean over training seeds and episodes): the return before, during and
     after the failure window, and how many episodes earn at least half their pre-failure rate afterwards."""
-    shift = shift or ActuatorFailureConfig()
+    shift = shift or condition_shift([r["conditions"]["shifted"] for recs in records.values() for r in recs])
     a, b = shift.first_step, shift.first_step + shift.num_steps
     lines = [f"| algorithm | before (t < {a}) | during ({a} <= t < {b}) | after (t >= {b}) | after, best episode "
              "| episodes walking again |", "|---|---:|---:|---:|---:|---:|"]
