@@ -396,6 +396,39 @@ def _wait_for_a_checkpointed_unfinished_run(out: Path, proc, not_pids=(), timeou
     raise AssertionError(f"no run checkpointed before finishing (sweep exit status {proc.poll()})")
 
 
+def test_a_stopped_ray_driver_lets_its_tasks_checkpoint_before_it_exits(local_sweep, tmp_path):
+    """SIGINT to `gpdp sweep --ray auto` (its own local cluster): the driver cancels its tasks without force, so
+    each running step finishes its dispatch and writes its checkpoint before the driver exits 130; the sweep
+    called again resumes it and ends with the parameters of the one-at-a-time sweep."""
+    out = tmp_path / "ray-stop"
+    # no periodic checkpoint before the end (checkpoint_every = steps), a progress row every dispatch: a run's
+    # checkpoint can then only come from the stop
+    text = TINY.replace("curves = false", "curves = false\ntables = false").replace(
+        "checkpoint_every = 20\nlog_every = 100", "checkpoint_every = 1000\nlog_every = 20")
+    f = write_sweep(tmp_path, out, text)
+    proc = subprocess.Popen([sys.executable, "-m", "gpdp.cli", "sweep", str(f), "--ray", "auto"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run, t0 = None, time.time()
+    while run is None and time.time() - t0 < 600 and proc.poll() is None:
+        for d in out.glob("*/runs/*"):
+            rows = (d / "progress.csv").read_text().splitlines() if (d / "progress.csv").exists() else []
+            if len(rows) >= 3 and not (d / "agent.json").exists():  # header + two rows: 40 updates or more
+                run = d
+        time.sleep(0.02)
+    assert run is not None, f"no run trained long enough (sweep exit status {proc.poll()})"
+    assert not (run / "loop.json").exists()
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 130, stderr[-3000:]
+    assert stderr.strip().splitlines()[-1].startswith("gpdp: interrupted: the sweep interrupted by SIGINT"), stderr
+    assert "asking the" in stdout and "to stop at their next checkpoint" in stdout, stdout
+    assert not (run / "agent.json").exists()
+    assert 40 <= json.loads((run / "loop.json").read_text())["step"] < 1000, "the stopped task kept no checkpoint"
+    res = sweep_main(f, run_command, quiet=True)
+    assert json.loads((run / "history.json").read_text())["resumed"]
+    assert len(res["records"]) == 8 and hashes(out) == hashes(local_sweep["out"])
+
+
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="--jobs 2 needs two CPUs")
 def test_parallel_sweep_stopped_by_sigterm_resumes_to_the_same_parameters(local_sweep, tmp_path):
     """`--jobs 2` runs two steps at once, one core each with single-threaded matmuls; SIGTERM stops both at a

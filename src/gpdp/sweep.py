@@ -1137,19 +1137,39 @@ def _submit_and_wait(ray, sweep: Sweep, runner: Runner, log) -> list[dict]:
         ref = remote.options(**options).remote(step, runner, *[refs[d] for d in step.needs if d in refs])
         refs[step.name], names[ref] = ref, step.name
     log(f"submitted {len(refs)} steps to Ray ({n - len(refs)} finished before)")
-    pending, failures = list(refs.values()), []
-    while pending:
-        ready, pending = ray.wait(pending, num_returns=1)
-        try:
-            record = ray.get(ready[0])
-        except ray.exceptions.RayError as exc:
-            record = {"name": names[ready[0]], "skipped": False, "error": _ray_error(exc)}
-            failures.append(record)
+    pending, failures, stopped = list(refs.values()), [], []
+    with GracefulStop("the sweep's Ray tasks") as stop:
+        cancelled = False
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
+            if stop.requested and not cancelled:
+                # a driver that exits takes its tasks with it: ask each to stop as `--jobs` children are asked
+                # (a KeyboardInterrupt in a running task reaches its GracefulStop, which finishes the dispatch or
+                # episode and writes the checkpoint), then wait for them before exiting
+                log(f"asking the {len(pending)} unfinished Ray tasks to stop at their next checkpoint")
+                for ref in pending:
+                    ray.cancel(ref, force=False)
+                cancelled = True
+            if not ready:
+                continue
+            try:
+                record = ray.get(ready[0])
+            except ray.exceptions.TaskCancelledError:
+                stopped.append(names[ready[0]])
+                continue
+            except ray.exceptions.RayError as exc:
+                if cancelled and isinstance(getattr(exc, "cause", None), RunInterrupted):
+                    stopped.append(names[ready[0]])
+                    continue
+                record = {"name": names[ready[0]], "skipped": False, "error": _ray_error(exc)}
+                failures.append(record)
+                records.append(record)
+                log(f"[{len(records)}/{n}] failed {record['name']}: {record['error']}")
+                continue
             records.append(record)
-            log(f"[{len(records)}/{n}] failed {record['name']}: {record['error']}")
-            continue
-        records.append(record)
-        log(_progress_line(len(records), n, record))
+            log(_progress_line(len(records), n, record))
+        if cancelled:
+            raise _sweep_interrupted(stop.first_signal, len(records), n, sorted(stopped))
     if failures:
         raise _failed(failures, n)
     return records
