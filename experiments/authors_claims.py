@@ -91,12 +91,17 @@ def evaluate_columns(seeds: tuple[int, ...], only: tuple[str, ...]) -> None:
                   evaluate_only=True, curves=True, dql_select_on_test=True, episode_seeds=episode_seeds)
 
 
-def cell(agg: dict, algo: str, cond: str) -> str:
-    rec = agg.get(algo, {}).get(cond)
-    if rec is None:
+def cell(result: dict, algo: str, cond: str) -> str:
+    """Mean over training seeds [95 % interval], recomputed from the column's episode records with
+    gpdp.report.aggregate (Student t over seeds; one run, marked *: percentile bootstrap over its episodes)."""
+    from gpdp.report import aggregate
+
+    recs = result["records"].get(algo)
+    if not recs:
         return "-"
+    rec = aggregate([r["conditions"][cond] for r in recs])
     lo, hi = rec["ci95"]
-    return f"{rec['average']:.1f} [{lo:.0f}, {hi:.0f}]"
+    return f"{rec['average']:.1f} [{lo:.0f}, {hi:.0f}]" + ("*" if rec["runs"] == 1 else "")
 
 
 def seeds_of(result: dict, algo: str) -> str:
@@ -117,8 +122,10 @@ def write_claims_table() -> Path:
                     json.loads(ours.read_text())))
     md = ["# Claim (1) with the authors' pipeline: every column", "",
           "`python experiments/authors_claims.py` (the columns' own tables: `*/table.md`, every episode in "
-          "`*/results.json`). Cells: average return over training seeds [95 % bootstrap CI over training seeds; "
-          "for SAC, one behaviour agent, over episodes]. The paper's cells are its Table 1 (one agent each).",
+          "`*/results.json`). Cells: average return over training seeds [95 % Student t interval over the "
+          "training-seed averages]; * marks one run (SAC: one behaviour agent), whose interval is a percentile "
+          "bootstrap over its evaluation episodes. Recomputed from the episode records. The paper's cells are "
+          "its Table 1 (one agent each).",
           ""]
     for cond, label in (("normal", "Normal"), ("shifted", "Actuator failure (shifted)")):
         md += [f"## {label}", "", "| agent | " + " | ".join(h for h, _ in columns) + " |",
@@ -130,7 +137,7 @@ def write_claims_table() -> Path:
                     p = PAPER_TABLE1.get(algo)
                     cells.append(f"{p[cond][0]:.1f}" if p else "-")
                 else:
-                    cells.append(cell(res["aggregate"], algo, cond))
+                    cells.append(cell(res, algo, cond))
             md.append(f"| {algo} | " + " | ".join(cells) + " |")
         md.append("")
     md += ["## In short", "", "| | " + " | ".join(h for h, _ in columns) + " |", "|---|" + "---:|" * len(columns)]
@@ -153,7 +160,7 @@ def write_claims_table() -> Path:
         best = max(base, key=lambda b: agg[b]["shifted"]["average"])
         short["GPDP, shifted"].append(f"{agg['GPDP']['shifted']['average']:.1f}")
         short["best baseline, shifted"].append(f"{agg[best]['shifted']['average']:.1f} ({best})")
-        short["Diffusion (no guidance), shifted"].append(cell(agg, "Diffusion (no guidance)", "shifted").split(" [")[0])
+        short["Diffusion (no guidance), shifted"].append(cell(res, "Diffusion (no guidance)", "shifted").split(" [")[0])
         short["claims (1) / (2) / (3)"].append(" / ".join("holds" if c["holds"] else "fails" for c in res["claims"]))
         short["training seeds GPDP / D-QL"].append(
             f"{len(res['records'].get('GPDP', []))} / {len(res['records'].get('D-QL', []))}")
@@ -167,7 +174,8 @@ def write_claims_table() -> Path:
             md.append(f"  - {'HOLDS' if c['holds'] else 'DOES NOT HOLD'}: {c['claim']} ({c['detail']})")
     prov = provenance()
     md += ["", f"Table written at commit {prov['git_commit'][:7]} on {prov['machine']['cpus']} CPUs "
-           f"({prov['machine']['processor']}); the columns' evaluations name their own commits above.", ""]
+           f"({prov['machine'].get('cpu_model') or prov['machine']['processor']}); the columns' evaluations name "
+           "their own commits above.", ""]
     out = ROOT / "claims.md"
     atomic_write_bytes(out, "\n".join(md).encode())
     print("\n".join(md))

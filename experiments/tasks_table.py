@@ -1,6 +1,8 @@
 """One table across tasks: is GPDP more robust anywhere? Reads each task's `gpdp reproduce` results.json and
-writes the cross-task table (normal and shifted averages with 95 % CIs over training seeds, P(GPDP > X) over
-training seeds, the paper's claims per task, the recovery split) and a figure.
+writes the cross-task table (normal and shifted averages with 95 % Student t intervals over training seeds,
+recomputed from the episode records; P(GPDP > X) over seeds where both sides have several runs, over episodes
+against a single run, paired against GPDP's own unguided networks; the paper's claims per task; the recovery
+split) and a figure.
 
     python experiments/tasks_table.py            # after gpdp sweep results/tasks/sweep.toml
 
@@ -21,7 +23,7 @@ import numpy as np
 
 from gpdp.checkpoint import atomic_write, atomic_write_json
 from gpdp.envs import ActuatorFailureConfig
-from gpdp.report import probability_of_improvement, recovery_split
+from gpdp.report import aggregate, poi_cell, poi_notes, recovery_split
 
 TASKS = {
     "Walker2d-v5": Path("results/walker2d-v5-hours/results.json"),
@@ -40,7 +42,11 @@ def recovery(records: list[dict]) -> dict:
 
 
 def task_summary(env_id: str, res: dict) -> dict:
-    agg = res["aggregate"]
+    """The task's cells, recomputed from its episode records with gpdp.report's statistics (a report written
+    before them stores percentile-bootstrap intervals over three seeds, which cover about 75 %)."""
+    records = {a: res["records"][a] for a in ALGOS if a in res["records"]}
+    agg = {a: {c: aggregate([r["conditions"][c] for r in recs]) for c in ("normal", "shifted")}
+           for a, recs in records.items()}
     out = {"env_id": env_id, "git_commit": res.get("git_commit"), "created": res.get("created"),
            "machine": res.get("machine"), "scale": {k: res["preset"].get(k) for k in
                                                     ("name", "dataset_size", "gpdp_steps", "dql_steps", "seeds",
@@ -51,20 +57,20 @@ def task_summary(env_id: str, res: dict) -> dict:
             continue
         out["algorithms"][algo] = {
             c: {"average": agg[algo][c]["average"], "ci95": agg[algo][c].get("ci95"), "runs": agg[algo][c]["runs"],
-                "ci_over": agg[algo][c].get("ci_over")} for c in ("normal", "shifted")}
+                "ci_over": agg[algo][c].get("ci_over"), "ci_method": agg[algo][c].get("ci_method"),
+                "seed_range": agg[algo][c].get("seed_range")} for c in ("normal", "shifted")}
         out["algorithms"][algo]["recovery"] = recovery(res["records"][algo])
     if "GPDP" in agg:
         for x in BASELINES:
             if x in agg:
-                out["poi"][x] = {c: probability_of_improvement(agg["GPDP"][c]["run_averages"],
-                                                               agg[x][c]["run_averages"])
+                out["poi"][x] = {c: dict(zip(("text", "kind"), poi_cell(records, x, c), strict=True))
                                  for c in ("normal", "shifted")}
     return out
 
 
 def _cell(a: dict) -> str:
     lo, hi = a["ci95"] if a.get("ci95") else (np.nan, np.nan)
-    return f"{a['average']:.0f} [{lo:.0f}, {hi:.0f}]"
+    return f"{a['average']:.0f} [{lo:.0f}, {hi:.0f}]" + ("*" if a["runs"] == 1 else "")
 
 
 def markdown(summaries: dict[str, dict | None], sources: dict[str, Path]) -> str:
@@ -72,8 +78,9 @@ def markdown(summaries: dict[str, dict | None], sources: dict[str, Path]) -> str
     md = ["# GPDP across tasks", "",
           "Written by `python experiments/tasks_table.py` from each task's `gpdp reproduce` report (recommended "
           "profile, 10 protocol episodes per condition and training seed, the task's default actuator failure "
-          "in steps 301-399). Cells: average return [95 % bootstrap CI over training seeds; over episodes for "
-          "the SAC rows, which are one behaviour agent].", ""]
+          "in steps 301-399). Cells: average return over training seeds [95 % Student t interval over the "
+          "training-seed averages]; * marks one run (the SAC rows: one behaviour agent), whose interval is a "
+          "percentile bootstrap over its evaluation episodes. Recomputed from the reports' episode records.", ""]
     missing = [t for t, s in summaries.items() if s is None]
     if missing:
         md += [f"Not run yet (no {', '.join(str(sources[t]) for t in missing)}): {', '.join(missing)}; "
@@ -88,12 +95,15 @@ def markdown(summaries: dict[str, dict | None], sources: dict[str, Path]) -> str
             cells = " | ".join(_cell(s["algorithms"][a][c]) if a in s["algorithms"] else "-" for a in ALGOS)
             md.append(f"| {t} | {len(sc['seeds'])}; {sc['gpdp_steps'] // 1000}k / {sc['dql_steps'] // 1000}k | "
                       f"{(s['git_commit'] or '?')[:7]} | {c} | {cells} |")
-    md += ["", "Probability of improvement over training seeds, P(GPDP > X), normal / shifted:", "",
+    md += ["", "Probability of improvement P(GPDP > X), normal / shifted (`gpdp.report.poi_cell`):", "",
            "| task | " + " | ".join(BASELINES) + " |", "|---|" + "---:|" * len(BASELINES)]
+    kinds = set()
     for t, s in done.items():
-        cells = " | ".join(f"{s['poi'][x]['normal']:.2f} / {s['poi'][x]['shifted']:.2f}" if x in s["poi"] else "-"
-                           for x in BASELINES)
+        cells = " | ".join(f"{s['poi'][x]['normal']['text']} / {s['poi'][x]['shifted']['text']}"
+                           if x in s["poi"] else "-" for x in BASELINES)
+        kinds |= {s["poi"][x][c]["kind"] for x in s["poi"] for c in ("normal", "shifted")}
         md.append(f"| {t} | {cells} |")
+    md += ["", poi_notes(kinds - {""})]
     md += ["", "The paper's claims per task:", "", "| task | " + " | ".join(
         c["claim"] for c in next(iter(done.values()))["claims"]) + " |",
         "|---|" + "---|" * len(next(iter(done.values()))["claims"])]
