@@ -141,15 +141,17 @@ def read_json(path: str | os.PathLike, what: str = "file") -> dict:
 
 
 def git_commit() -> str | None:
-    """The commit of the source tree this package runs from, with '+dirty' if it has local changes."""
+    """The commit of the source tree this package runs from, with '+dirty' if its tracked files have local
+    changes outside results/ (the code, docs and shipped assets that make a number; results/ holds what runs
+    write, and a campaign training there must not mark every other record made beside it)."""
     here = Path(__file__).resolve().parent
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
                              timeout=5)
         if sha.returncode != 0:
             return None
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                               capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":(top)",
+                                ":(top,exclude)results"], cwd=here, capture_output=True, text=True, timeout=5)
         return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return None
