@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gpdp.checkpoint import atomic_write, atomic_write_json
+from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.envs import ActuatorFailureConfig
 from gpdp.report import aggregate, poi_cell, poi_notes, recovery_split
 
@@ -121,8 +121,9 @@ def markdown(summaries: dict[str, dict | None], sources: dict[str, Path]) -> str
                          if r else "-")
         md.append(f"| {t} | " + " | ".join(cells) + " |")
     machines = {json.dumps(s["machine"], sort_keys=True) for s in done.values()}
-    md += ["", "Sources: " + "; ".join(f"{t}: `{sources[t]}`" for t in done) + ". Machine: " +
-           "; ".join(sorted(machines)) + "."]
+    md += ["", "Sources: " + "; ".join(f"{t}: `{sources[t]}` (commit {(s['git_commit'] or '?')[:7]})"
+                                        for t, s in done.items()) + ". Machine: " + "; ".join(sorted(machines)) +
+           f". Table written at commit {(git_commit() or '?')[:7]}."]
     return "\n".join(md) + "\n"
 
 
