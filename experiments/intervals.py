@@ -6,8 +6,13 @@ on the machine its table names.
 
     python experiments/intervals.py results/walker2d-v5-hours results/walker2d-v5-authors ...
 
-writes FOLDER/intervals.md beside each table.md and prints it. Tables written since the change (commit 8c8ef4a)
-carry these statistics themselves.
+writes FOLDER/intervals.md beside each table.md and prints it (the new interval beside the old one). Tables
+written since the change (commit 8c8ef4a) carry these statistics themselves;
+
+    python experiments/intervals.py --rewrite results/walker2d-v5-hours ...
+
+also writes each folder's table.md, results.json and figures again from its records with these statistics
+(nothing is evaluated; the machine, versions and commit in them stay those of the evaluations).
 """
 
 from __future__ import annotations
@@ -49,18 +54,45 @@ def intervals_markdown(folder: Path) -> str:
     return "\n".join(lines)
 
 
+def rewrite_table(folder: Path) -> None:
+    """table.md, results.json and figures written again from results.json's records with today's statistics
+    (`gpdp.reproduce.write_report`): nothing is evaluated, and the machine, versions and commit stay those of
+    the evaluations. The scale and notes lines are kept from the old table (they describe the runs)."""
+    from dataclasses import fields
+
+    from gpdp.reproduce import Preset, write_report
+
+    res = json.loads((folder / "results.json").read_text())
+    if res.get("kind") != "gpdp-reproduce":
+        raise SystemExit(f"intervals: error: {folder}/results.json is not a gpdp reproduce report")
+    known = {f.name for f in fields(Preset)}
+    preset = Preset(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["preset"].items() if k in known})
+    old = (folder / "table.md").read_text().splitlines() if (folder / "table.md").exists() else []
+    scale = next((ln[len("Scale: "):].removesuffix(".") for ln in old if ln.startswith("Scale: ")), None)
+    notes = [ln[len("Note: "):].removesuffix(".") for ln in old if ln.startswith("Note: ")]
+    write_report(res["records"], folder, preset, res["env_id"], 0.0, profile=res.get("profile", "recommended"),
+                 curves=res.get("curves") or None, notes=notes, scale=scale,
+                 gif=(folder / "gpdp-shifted.gif").exists(), episode_seeds=res.get("episode_seeds", "protocol"),
+                 evaluated=res)
+
+
 def main(folders: list[str]) -> int:
     if not folders or any(f in ("-h", "--help") for f in folders):
         print(__doc__)
         return 0 if folders else 2
+    rewrite = "--rewrite" in folders
+    folders = [f for f in folders if f != "--rewrite"]
     missing = [f for f in folders if not (Path(f) / "results.json").is_file()]
-    if missing:
-        print(f"intervals: error: no results.json in {missing[0]}", file=sys.stderr)
+    if missing or not folders:
+        print(f"intervals: error: no results.json in {missing[0] if missing else 'no folder given'}",
+              file=sys.stderr)
         return 2
     for f in folders:
         md = intervals_markdown(Path(f))
         atomic_write_bytes(Path(f) / "intervals.md", md.encode())
         print(md)
+        if rewrite:
+            rewrite_table(Path(f))
     return 0
 
 

@@ -482,7 +482,10 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
 def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_id: str, elapsed: float,
                  profile: str = "recommended", curves: list[dict] | None = None,
                  notes: list[str] | None = None, scale: str | None = None, gif: bool = False,
-                 episode_seeds: str = "protocol") -> dict:
+                 episode_seeds: str = "protocol", evaluated: dict | None = None) -> dict:
+    """table.md, results.json and the figures of these evaluation records. `evaluated`: the stored report the
+    records come from, when only the statistics are computed again (experiments/intervals.py --rewrite): the
+    machine, versions and commit stay the evaluations' own, and the table says where its statistics were made."""
     from gpdp.report import (
         aggregate,
         claims,
@@ -508,6 +511,17 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
                  "one behaviour agent, so their interval is a percentile bootstrap over evaluation episodes.")
     checked = claims(agg)
     prov = provenance()
+    when = f"wall time {elapsed / 60:.1f} min (this call; reused steps not counted)"
+    if evaluated is not None:
+        now = prov
+        prov = {k: evaluated.get(k) for k in ("created", "git_commit", "versions", "machine", "bf16_matmul",
+                                               "packages")}
+        prov["statistics_recomputed"] = {"git_commit": now["git_commit"], "created": now["created"]}
+        when = (f"evaluated {prov['created']}; the intervals and probabilities recomputed from its episode records "
+                f"at commit {(now['git_commit'] or '?')[:7]} (`python experiments/intervals.py --rewrite`)")
+    m, v = prov.get("machine") or {}, prov.get("versions") or {}
+    cpu = m.get("cpu_model") or f"{m.get('processor', '?')} (the record names no CPU model)"
+    isa = f" ({m['instruction_set']})" if m.get("instruction_set") else ""
     scale = scale or (f"preset `{preset.name}`: {preset.dataset_size} transitions, GPDP {preset.gpdp_steps} and D-QL "
              f"{preset.dql_steps} updates, training seeds {', '.join(map(str, preset.seeds))}, "
              f"{preset.episodes} evaluation episodes per condition, profile `{profile}`")
@@ -519,10 +533,8 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
         cells = cells.replace(" (paper)", "")
     md = [f"# {env_id.split('-')[0]} reproduction ({preset.name})", "",
           f"{preset.description}.", "", f"Scale: {scale}.", "",
-          f"Machine: {prov['machine']['cpus']} CPUs, {prov['machine']['cpu_model']} "
-          f"({prov['machine']['instruction_set']}); MuJoCo {prov['versions'].get('mujoco')}, JAX "
-          f"{prov['versions'].get('jax')}; commit {prov['git_commit']}; "
-          f"wall time {elapsed / 60:.1f} min (this call; reused steps not counted).", "",
+          f"Machine: {m.get('cpus', '?')} CPUs, {cpu}{isa}; MuJoCo {v.get('mujoco')}, JAX {v.get('jax')}; "
+          f"commit {prov['git_commit']}; {when}.", "",
           *[f"Note: {n}." for n in (notes or [])], *([""] if notes else []),
           cells, "", table1_markdown(agg, with_paper=paper), "", poi_title, "",
           poi_markdown(records), "", "Claims of the paper at this scale:", ""]
