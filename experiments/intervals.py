@@ -72,7 +72,7 @@ def rewrite_table(folder: Path) -> None:
     notes = [ln[len("Note: "):].removesuffix(".") for ln in old if ln.startswith("Note: ")]
     write_report(res["records"], folder, preset, res["env_id"], 0.0, profile=res.get("profile", "recommended"),
                  curves=res.get("curves") or None, notes=notes, scale=scale,
-                 gif=(folder / "gpdp-shifted.gif").exists(), episode_seeds=res.get("episode_seeds", "protocol"),
+                 gif=any("gpdp-shifted.gif" in ln for ln in old), episode_seeds=res.get("episode_seeds", "protocol"),
                  evaluated=res)
 
 
