@@ -80,7 +80,14 @@ def test_resume_is_bit_identical(tmp_path):
     assert not part["done"]
     with pytest.raises(GPDPError, match="already holds a run"):
         train_sac(cfg, tmp_path / "b", progress=False)
+    # a row logged after the checkpoint by a process that was then killed: the resume logs that step again
+    progress = tmp_path / "b" / "progress.csv"
+    last = progress.read_text().splitlines()[-1].split(",")
+    with open(progress, "a") as f:
+        f.write(",".join(["800", *last[1:]]) + "\r\n")
     rest = train_sac(cfg, tmp_path / "b", progress=False, resume=True)
+    steps = [ln.split(",")[0] for ln in progress.read_text().splitlines()[1:]]
+    assert steps == [ln.split(",")[0] for ln in (tmp_path / "a" / "progress.csv").read_text().splitlines()[1:]]
     assert rest["done"] and rest["step"] == 900 and rest["steps_this_call"] < 900 - 300
     ha = [ln for ln in describe_checkpoint(tmp_path / "a").splitlines() if ln.startswith("params-hash:")]
     hb = [ln for ln in describe_checkpoint(tmp_path / "b").splitlines() if ln.startswith("params-hash:")]

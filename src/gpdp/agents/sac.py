@@ -21,6 +21,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import hashlib
+import io
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -615,7 +616,14 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
                 csv.writer(f).writerow(fields)
         else:  # a run started before a column existed keeps its header
             with open(progress_path, newline="") as f:
-                fields = next(csv.reader(f), fields)
+                rows = list(csv.reader(f))
+            fields = rows[0] if rows else fields
+            # rows logged after the checkpoint (a process killed between them) are logged again by the resume
+            kept = [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= loop.step]
+            if len(kept) != len(rows) - 1:
+                text = io.StringIO()
+                csv.writer(text).writerows([fields, *kept])
+                atomic_write_bytes(progress_path, text.getvalue().encode())
 
         stop = GracefulStop("SAC training").__enter__()
 
