@@ -397,9 +397,10 @@ def _wait_for_a_checkpointed_unfinished_run(out: Path, proc, not_pids=(), timeou
 
 
 def test_a_stopped_ray_driver_lets_its_tasks_checkpoint_before_it_exits(local_sweep, tmp_path):
-    """SIGINT to `gpdp sweep --ray auto` (its own local cluster): the driver cancels its tasks without force, so
-    each running step finishes its dispatch and writes its checkpoint before the driver exits 130; the sweep
-    called again resumes it and ends with the parameters of the one-at-a-time sweep."""
+    """SIGTERM to `gpdp sweep --ray auto` (its own local cluster): the driver cancels its tasks without force, so
+    each running step finishes its dispatch and writes its checkpoint before the driver exits 143; the sweep
+    called again resumes it and ends with the parameters of the one-at-a-time sweep. (SIGTERM, not Ctrl-C's
+    SIGINT, which is handled alike: a background shell, as CI's, starts its children with SIGINT ignored.)"""
     out = tmp_path / "ray-stop"
     # no periodic checkpoint before the end (checkpoint_every = steps), a progress row every dispatch: a run's
     # checkpoint can then only come from the stop
@@ -417,10 +418,10 @@ def test_a_stopped_ray_driver_lets_its_tasks_checkpoint_before_it_exits(local_sw
         time.sleep(0.02)
     assert run is not None, f"no run trained long enough (sweep exit status {proc.poll()})"
     assert not (run / "loop.json").exists()
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=300)
-    assert proc.returncode == 130, stderr[-3000:]
-    assert stderr.strip().splitlines()[-1].startswith("gpdp: interrupted: the sweep interrupted by SIGINT"), stderr
+    assert proc.returncode == 143, stderr[-3000:]
+    assert stderr.strip().splitlines()[-1].startswith("gpdp: interrupted: the sweep interrupted by SIGTERM"), stderr
     assert "asking the" in stdout and "to stop at their next checkpoint" in stdout, stdout
     assert not (run / "agent.json").exists()
     assert 40 <= json.loads((run / "loop.json").read_text())["step"] < 1000, "the stopped task kept no checkpoint"
