@@ -1141,7 +1141,7 @@ def _submit_and_wait(ray, sweep: Sweep, runner: Runner, log) -> list[dict]:
     with GracefulStop("the sweep's Ray tasks") as stop:
         cancelled = False
         while pending:
-            ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
+            ready, pending = ray.wait(pending, num_returns=1, timeout=0.1)
             if stop.requested and not cancelled:
                 # a driver that exits takes its tasks with it: ask each to stop as `--jobs` children are asked
                 # (a KeyboardInterrupt in a running task reaches its GracefulStop, which finishes the dispatch or
