@@ -1,0 +1,125 @@
+"""experiments/recipe_traits.py: each dataset trait on a hand-made dataset whose value is known, the rank
+correlations and the Bonferroni verdict, and the errors."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import recipe_traits  # noqa: E402
+
+from gpdp.collect import EXPERT, MEDIUM  # noqa: E402
+from gpdp.data import OfflineDataset  # noqa: E402
+
+
+def episode(length, source, height=1.25, pitch=0.0, dip_at=None, fall=False, action=0.0, reward=1.0):
+    obs = np.zeros((length, 3), np.float32)
+    obs[:, 0], obs[:, 1] = height, pitch
+    if dip_at is not None:
+        obs[dip_at, 0] = 0.9  # one state with the torso low
+    acts = np.full((length, 2), action, np.float32)
+    term = np.zeros(length, bool)
+    trunc = np.zeros(length, bool)
+    (term if fall else trunc)[-1] = True
+    return {"observations": obs, "actions": acts, "rewards": np.full(length, reward, np.float32),
+            "next_observations": obs, "terminations": term, "truncations": trunc,
+            "sources": np.full(length, source, np.int64)}
+
+
+def make(tmp_path: Path, name: str = "d.npz") -> Path:
+    eps = [episode(200, EXPERT, dip_at=50),               # dips at 50, runs 150 more steps: recovered
+           episode(200, EXPERT, dip_at=150),              # dips at 150, only 50 more: not counted
+           episode(200, EXPERT, fall=True, dip_at=10),    # dips and falls: not counted
+           episode(200, EXPERT, action=1.0, reward=2.0),  # every component at the bound
+           episode(200, MEDIUM, pitch=0.7),               # tilted all along (medium half)
+           episode(200, MEDIUM)]
+    arrays = {k: np.concatenate([e[k] for e in eps]) for k in eps[0]}
+    ds = OfflineDataset.from_arrays(arrays, {"env_id": "Walker2d-v5", "obs_dim": 3, "action_dim": 2,
+                                             "action_low": [-1, -1], "action_high": [1, 1],
+                                             "source_names": ["expert", "medium"]})
+    return ds.save(tmp_path / name)
+
+
+def test_each_trait_by_hand(tmp_path):
+    path = make(tmp_path)
+    t = recipe_traits.dataset_traits(path, neighbours=4, queries=50)
+    assert t["expert_episodes"] == 4 and t["transitions"] == 1200
+    assert t["expert_falls"] == pytest.approx(1 / 4)
+    assert t["saturated"] == pytest.approx(1 / 4)          # one expert episode of four, both components
+    assert t["low_torso"] == pytest.approx(3 / 1200)       # the three dips
+    assert t["tilted"] == pytest.approx(200 / 1200)        # the tilted medium episode
+    assert t["expert_low_torso"] == pytest.approx(3 / 800) and t["expert_tilted"] == 0.0
+    assert t["expert_dips_recovered"] == pytest.approx(100 * 1 / 4)
+    assert t["expert_return_sd"] == pytest.approx(np.std([200, 200, 200, 400], ddof=1))
+    # longer recovery windows leave no dip recovered from; a lower height threshold sees no dip at all
+    assert recipe_traits.dataset_traits(path, 4, 50, recovery_steps=160)["expert_dips_recovered"] == 0
+    assert recipe_traits.dataset_traits(path, 4, 50, low_torso=0.8)["low_torso"] == 0
+
+
+def test_action_spread_is_zero_for_one_action_per_state_and_grows_with_noise(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 2000
+    obs = rng.normal(size=(n, 3)).astype(np.float32)
+    obs[:, 0] += 1.25
+    base = {"observations": obs, "next_observations": obs, "rewards": np.ones(n, np.float32),
+            "terminations": np.zeros(n, bool), "truncations": np.r_[np.zeros(n - 1, bool), True],
+            "sources": np.full(n, EXPERT)}
+    meta = {"env_id": "Walker2d-v5", "obs_dim": 3, "action_dim": 1, "action_low": [-1], "action_high": [1]}
+    spreads = []
+    for noise in (0.0, 0.1, 0.3):
+        acts = np.clip(0.5 * np.tanh(obs[:, :1]) + noise * rng.normal(size=(n, 1)), -1, 1).astype(np.float32)
+        p = OfflineDataset.from_arrays({**base, "actions": acts}, meta).save(tmp_path / f"s{noise}.npz")
+        spreads.append(recipe_traits.dataset_traits(p, neighbours=8, queries=300)["action_spread"])
+    assert spreads[0] < 0.05 and spreads[0] < spreads[1] < spreads[2]
+    assert spreads[2] == pytest.approx(0.3, rel=0.25)  # the noise's own sd dominates the neighbours' spread
+
+
+def test_correlations_and_the_verdict():
+    rows = []
+    for i in range(7):
+        traits = {t: float((i * 3) % 7) for t in recipe_traits.TRAITS}  # unrelated to the outcome
+        traits["saturated"] = float(i)  # the outcome rises with it
+        rows.append({"traits": traits, "gpdp_shifted": 1000.0 + 100 * i, "gpdp_recovered": i})
+    corr = recipe_traits.correlations(rows)
+    assert corr["gpdp_shifted"]["saturated"]["rho"] == pytest.approx(1.0)
+    assert corr["gpdp_shifted"]["saturated"]["p"] == pytest.approx(2 / 5040)  # of 7! orders, it and its reverse
+    rho, p = recipe_traits.spearman([1, 2, 3, 4, 5], [2, 1, 4, 3, 5])
+    from scipy import stats
+    assert rho == pytest.approx(stats.spearmanr([1, 2, 3, 4, 5], [2, 1, 4, 3, 5])[0]) and 0.1 < p < 0.3
+    best = recipe_traits.best_predictor(corr)
+    assert best["trait"] == "saturated" and best["predicts"] and best["threshold"] == pytest.approx(0.05 / 9)
+    # four datasets: rho is 1 but 2 of the 24 orders rank as perfectly (p = 1/12), so no trait is named
+    corr4 = recipe_traits.correlations(rows[:4])
+    best4 = recipe_traits.best_predictor(corr4)
+    assert best4["p"] == pytest.approx(2 / 24)
+    assert best4["rho"] == pytest.approx(1.0) and not best4["predicts"] and best4["verdict"].startswith("none does")
+    assert recipe_traits.best_predictor(recipe_traits.correlations(rows[:3]))["trait"] is None
+
+
+def test_the_campaign_mode_reads_the_table_and_lists_what_it_has(tmp_path, capsys):
+    make(tmp_path / "ours-sac0")
+    (tmp_path / "ours-sac0" / "d.npz").rename(tmp_path / "ours-sac0" / "dataset.npz")
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text('tasks = ["ours-sac0", "ours-sac1"]\n'
+                     f'[task.ours-sac0]\nout = "{tmp_path / "ours-sac0"}"\n'
+                     f'[task.ours-sac1]\nout = "{tmp_path / "ours-sac1"}"\n')
+    (tmp_path / "results.json").write_text(json.dumps({"tasks": [
+        {"label": "ours-sac0", "algorithms": {"GPDP": {"all": {"shifted": {"average": 1234.0}}}},
+         "gpdp_recovery": {"recovered": 5, "episodes": 30}}]}))
+    assert recipe_traits.main(["--sweep", str(sweep), "--neighbours", "4", "--queries", "50"]) == 0
+    rec = json.loads((tmp_path / "traits.json").read_text())
+    assert [r["name"] for r in rec["rows"]] == ["ours-sac0"]
+    assert rec["rows"][0]["gpdp_shifted"] == 1234.0 and rec["rows"][0]["gpdp_recovered"] == 5
+    assert rec["best_predictor"]["trait"] is None  # one dataset: nothing to correlate
+    assert "| ours-sac0 |" in (tmp_path / "traits.md").read_text()
+    assert (tmp_path / "fig_traits.png").stat().st_size > 1000
+    # errors: a dataset that is not there, a bad option; nothing is written
+    out = tmp_path / "other"
+    assert recipe_traits.main(["--dataset", f"x={tmp_path / 'none.npz'}", "--out", str(out)]) == 2
+    assert "no dataset at" in capsys.readouterr().err
+    assert recipe_traits.main(["--dataset", "x", "--out", str(out)]) == 2
+    assert recipe_traits.main(["--sweep", str(sweep), "--neighbours", "0", "--out", str(out)]) == 2
+    assert not out.exists()
