@@ -10,9 +10,11 @@ Traits (expert half = SAC-S episodes, medium half = SAC-D then random actions, d
 - action_spread: how much the expert's action varies at one state: the standard deviation of the actions of a
   state's k nearest expert states (standardised observations), averaged over action components and over
   random expert states;
-- low_torso: share of all states with the torso below LOW_TORSO (standing Walker2d-v5 holds it near 1.25;
-  terminal below 0.8);
-- tilted: share of all states with the torso's pitch beyond TILTED rad (terminal beyond 1.0);
+- low_torso: share of all states with the torso below LOW_TORSO, between the gait's own lows and the fall
+  (the shipped agent walks with the torso near 1.22 and no lower than 0.96 in its expert episodes, those low
+  points in the first 110 steps; Walker2d-v5 terminates below 0.8);
+- tilted: share of all states with the torso's pitch beyond TILTED rad either way (the shipped agent leans
+  about 0.45 rad forward and no more than 0.87; terminal beyond 1.0);
 - expert_low_torso, expert_tilted: the same over the expert half only (a stumble of the expert is where the
   data can show getting up);
 - expert_dips_recovered: expert episodes per 100 in which the torso goes below LOW_TORSO or beyond TILTED and
@@ -45,8 +47,8 @@ from gpdp.collect import EXPERT
 from gpdp.data import OfflineDataset
 from gpdp.errors import GPDPError
 
-LOW_TORSO = 1.0
-TILTED = 0.5
+LOW_TORSO = 0.9
+TILTED = 0.9
 RECOVERY_STEPS = 100
 TRAITS = {
     "expert_falls": "expert episodes that fall",

@@ -19,7 +19,7 @@ def episode(length, source, height=1.25, pitch=0.0, dip_at=None, fall=False, act
     obs = np.zeros((length, 3), np.float32)
     obs[:, 0], obs[:, 1] = height, pitch
     if dip_at is not None:
-        obs[dip_at, 0] = 0.9  # one state with the torso low
+        obs[dip_at, 0] = 0.85  # one state with the torso low
     acts = np.full((length, 2), action, np.float32)
     term = np.zeros(length, bool)
     trunc = np.zeros(length, bool)
@@ -34,7 +34,7 @@ def make(tmp_path: Path, name: str = "d.npz") -> Path:
            episode(200, EXPERT, dip_at=150),              # dips at 150, only 50 more: not counted
            episode(200, EXPERT, fall=True, dip_at=10),    # dips and falls: not counted
            episode(200, EXPERT, action=1.0, reward=2.0),  # every component at the bound
-           episode(200, MEDIUM, pitch=0.7),               # tilted all along (medium half)
+           episode(200, MEDIUM, pitch=-0.95),               # tilted all along (medium half)
            episode(200, MEDIUM)]
     arrays = {k: np.concatenate([e[k] for e in eps]) for k in eps[0]}
     ds = OfflineDataset.from_arrays(arrays, {"env_id": "Walker2d-v5", "obs_dim": 3, "action_dim": 2,
@@ -57,6 +57,7 @@ def test_each_trait_by_hand(tmp_path):
     # longer recovery windows leave no dip recovered from; a lower height threshold sees no dip at all
     assert recipe_traits.dataset_traits(path, 4, 50, recovery_steps=160)["expert_dips_recovered"] == 0
     assert recipe_traits.dataset_traits(path, 4, 50, low_torso=0.8)["low_torso"] == 0
+    assert recipe_traits.dataset_traits(path, 4, 50, tilted=0.96)["tilted"] == 0
 
 
 def test_action_spread_is_zero_for_one_action_per_state_and_grows_with_noise(tmp_path):
