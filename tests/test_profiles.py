@@ -93,3 +93,25 @@ def test_sac_defaults_are_the_recommended_profile_and_authors_resolves_into_the_
     # profile < single option
     assert behaviour_options("authors", {"alpha": "auto", "reset_seeds": None}) == {
         "alpha": "auto", "warmup_steps": 10_000, "reset_seeds": "authors"}
+
+
+def test_a_behaviour_agent_names_its_sac_recipe():
+    from gpdp.profiles import sac_recipe
+
+    run = {"seed": 1, "total_steps": 1000000}
+    assert sac_recipe(run).startswith("SAC recipe `ours` (alpha tuned automatically")  # saved before the fields
+    assert sac_recipe({**run, "alpha": None, "reset_seeds": "protocol"}).startswith("SAC recipe `ours`")
+    assert sac_recipe({**run, "alpha": 0.2, "reset_seeds": "authors"}).startswith("SAC recipe `authors`")
+    assert sac_recipe({**run, "alpha": 0.2, "reset_seeds": "protocol"}) == (
+        "SAC recipe `alpha-0.2` (alpha fixed at 0.2, every training episode from its own start state; SAC seed 1, "
+        "1000000 steps)")
+    assert sac_recipe({**run, "alpha": 0.1, "reset_seeds": "authors"}) == (
+        "SAC recipe of its own (alpha 0.1, training reset seeds `authors`; SAC seed 1, 1000000 steps)")
+    # the shipped agents' own configs
+    import json
+    from pathlib import Path
+
+    assets = Path(__file__).resolve().parents[1] / "src" / "gpdp" / "assets" / "Walker2d-v5"
+    for folder, name in (("sac", "ours"), ("sac-authors", "authors")):
+        cfg = json.loads((assets / folder / "policy.json").read_text())["config"]
+        assert sac_recipe(cfg).startswith(f"SAC recipe `{name}`")

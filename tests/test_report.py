@@ -111,6 +111,9 @@ def test_reproduce_end_to_end_tiny(tiny_sac_dir, tmp_path):
         assert (out / f).exists(), f
     rec = json.loads((out / "results.json").read_text())
     assert set(rec["aggregate"]) == {"SAC-S", "SAC-D", "GPDP", "Diffusion (no guidance)", "D-QL"}
+    assert rec["behaviour_recipe"] == "SAC recipe `ours` (alpha tuned automatically, every training episode from " \
+        "its own start state; SAC seed 0, 1000000 steps)"  # SACConfig's defaults
+    assert rec["behaviour_recipe"] in (out / "table.md").read_text()
     assert len(rec["records"]["GPDP"]) == 2 and len(res["claims"]) == 3
     mtime = (out / "evals" / "gpdp-seed0.json").stat().st_mtime
     reproduce(p, out, behaviour=str(tiny_sac_dir), progress=False, log=lambda *_: None)  # everything reused

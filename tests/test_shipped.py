@@ -178,6 +178,9 @@ def test_shipped_preset_reproduces_the_committed_numbers(tmp_path):
     table = (out / "table.md").read_text()
     assert "Walker2d reproduction (shipped)" in table and "not trained here" in table
     assert "training seed 0 of `results/walker2d-v5-hours/runs/gpdp-seed0`" in table
+    assert ("the behaviour agent (SAC-S / SAC-D and the dataset's source): SAC recipe `ours` (alpha tuned "
+            "automatically, every training episode from its own start state; SAC seed 0, 1000000 steps)") in table
+    assert results["behaviour_recipe"].startswith("SAC recipe `ours`")
     assert (out / "fig_returns.png").exists() and (out / "fig_shifted_rewards.png").exists()
     assert (out / "gpdp-shifted.gif").exists() or "no GIF" in table
     assert len(res["claims"]) == 3

@@ -148,3 +148,26 @@ def markdown_table() -> str:
     for key in PROFILES["paper"]:
         rows.append(f"| {key} | " + " | ".join(str(PROFILES[p][key][0]) for p in PROFILES) + " |")
     return "\n".join(rows)
+
+
+# The SAC recipes of the behaviour-agent campaign (results/walker2d-v5-recipes): (alpha, training reset rule)
+SAC_RECIPES: dict[str, tuple[Any, str, str]] = {
+    "ours": ("auto", "protocol", "alpha tuned automatically, every training episode from its own start state"),
+    "authors": (0.2, "authors", "alpha fixed at 0.2, every training episode from the one start state seed + 2203 "
+                                "(the authors' SAC)"),
+    "alpha-0.2": (0.2, "protocol", "alpha fixed at 0.2, every training episode from its own start state"),
+}
+
+
+def sac_recipe(config: dict[str, Any]) -> str:
+    """Name the SAC recipe a behaviour agent was trained with, from its saved config (`policy.json`'s "config"):
+    e.g. "SAC recipe `ours` (alpha tuned automatically, ...; SAC seed 0, 1000000 steps)". A config saved before
+    `alpha` or `reset_seeds` existed tuned alpha automatically and reset every episode on its own."""
+    alpha = config.get("alpha")
+    alpha = "auto" if alpha in (None, "auto") else float(alpha)
+    resets = config.get("reset_seeds") or "protocol"
+    name = next((n for n, (a, r, _) in SAC_RECIPES.items() if a == alpha and r == resets), None)
+    words = SAC_RECIPES[name][2] if name else (f"alpha {'tuned automatically' if alpha == 'auto' else alpha}, "
+                                               f"training reset seeds `{resets}`")
+    run = f"SAC seed {config.get('seed', '?')}, {config.get('total_steps', '?')} steps"
+    return f"SAC recipe `{name}` ({words}; {run})" if name else f"SAC recipe of its own ({words}; {run})"

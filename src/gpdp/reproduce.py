@@ -228,7 +228,7 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
     # 4. report
     log("[4/4] writing the table, statistics and figures")
     summary = write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, points, notes,
-                           episode_seeds=episode_seeds)
+                           episode_seeds=episode_seeds, behaviour=behaviour_recipe(sac_dir))
     return summary
 
 
@@ -429,7 +429,7 @@ def reproduce_shipped(preset: Preset, out: Path, env_id: str, t_start: float, pr
             f"; the multi-seed comparison is in {Path(multi).parent / 'table.md'}" if multi else ""))
     log("writing the table and figures")
     return write_report(records, out, preset, env_id, time.perf_counter() - t_start, profile, None, notes,
-                        scale=scale, gif=gif.exists(), episode_seeds=episode_seeds)
+                        scale=scale, gif=gif.exists(), episode_seeds=episode_seeds, behaviour=behaviour_recipe(sac))
 
 
 def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_seeds: str, cache: Path,
@@ -479,10 +479,26 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
     return points
 
 
+def behaviour_recipe(sac_dir: Path) -> str:
+    """The SAC recipe of a behaviour agent's folder, in words (`gpdp.profiles.sac_recipe`)."""
+    from gpdp.profiles import sac_recipe
+
+    for name, key in (("policy.json", "config"), ("config.json", None)):
+        f = Path(sac_dir) / name
+        if f.exists():
+            try:
+                d = json.loads(f.read_text())
+            except ValueError:
+                continue
+            return sac_recipe(d.get(key, {}) if key else d)
+    return "SAC recipe unknown (the agent's folder saves no config)"
+
+
 def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_id: str, elapsed: float,
                  profile: str = "recommended", curves: list[dict] | None = None,
                  notes: list[str] | None = None, scale: str | None = None, gif: bool = False,
-                 episode_seeds: str = "protocol", evaluated: dict | None = None) -> dict:
+                 episode_seeds: str = "protocol", evaluated: dict | None = None,
+                 behaviour: str | None = None) -> dict:
     """table.md, results.json and the figures of these evaluation records. `evaluated`: the stored report the
     records come from, when only the statistics are computed again (experiments/intervals.py --rewrite): the
     machine, versions and commit stay the evaluations' own, and the table says where its statistics were made."""
@@ -525,6 +541,8 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
     scale = scale or (f"preset `{preset.name}`: {preset.dataset_size} transitions, GPDP {preset.gpdp_steps} and D-QL "
              f"{preset.dql_steps} updates, training seeds {', '.join(map(str, preset.seeds))}, "
              f"{preset.episodes} evaluation episodes per condition, profile `{profile}`")
+    if behaviour:
+        scale += f"; the behaviour agent (SAC-S / SAC-D and the dataset's source): {behaviour}"
     if episode_seeds != "protocol":
         scale += (f", episode seeds `{episode_seeds}` (every test episode resets with seed 2203, as in the authors' "
                   "code)")
@@ -554,7 +572,7 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
         md += ["`gpdp-shifted.gif`: GPDP's first shifted episode (the protocol's episode 0), the failure window "
                "marked in red.", ""]
     result = {"kind": "gpdp-reproduce", "preset": asdict(preset), "profile": profile, "env_id": env_id,
-              "episode_seeds": episode_seeds, **prov,
+              "episode_seeds": episode_seeds, "behaviour_recipe": behaviour, **prov,
               "aggregate": agg, "claims": checked, "records": records, "curves": curves or []}
     if _same_results(out, result):  # the same evaluations and statistics: keep the committed files as they are
         print((out / "table.md").read_text())
