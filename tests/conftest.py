@@ -8,6 +8,21 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 
+def pytest_collection_modifyitems(config, items):
+    """Files with the most `slow` tests first, every file's tests in their own order. `--dist loadfile` hands
+    files to the two workers in this order as each becomes free: the longest files first, so that the last ones
+    handed out are short (alphabetically the sweep's stop/resume tests came last, and one worker could be left
+    running them alone while the other idled)."""
+    def file_of(item):
+        return item.nodeid.split("::")[0]
+
+    slow: dict[str, int] = {}
+    for item in items:
+        slow[file_of(item)] = slow.get(file_of(item), 0) + (item.get_closest_marker("slow") is not None)
+    rank = {f: i for i, f in enumerate(sorted(slow, key=lambda f: -slow[f]))}  # sorted() is stable
+    items.sort(key=lambda item: rank[file_of(item)])
+
+
 @pytest.fixture(scope="session")
 def tiny_sac_dir(tmp_path_factory):
     """An untrained (randomly initialised) SAC actor for Walker2d-v5 saved as a policy checkpoint."""

@@ -328,6 +328,7 @@ def _kill_one_worker_mid_run(out: Path, killed: dict, stop: threading.Event) -> 
 
 
 @pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called")  # ray.init starts its processes after JAX loaded
+@pytest.mark.slow
 def test_ray_sweep_survives_a_killed_worker_with_the_same_parameters(local_sweep, tmp_path):
     import ray  # in the dev extra: this test runs wherever the tests do, never skipped
     out = tmp_path / "ray"
@@ -396,6 +397,7 @@ def _wait_for_a_checkpointed_unfinished_run(out: Path, proc, not_pids=(), timeou
     raise AssertionError(f"no run checkpointed before finishing (sweep exit status {proc.poll()})")
 
 
+@pytest.mark.slow
 def test_a_stopped_ray_driver_lets_its_tasks_checkpoint_before_it_exits(local_sweep, tmp_path):
     """SIGTERM to `gpdp sweep --ray auto` (its own local cluster): the driver cancels its tasks without force, so
     each running step finishes its dispatch and writes its checkpoint before the driver exits 143; the sweep
@@ -441,6 +443,7 @@ def test_a_stopped_ray_driver_lets_its_tasks_checkpoint_before_it_exits(local_sw
                     "exit status, message and the resumed parameters were checked")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="--jobs 2 needs two CPUs")
 def test_parallel_sweep_stopped_by_sigterm_resumes_to_the_same_parameters(local_sweep, tmp_path):
     """`--jobs 2` runs two steps at once, one core each with single-threaded matmuls; SIGTERM stops both at a
