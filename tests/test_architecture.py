@@ -7,11 +7,17 @@ only hides the loop until the function runs) and under TYPE_CHECKING.
 from __future__ import annotations
 
 import ast
+import re
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 import gpdp
 
 PACKAGE = Path(gpdp.__file__).parent
+ROOT = PACKAGE.parent.parent  # the checkout, when gpdp is installed from it
 
 
 def module_name(path: Path) -> str:
@@ -95,3 +101,42 @@ def test_no_import_cycle_among_gpdp_modules():
 def test_the_checkpoint_layer_knows_no_agent():
     deps = import_graph()["gpdp.checkpoint"]
     assert not any(d.startswith("gpdp.agents") for d in deps), deps
+
+
+def documented_floors() -> dict[str, int]:
+    """module -> floor, from the table in docs/architecture.md (`| 3. agents | `agents/gpdp`, ... | ... |`)."""
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    floors: dict[str, int] = {}
+    for line in text.splitlines():
+        m = re.match(r"\|\s*(\d)\.[^|]*\|([^|]*)\|", line)
+        if m:
+            for name in re.findall(r"`([\w/]+)`", m.group(2)):
+                floors["gpdp." + name.replace("/", ".")] = int(m.group(1))
+    return floors
+
+
+def test_every_module_imports_only_from_its_own_floor_or_below():
+    if not (ROOT / "docs" / "architecture.md").exists():
+        pytest.skip("gpdp is installed from a wheel, not from this checkout: no docs/architecture.md")
+    floors = documented_floors()
+    assert floors.get("gpdp.cli") == 5 and floors.get("gpdp.errors") == 0, floors  # the table was found
+    # the two package files: gpdp/__init__.py re-exports the entry points' API, agents/__init__.py its agents
+    floors.setdefault("gpdp", 5)
+    floors.setdefault("gpdp.agents", 3)
+    graph = import_graph()
+    assert not sorted(set(graph) - set(floors)), "modules missing from docs/architecture.md's floors table"
+    assert not sorted(set(floors) - set(graph)), "the floors table names modules that do not exist"
+    upward = [f"{m} (floor {floors[m]}) imports {d} (floor {floors[d]})"
+              for m, deps in sorted(graph.items()) for d in sorted(deps) if floors[d] > floors[m]]
+    assert not upward, upward
+
+
+def test_the_code_passes_the_linter():
+    """`ruff check` (settings in pyproject.toml) over everything a user reads or runs: the package, the tests,
+    the experiments and the benchmarks."""
+    if not (ROOT / "pyproject.toml").exists():
+        pytest.skip("gpdp is installed from a wheel, not from this checkout: no source tree to lint")
+    dirs = [d for d in ("src", "tests", "experiments", "benchmarks") if (ROOT / d).is_dir()]
+    res = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", *dirs], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
