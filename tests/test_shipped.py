@@ -131,16 +131,18 @@ def test_shipped_diffusion_is_the_gpdp_networks_without_guidance():
 
 
 # Where the committed evaluations of the shipped Walker2d agents were made, and so where they repeat bit for bit:
-# results/walker2d-v5-shipped-avx2 on an AMD EPYC with AVX2 only, with requirements/lock.txt (MuJoCo 4.0.1,
-# JAX 0.10.2). The agents' shipped.json records were made on a 2-core Intel Xeon with AMX-BF16 before the row
-# rule of gpdp.rows, when an episode depended on the number of episodes beside it: no evaluation at this
-# commit repeats them, on any CPU, and the test says so in its skip reason until an AMX Xeon makes a new one.
-AVX2_RECORD = REPO / "results/walker2d-v5-shipped-avx2/results.json"
+# results/walker2d-v5-shipped-avx2 on an AMD EPYC with AVX2 only and results/walker2d-v5-shipped-avx512 on an
+# AMD EPYC with AVX-512 (both float32), with requirements/lock.txt (MuJoCo 4.0.1, JAX 0.10.2). The agents'
+# shipped.json records were made on a 2-core Intel Xeon with AMX-BF16 before the row rule of gpdp.rows, when an
+# episode depended on the number of episodes beside it: no evaluation at this commit repeats them, on any CPU,
+# and the test says so in its skip reason until an AMX Xeon makes a new one.
+CPU_RECORDS = (REPO / "results/walker2d-v5-shipped-avx2/results.json",
+               REPO / "results/walker2d-v5-shipped-avx512/results.json")
 
 
 def _committed_numbers() -> tuple[dict | None, str]:
     """{algorithm: {condition: average}} committed for this CPU route and these versions, or None and why not."""
-    from gpdp.checkpoint import instruction_set_path
+    from gpdp.checkpoint import cpu_model, instruction_set_path
 
     route = instruction_set_path()
     here = (jax.__version__, mujoco.__version__, gymnasium.__version__)
@@ -156,17 +158,23 @@ def _committed_numbers() -> tuple[dict | None, str]:
                               "no AMX record of this commit's evaluation is committed")
             out[algo] = {c: rec["evaluation"][c]["average"] for c in ("normal", "shifted")}
         return out, ""
-    rec = json.loads(AVX2_RECORD.read_text())
-    v = rec["versions"]
-    if any(r[0]["conditions"]["normal"].get("policy_rows") != POLICY_ROWS for r in rec["records"].values()):
-        return None, f"{AVX2_RECORD} was evaluated before the row rule of gpdp.rows"
-    if route != rec["machine"]["instruction_set"] or (v["jax"], v["mujoco"], v["gymnasium"]) != here:
-        return None, (f"no committed record for this CPU route ({route}) with JAX/MuJoCo/Gymnasium {'/'.join(here)} "
-                      "(install with -c requirements/lock.txt on an AMX Xeon or an AVX2-only CPU)")
+    records = [(f, json.loads(f.read_text())) for f in CPU_RECORDS]
+    for f, rec in records:
+        if any(r[0]["conditions"]["normal"].get("policy_rows") != POLICY_ROWS for r in rec["records"].values()):
+            return None, f"{f} was evaluated before the row rule of gpdp.rows"
+    model = cpu_model()  # "AVX-512, float32" is also an Intel without AMX: other kernels
+    same = [rec for _, rec in records if (rec["machine"]["instruction_set"], rec["machine"]["cpu_model"]) == (
+        route, model) and (rec["versions"]["jax"], rec["versions"]["mujoco"], rec["versions"]["gymnasium"]) == here]
+    if not same:
+        routes = ", ".join(f"{rec['machine']['cpu_model']} ({rec['machine']['instruction_set']})" for _, rec in records)
+        return None, (f"no committed record for this CPU ({model}, {route}) with JAX/MuJoCo/Gymnasium {'/'.join(here)} "
+                      f"(records: {routes}; install with -c requirements/lock.txt on one of those CPUs)")
+    rec = same[0]
     return {a: {c: recs[0]["conditions"][c]["average"] for c in ("normal", "shifted")}
             for a, recs in rec["records"].items()}, ""
 
 
+@pytest.mark.slow
 def test_shipped_preset_reproduces_the_committed_numbers(tmp_path):
     """The default preset evaluates the shipped agents with the protocol: all five rows, both conditions, and
     (evaluation being a pure function of agent and seed) the committed run's averages on the same software."""
