@@ -9,8 +9,8 @@ variant alike. Medians over `--rounds` chunks of `--updates` updates each, after
 Variants: `mish` (gpdp.nets.mish, a custom_vjp that recomputes the derivative from x in the backward
 pass with one division), `mish-jvp` (the same formulas as a custom_jvp rule, which computes and stores
 the derivative in the forward pass), `mish-2div` (custom_jvp with the derivative's sigmoid as a second
-division, the form before commit acc9136, 2026-12-14), `relu` (no transcendental at all: a lower bound on the cost of any
-activation), and `+sgd` after any of them (plain SGD instead of Adam: a lower bound on the optimizer's
+division, the form before commit acc9136, 2026-12-14), `relu` (no transcendental at all: a lower bound on the
+cost of any activation), and `+sgd` after any of them (plain SGD instead of Adam: a lower bound on the optimizer's
 cost). Only `mish` + Adam is the paper's update; the others are measuring sticks, not options. Run with
 nothing else on the machine.
 """
