@@ -28,7 +28,10 @@ and can be changed with options.
     python experiments/recipe_traits.py --dataset NAME=PATH ...           # any datasets, traits only
 
 Writes traits.md, traits.json and fig_traits.png beside the sweep file (or in --out). Reads the datasets and
-the table only; trains and evaluates nothing.
+the table only; trains and evaluates nothing. In campaign mode each dataset's traits are also written beside it
+(TRAITS_FILE, a few hundred bytes, committed): the datasets (about 100 MB each) stay local, and a campaign that
+runs over several machines uses the saved traits of a dataset that is no longer there, with the same settings
+and, where the table has the row, the hash of the dataset GPDP trained on.
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ TRAITS = {
     "expert_return_sd": "sd of expert returns",
 }
 OUTCOMES = {"gpdp_shifted": "GPDP shifted average", "gpdp_recovered": "GPDP episodes walking again"}
+TRAITS_FILE = "dataset-traits.json"
 
 
 def dataset_traits(path: Path, neighbours: int = 16, queries: int = 4000, seed: int = 0,
@@ -170,6 +174,47 @@ def best_predictor(corr: dict, outcome: str = "gpdp_shifted", level: float = 0.0
             "verdict": (f"{TRAITS[t]} predicts best (rho {c['rho']:+.2f}, p {c['p']:.3g} < {threshold:.3g})" if ok
                         else f"none does: the strongest, {TRAITS[t]} (rho {c['rho']:+.2f}, p {c['p']:.3g}), does not "
                              f"pass p < {threshold:.3g} (0.05 over {len(TRAITS)} traits) on {c['n']} datasets")}
+
+
+def _same_settings(saved: dict, settings: dict) -> bool:
+    return all(saved.get(k) == v for k, v in settings.items())
+
+
+def campaign_traits(folder: Path, settings: dict) -> tuple[dict | None, str]:
+    """(traits, where from) of a task's dataset: computed from `folder/dataset.npz` when it is there (and saved
+    as `folder/TRAITS_FILE`), else the saved ones if they were computed with these settings, else (None, why)."""
+    path = folder / "dataset.npz"
+    saved_path = folder / TRAITS_FILE
+    if path.exists():
+        tr = dataset_traits(path, settings["neighbours"], settings["queries"], low_torso=settings["low_torso"],
+                            tilted=settings["tilted"], recovery_steps=settings["recovery_steps"])
+        atomic_write_json(saved_path, {"kind": "gpdp-dataset-traits", "git_commit": git_commit(),
+                                       "dataset": str(path), "settings": settings, "traits": tr})
+        return tr, str(path)
+    if not saved_path.exists():
+        return None, f"no dataset at {path} and no saved traits"
+    try:
+        saved = json.loads(saved_path.read_text())
+        tr, saved_settings = saved["traits"], saved["settings"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise GPDPError(f"cannot read the saved traits {saved_path}: {exc}") from exc
+    if not _same_settings(saved_settings, settings):
+        return None, (f"{saved_path} was computed with other settings ({saved_settings}) and the dataset is not "
+                      "here to compute them again")
+    return tr, f"{saved_path} (saved traits of dataset {tr['hash']})"
+
+
+def trained_on_hashes(folder: Path) -> dict[str, str]:
+    """{run folder: the hash of the dataset it trained on} for the task's GPDP runs (their config.json)."""
+    out = {}
+    for cfg in sorted((folder / "runs").glob("gpdp-seed*/config.json")):
+        try:
+            h = json.loads(cfg.read_text()).get("dataset_hash")
+        except (OSError, ValueError) as exc:
+            raise GPDPError(f"cannot read {cfg}: {exc}") from exc
+        if h:
+            out[str(cfg.parent)] = h
+    return out
 
 
 def _pct(x: float) -> str:
@@ -281,14 +326,25 @@ def main(argv: list[str] | None = None) -> int:
                     raise GPDPError(f"cannot read the campaign table {results}: {exc}") from exc
         rows = []
         for e in entries:
-            if not e["path"].exists():
-                if args.dataset:
+            if args.dataset:
+                if not e["path"].exists():
                     raise GPDPError(f"no dataset at {e['path']}")
-                continue
-            tr = dataset_traits(e["path"], args.neighbours, args.queries, low_torso=args.low_torso,
-                                tilted=args.tilted, recovery_steps=args.recovery_steps)
+                tr = dataset_traits(e["path"], args.neighbours, args.queries, low_torso=args.low_torso,
+                                    tilted=args.tilted, recovery_steps=args.recovery_steps)
+                source = str(e["path"])
+            else:
+                tr, source = campaign_traits(e["path"].parent, settings)
+                if tr is None:
+                    print(f"recipe_traits: {e['name']} left out: {source}", file=sys.stderr)
+                    continue
             r = table.get(e["name"])
-            rows.append({"name": e["name"], "recipe": e["recipe"], "dataset": str(e["path"]), "traits": tr,
+            if not args.dataset:
+                for run, trained_on in trained_on_hashes(e["path"].parent).items():
+                    if not trained_on.startswith(tr["hash"]):
+                        raise GPDPError(f"{e['name']}: the traits are of dataset {tr['hash']} ({source}) but {run} "
+                                        f"trained on dataset {trained_on[:8]}: make the runs and the traits from "
+                                        "the same dataset")
+            rows.append({"name": e["name"], "recipe": e["recipe"], "dataset": source, "traits": tr,
                          "gpdp_shifted": None if r is None else r["algorithms"]["GPDP"]["all"]["shifted"]["average"],
                          "gpdp_recovered": None if r is None else r["gpdp_recovery"]["recovered"],
                          "episodes": None if r is None else r["gpdp_recovery"]["episodes"]})

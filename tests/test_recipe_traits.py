@@ -124,3 +124,30 @@ def test_the_campaign_mode_reads_the_table_and_lists_what_it_has(tmp_path, capsy
     assert recipe_traits.main(["--dataset", "x", "--out", str(out)]) == 2
     assert recipe_traits.main(["--sweep", str(sweep), "--neighbours", "0", "--out", str(out)]) == 2
     assert not out.exists()
+
+
+def test_saved_traits_stand_in_for_a_dataset_that_is_gone_and_must_match_it(tmp_path, capsys):
+    folder = tmp_path / "ours-sac0"
+    make(folder)
+    (folder / "d.npz").rename(folder / "dataset.npz")
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(f'tasks = ["ours-sac0"]\n[task.ours-sac0]\nout = "{folder}"\n')
+    opts = ["--sweep", str(sweep), "--neighbours", "4", "--queries", "50"]
+    assert recipe_traits.main(opts) == 0
+    first = json.loads((tmp_path / "traits.json").read_text())["rows"][0]["traits"]
+    saved = json.loads((folder / recipe_traits.TRAITS_FILE).read_text())
+    assert saved["traits"] == first and saved["settings"]["neighbours"] == 4
+    (folder / "dataset.npz").unlink()  # the dataset stays on the machine that made it
+    assert recipe_traits.main(opts) == 0
+    row = json.loads((tmp_path / "traits.json").read_text())["rows"][0]
+    assert row["traits"] == first and "saved traits" in row["dataset"]
+    # other settings cannot be computed from the saved traits: the dataset is left out, and then there is none
+    assert recipe_traits.main(["--sweep", str(sweep), "--neighbours", "8", "--queries", "50"]) == 2
+    assert "computed with other settings" in capsys.readouterr().err
+    # a GPDP run of the task that trained on another dataset than the one whose traits these are
+    (folder / "runs" / "gpdp-seed0").mkdir(parents=True)
+    (folder / "runs" / "gpdp-seed0" / "config.json").write_text(json.dumps({"dataset_hash": "f" * 64}))
+    assert recipe_traits.main(opts) == 2
+    assert "make the runs and the traits from the same dataset" in capsys.readouterr().err
+    (folder / "runs" / "gpdp-seed0" / "config.json").write_text(json.dumps({"dataset_hash": first["hash"] + "0" * 56}))
+    assert recipe_traits.main(opts) == 0
