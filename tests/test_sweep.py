@@ -253,6 +253,18 @@ def local_sweep(tmp_path_factory):
     return {"file": f, "out": out, "first": first}
 
 
+def test_one_tasks_table_is_a_step_of_its_own_and_is_the_table_the_sweep_writes(local_sweep, capsys):
+    """`--step "TASK table"` (as --dry-run lists it) writes that task's table once its own steps have finished,
+    without waiting for the rest of the sweep; here the sweep has finished, so it is the same table."""
+    out = local_sweep["out"]
+    before = table_numbers(out)
+    assert main(["sweep", str(local_sweep["file"]), "--step", "Hopper-v5 table", "--quiet"]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith("Hopper-v5: wrote ")
+    assert table_numbers(out) == before
+    main(["sweep", str(local_sweep["file"]), "--dry-run"])
+    assert "Hopper-v5 table -> " in capsys.readouterr().out
+
+
 def test_local_sweep_runs_everything_then_trains_nothing_the_second_time(local_sweep):
     out, first = local_sweep["out"], local_sweep["first"]
     assert not any(r["skipped"] for r in first["records"]) and len(first["records"]) == 8
@@ -374,7 +386,9 @@ def test_jobs_and_step_are_checked_before_anything_runs(tmp_path, capsys):
                        (["--step", "Walker2d-v5 flying"], "has no step 'Walker2d-v5 flying' (its steps: Walker2d-v5 "
                                                          "behaviour, Hopper-v5 behaviour"),
                        (["--step", "Hopper-v5 dataset"], "Hopper-v5 dataset needs Hopper-v5 behaviour, which has not "
-                                                         "finished")):
+                                                         "finished"),
+                       (["--step", "Hopper-v5 table"], "Hopper-v5 table needs Hopper-v5 behaviour, Hopper-v5 dataset, "
+                                                       "Hopper-v5 gpdp-seed0, Hopper-v5 gpdp-seed1, which has not")):
         assert main(["sweep", str(f), *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("gpdp: error: ") and said in err[0], (argv, err)

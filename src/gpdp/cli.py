@@ -360,7 +360,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "time); default 1: one after another in this process")
     p.add_argument("--step", default=None, metavar="NAME",
                    help="run only this step (a name from --dry-run) in this process and print its record as JSON; "
-                        "the steps it needs must have finished")
+                        "the steps it needs must have finished; 'TASK table' writes that task's table once the "
+                        "task's own steps have finished")
     p.add_argument("--dry-run", action="store_true", help="list the expanded steps and their commands; run nothing")
     p.add_argument("--quiet", action="store_true", help="only the final lines")
 

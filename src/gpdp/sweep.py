@@ -1042,7 +1042,8 @@ def run_step(sweep: Sweep, name: str, runner: Runner) -> dict:
     """`gpdp sweep FILE --step NAME`: that one step, in this process, once the steps it needs have finished."""
     steps = {s.name: s for s in sweep.steps}
     if name not in steps:
-        raise GPDPError(f"{sweep.source.name} has no step {name!r} (its steps: {', '.join(steps)})")
+        raise GPDPError(f"{sweep.source.name} has no step {name!r} (its steps: {', '.join(steps)}; and a task's "
+                        f"table, 'TASK{TABLE_STEP}')")
     step = steps[name]
     missing = [d for d in step.needs if not is_finished(steps[d])]
     if missing:
@@ -1202,11 +1203,35 @@ def table_preset(sweep: Sweep, task: Task):
     return Preset(name="sweep", description=f"`gpdp sweep {sweep.source.name}`", **scale)
 
 
-def write_tables(sweep: Sweep, log=print, progress: bool | None = False) -> list[dict]:
+TABLE_STEP = " table"
+"""`gpdp sweep FILE --step "TASK table"`: that task's table, once its own steps have finished."""
+
+
+def table_step(sweep: Sweep, name: str) -> Task | None:
+    """The task whose table `name` ("TASK table", as --dry-run lists it) is, or None if it names no table."""
+    if not name.endswith(TABLE_STEP):
+        return None
+    task = next((t for t in sweep.tasks if t.name == name.removesuffix(TABLE_STEP)), None)
+    if task is None or table_preset(sweep, task) is None or not sweep.report.tables:
+        return None
+    return task
+
+
+def write_task_table(sweep: Sweep, task: Task, log=print) -> dict:
+    """One task's table before the whole sweep has finished: its behaviour agent, dataset and runs must have."""
+    missing = [s.name for s in sweep.steps if s.task == task.name and not is_finished(s)]
+    if missing:
+        raise GPDPError(f"{task.name}{TABLE_STEP} needs {', '.join(missing)}, which has not finished: run "
+                        f"{'that step' if len(missing) == 1 else 'those steps'} first")
+    return write_tables(sweep, log, tasks=(task,))[0]
+
+
+def write_tables(sweep: Sweep, log=print, progress: bool | None = False,
+                 tasks: tuple[Task, ...] | None = None) -> list[dict]:
     from gpdp.reproduce import reproduce
 
     results = []
-    for task in sweep.tasks:
+    for task in sweep.tasks if tasks is None else tasks:
         preset = table_preset(sweep, task)
         if preset is None:
             log(f"{task.name}: no runs with the plain names (gpdp-seedN, dql-seedN): no table")
@@ -1259,6 +1284,11 @@ def sweep_main(path: str | Path, runner: Runner, ray_address: str | None = None,
     if step is not None:
         if ray_address is not None or jobs != 1:
             raise GPDPError("--step runs one step in this process: it takes neither --jobs nor --ray")
+        task = table_step(sweep, step)
+        if task is not None:
+            table = write_task_table(sweep, task, log=_quiet if quiet else print)
+            print(f"{table['task']}: wrote {table['table']} and {table['results']}")
+            return {"records": [], "tables": [table]}
         record = run_step(sweep, step, runner)
         print(json.dumps(record))
         return {"records": [record], "tables": []}
