@@ -19,7 +19,8 @@ Traits (expert half = SAC-S episodes, medium half = SAC-D then random actions, d
   data can show getting up);
 - expert_dips_recovered: expert episodes per 100 in which the torso goes below LOW_TORSO or beyond TILTED and
   the episode then runs at least RECOVERY_STEPS more steps without terminating;
-- expert_return_sd: the standard deviation of the expert episodes' returns.
+- expert_return_sd: the standard deviation of the expert episodes' returns;
+- expert_return: their mean (how well the behaviour agent walks; the guidance is fitted on the best episode).
 
 The height and pitch are observations 0 and 1 (Walker2d-v5 and Hopper-v5); the thresholds are Walker2d-v5's
 and can be changed with options.
@@ -63,6 +64,7 @@ TRAITS = {
     "expert_tilted": "expert states with the torso tilted",
     "expert_dips_recovered": "expert dips recovered from (per 100 episodes)",
     "expert_return_sd": "sd of expert returns",
+    "expert_return": "mean expert return",
 }
 OUTCOMES = {"gpdp_shifted": "GPDP shifted average", "gpdp_recovered": "GPDP episodes walking again"}
 TRAITS_FILE = "dataset-traits.json"
@@ -114,6 +116,7 @@ def dataset_traits(path: Path, neighbours: int = 16, queries: int = 4000, seed: 
             "expert_tilted": float(np.mean(np.abs(pitch[expert]) > tilted)),
             "expert_dips_recovered": 100.0 * recovered / int(expert_ep.sum()),
             "expert_return_sd": float(returns.std(ddof=1)) if returns.size > 1 else 0.0,
+            "expert_return": float(returns.mean()),
             "settings": {"neighbours": neighbours, "queries": int(q.size), "seed": seed, "low_torso": low_torso,
                          "tilted": tilted, "recovery_steps": recovery_steps}}
 
@@ -162,7 +165,7 @@ def correlations(rows: list[dict]) -> dict:
 
 def best_predictor(corr: dict, outcome: str = "gpdp_shifted", level: float = 0.05) -> dict:
     """The trait with the largest |rho| for the outcome; it 'predicts' only if its p-value is below `level`
-    divided by the number of traits (Bonferroni: nine traits tried on the same few datasets)."""
+    divided by the number of traits (Bonferroni: every trait tried on the same few datasets)."""
     cands = {t: c for t, c in corr[outcome].items() if c["rho"] is not None}
     if not cands:
         return {"trait": None, "verdict": "too few datasets with both traits and results"}
@@ -198,6 +201,9 @@ def campaign_traits(folder: Path, settings: dict) -> tuple[dict | None, str]:
         tr, saved_settings = saved["traits"], saved["settings"]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise GPDPError(f"cannot read the saved traits {saved_path}: {exc}") from exc
+    if not set(TRAITS) <= set(tr):
+        return None, (f"{saved_path} lacks traits added since it was written "
+                      f"({', '.join(sorted(set(TRAITS) - set(tr)))}) and the dataset is not here to compute them")
     if not _same_settings(saved_settings, settings):
         return None, (f"{saved_path} was computed with other settings ({saved_settings}) and the dataset is not "
                       "here to compute them again")
@@ -223,7 +229,8 @@ def _pct(x: float) -> str:
 
 FORMAT = {"expert_falls": _pct, "saturated": _pct, "action_spread": lambda x: f"{x:.3f}", "low_torso": _pct,
           "tilted": _pct, "expert_low_torso": _pct, "expert_tilted": _pct,
-          "expert_dips_recovered": lambda x: f"{x:.1f}", "expert_return_sd": lambda x: f"{x:.0f}"}
+          "expert_dips_recovered": lambda x: f"{x:.1f}", "expert_return_sd": lambda x: f"{x:.0f}",
+          "expert_return": lambda x: f"{x:.0f}"}
 
 
 def markdown(rows: list[dict], corr: dict | None, best: dict | None, settings: dict) -> str:

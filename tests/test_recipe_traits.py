@@ -54,6 +54,7 @@ def test_each_trait_by_hand(tmp_path):
     assert t["expert_low_torso"] == pytest.approx(3 / 800) and t["expert_tilted"] == 0.0
     assert t["expert_dips_recovered"] == pytest.approx(100 * 1 / 4)
     assert t["expert_return_sd"] == pytest.approx(np.std([200, 200, 200, 400], ddof=1))
+    assert t["expert_return"] == pytest.approx(250)
     # longer recovery windows leave no dip recovered from; a lower height threshold sees no dip at all
     assert recipe_traits.dataset_traits(path, 4, 50, recovery_steps=160)["expert_dips_recovered"] == 0
     assert recipe_traits.dataset_traits(path, 4, 50, low_torso=0.8)["low_torso"] == 0
@@ -91,7 +92,8 @@ def test_correlations_and_the_verdict():
     from scipy import stats
     assert rho == pytest.approx(stats.spearmanr([1, 2, 3, 4, 5], [2, 1, 4, 3, 5])[0]) and 0.1 < p < 0.3
     best = recipe_traits.best_predictor(corr)
-    assert best["trait"] == "saturated" and best["predicts"] and best["threshold"] == pytest.approx(0.05 / 9)
+    assert best["trait"] == "saturated" and best["predicts"]
+    assert best["threshold"] == pytest.approx(0.05 / len(recipe_traits.TRAITS))
     # four datasets: rho is 1 but 2 of the 24 orders rank as perfectly (p = 1/12), so no trait is named
     corr4 = recipe_traits.correlations(rows[:4])
     best4 = recipe_traits.best_predictor(corr4)
@@ -151,3 +153,8 @@ def test_saved_traits_stand_in_for_a_dataset_that_is_gone_and_must_match_it(tmp_
     assert "make the runs and the traits from the same dataset" in capsys.readouterr().err
     (folder / "runs" / "gpdp-seed0" / "config.json").write_text(json.dumps({"dataset_hash": first["hash"] + "0" * 56}))
     assert recipe_traits.main(opts) == 0
+    # saved by an older version without a trait added since: it cannot stand in
+    old = {**saved, "traits": {k: v for k, v in saved["traits"].items() if k != "expert_return"}}
+    (folder / recipe_traits.TRAITS_FILE).write_text(json.dumps(old))
+    assert recipe_traits.main(opts) == 2
+    assert "lacks traits added since it was written (expert_return)" in capsys.readouterr().err
