@@ -38,6 +38,7 @@ and, where the table has the row, the hash of the dataset GPDP trained on.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import itertools
 import json
@@ -191,6 +192,10 @@ def campaign_traits(folder: Path, settings: dict) -> tuple[dict | None, str]:
     if path.exists():
         tr = dataset_traits(path, settings["neighbours"], settings["queries"], low_torso=settings["low_torso"],
                             tilted=settings["tilted"], recovery_steps=settings["recovery_steps"])
+        with contextlib.suppress(OSError, ValueError):  # the same traits again: the committed file stays as it is
+            saved = json.loads(saved_path.read_text())
+            if saved.get("traits") == tr and saved.get("settings") == settings:
+                return tr, str(path)
         atomic_write_json(saved_path, {"kind": "gpdp-dataset-traits", "git_commit": git_commit(),
                                        "dataset": str(path), "settings": settings, "traits": tr})
         return tr, str(path)

@@ -139,6 +139,9 @@ def test_saved_traits_stand_in_for_a_dataset_that_is_gone_and_must_match_it(tmp_
     first = json.loads((tmp_path / "traits.json").read_text())["rows"][0]["traits"]
     saved = json.loads((folder / recipe_traits.TRAITS_FILE).read_text())
     assert saved["traits"] == first and saved["settings"]["neighbours"] == 4
+    stamp = (folder / recipe_traits.TRAITS_FILE).stat().st_mtime_ns
+    assert recipe_traits.main(opts) == 0  # the same traits again: the saved file is not rewritten
+    assert (folder / recipe_traits.TRAITS_FILE).stat().st_mtime_ns == stamp
     (folder / "dataset.npz").unlink()  # the dataset stays on the machine that made it
     assert recipe_traits.main(opts) == 0
     row = json.loads((tmp_path / "traits.json").read_text())["rows"][0]
