@@ -1267,7 +1267,7 @@ def describe(sweep: Sweep) -> str:
         lines.append(f"{step.name} [{state}] -> {_show(step.out)}\n    {command.replace(f'{Path.cwd()}/', '')}")
     for task in sweep.tasks:
         if table_preset(sweep, task) is not None and sweep.report.tables:
-            lines.append(f"{task.name} table -> {_show(task.out / 'table.md')}")
+            lines.append(f"{task.name}{TABLE_STEP} -> {_show(task.out / 'table.md')}")
     return "\n".join(lines)
 
 
