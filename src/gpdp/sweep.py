@@ -950,9 +950,51 @@ def _job_result(job: _Job) -> tuple[str, dict]:
     return "failed", {"name": job.step.name, "skipped": False, "error": error}
 
 
+# Rough seconds per unit of work on one core, only to rank the steps `--jobs` may start (never a promise of
+# time): an environment step of a SAC behaviour agent (with its update), a transition of a dataset, a gradient
+# update of each offline algorithm, at the shipped sizes, one step per core of the 2-core AMD EPYC of the
+# recipe campaign (results/walker2d-v5-recipes). A faster machine scales them alike and keeps the order.
+SECONDS_PER_UNIT = {"behaviour": 1 / 110, "dataset": 180 / 1e6, "gpdp": 1 / 70, "dql": 1 / 30}
+
+
+def remaining_seconds(step: Step) -> float:
+    """The work left in a step, in rough single-core seconds (SECONDS_PER_UNIT): a behaviour agent or run counts
+    from its last checkpoint (`loop.json`); a dataset is rolled out whole (it keeps no partial state)."""
+    if isinstance(step, DatasetStep):
+        return step.size * SECONDS_PER_UNIT["dataset"]
+    loop = _read_json(step.out / "loop.json") or {}
+    left = max(step.steps - int(loop.get("step", 0)), 0)
+    kind = "behaviour" if isinstance(step, BehaviourStep) else step.algorithm
+    return left * SECONDS_PER_UNIT[kind]
+
+
+def chain_seconds(steps: list[Step] | tuple[Step, ...]) -> dict[str, float]:
+    """Each step's own remaining work plus the longest chain of steps that need it, in rough single-core
+    seconds: the time below which the sweep cannot end once that step starts, however many cores it has."""
+    after: dict[str, list[str]] = {s.name: [] for s in steps}
+    for s in steps:
+        for d in s.needs:
+            if d in after:
+                after[d].append(s.name)
+    chain: dict[str, float] = {}
+    for s in reversed(steps):  # the steps are in an order that respects every `needs`
+        chain[s.name] = remaining_seconds(s) + max((chain[n] for n in after[s.name]), default=0.0)
+    return chain
+
+
+def start_order(steps: list[Step]) -> list[Step]:
+    """The unfinished steps in the order `--jobs` starts them once they are ready: the longest remaining chain
+    first (list scheduling on the critical path), the file's order between equals. On a campaign whose behaviour
+    agents differ in how far they got, the furthest from done starts first, and a D-QL run before a GPDP run of
+    the same dataset."""
+    chain = chain_seconds(steps)
+    return sorted(steps, key=lambda s: -chain[s.name])
+
+
 def run_parallel(sweep: Sweep, jobs: int, log=print, poll_s: float = 0.2) -> list[dict]:
     """Every unfinished step in its own process (`gpdp sweep FILE --step NAME`), `jobs` at a time, each pinned
-    to its own cores; a step starts when the steps it needs have finished. SIGTERM or Ctrl-C stops every
+    to its own cores; a step starts when the steps it needs have finished, and of the ready ones the one with the
+    longest remaining chain after it (start_order) first. SIGTERM or Ctrl-C stops every
     running step at its next checkpoint (they keep it; calling the sweep again resumes them) and raises
     gpdp.Interrupted; a second Ctrl-C aborts them at once."""
     slots = job_slots(jobs)
@@ -968,6 +1010,7 @@ def run_parallel(sweep: Sweep, jobs: int, log=print, poll_s: float = 0.2) -> lis
             log(_progress_line(len(records), n, records[-1]))
         else:
             waiting.append(step)
+    waiting = start_order(waiting)
     running: dict[int, _Job] = {}
     stopping: list[int] = []  # the signals received (the first decides the exit status)
     interrupted: list[str] = []
@@ -1255,6 +1298,7 @@ def _quiet(*args, **kwargs) -> None:
 def describe(sweep: Sweep) -> str:
     """The expanded sweep, one line per step (`--dry-run`)."""
     lines = [f"{sweep.source}: {len(sweep.tasks)} task(s), {len(sweep.steps)} step(s)"]
+    states = []
     for step in sweep.steps:
         try:
             state = "finished" if is_finished(step) else "to run"
@@ -1262,12 +1306,21 @@ def describe(sweep: Sweep) -> str:
             state = f"made with other settings: {'; '.join(exc.differences)}"
         except GPDPError as exc:
             state = f"cannot run: {exc}"
+        states.append(state)
         argv = step_argv(step)
         command = "gpdp " + " ".join(argv) if argv else behaviour_command(step)
         lines.append(f"{step.name} [{state}] -> {_show(step.out)}\n    {command.replace(f'{Path.cwd()}/', '')}")
     for task in sweep.tasks:
         if table_preset(sweep, task) is not None and sweep.report.tables:
             lines.append(f"{task.name}{TABLE_STEP} -> {_show(task.out / 'table.md')}")
+    unfinished = [s for s, state in zip(sweep.steps, states, strict=True) if state == "to run"]
+    if unfinished:
+        chain = chain_seconds(unfinished)
+        total = sum(remaining_seconds(s) for s in unfinished)
+        lines.append(f"--jobs N starts the {len(unfinished)} unfinished step(s) longest remaining chain first (rough "
+                     f"single-core hours left, own work plus the longest chain after it; {total / 3600:.1f} h in all):")
+        lines += [f"    {s.name}: {remaining_seconds(s) / 3600:.1f} h, chain {chain[s.name] / 3600:.1f} h"
+                  for s in start_order(unfinished)]
     return "\n".join(lines)
 
 
