@@ -952,8 +952,9 @@ def _job_result(job: _Job) -> tuple[str, dict]:
 
 # Rough seconds per unit of work on one core, only to rank the steps `--jobs` may start (never a promise of
 # time): an environment step of a SAC behaviour agent (with its update), a transition of a dataset, a gradient
-# update of each offline algorithm, at the shipped sizes, one step per core of the 2-core AMD EPYC of the
-# recipe campaign (results/walker2d-v5-recipes). A faster machine scales them alike and keeps the order.
+# update of each offline algorithm, at the shipped sizes: speeds seen (not timed) with one step per core of the
+# 2-core AMD EPYC (AVX-512, no AMX, float32) of the recipe campaign (results/walker2d-v5-recipes).
+# A faster machine scales them alike and keeps the order.
 SECONDS_PER_UNIT = {"behaviour": 1 / 110, "dataset": 180 / 1e6, "gpdp": 1 / 70, "dql": 1 / 30}
 
 
@@ -1316,11 +1317,12 @@ def describe(sweep: Sweep) -> str:
     unfinished = [s for s, state in zip(sweep.steps, states, strict=True) if state == "to run"]
     if unfinished:
         chain = chain_seconds(unfinished)
-        total = sum(remaining_seconds(s) for s in unfinished)
+        own = {s.name: remaining_seconds(s) for s in unfinished}  # each loop.json read once
         lines.append(f"--jobs N starts the {len(unfinished)} unfinished step(s) longest remaining chain first (rough "
-                     f"single-core hours left, own work plus the longest chain after it; {total / 3600:.1f} h in all):")
-        lines += [f"    {s.name}: {remaining_seconds(s) / 3600:.1f} h, chain {chain[s.name] / 3600:.1f} h"
-                  for s in start_order(unfinished)]
+                     f"single-core hours left, own work plus the longest chain after it; "
+                     f"{sum(own.values()) / 3600:.1f} h in all):")
+        lines += [f"    {s.name}: {own[s.name] / 3600:.1f} h, chain {chain[s.name] / 3600:.1f} h"
+                  for s in sorted(unfinished, key=lambda s: -chain[s.name])]  # start_order, from the same chain
     return "\n".join(lines)
 
 
