@@ -16,8 +16,9 @@ episodes, so each half keeps its own size). GPDP trains on it as the campaign's 
 profile, training seed 0, 100k updates), and GPDP, its networks without guidance and the two parents' GPDP runs
 are evaluated with the protocol, 30 episodes per condition. Everything is resumable: a mix whose file exists is
 checked against its recorded hash, a training run resumes from its checkpoint (`gpdp train ... --resume`), an
-evaluation whose record exists is read, not rerun. SIGTERM / Ctrl-C is passed to the running step, which keeps
-its checkpoint; run the same command again to go on.
+evaluation whose record exists is read, not rerun. The steps run in this process, as `gpdp sweep` runs its
+own; SIGTERM / Ctrl-C stops a training run at its next checkpoint, or starts no further step; run the same
+command again to go on.
 
     python experiments/data_crossover.py                       # A = authors-sac0, B = authors-sac1
     python experiments/data_crossover.py --a TASK_DIR --b TASK_DIR --out DIR
@@ -31,8 +32,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -42,6 +41,7 @@ from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.collect import EXPERT, MEDIUM
 from gpdp.data import OfflineDataset
 from gpdp.errors import GPDPError
+from gpdp.interrupt import GracefulStop, Interrupted, signal_name
 
 RECIPES = Path("results/walker2d-v5-recipes")
 RUN = Path("runs") / "gpdp-seed0"
@@ -105,36 +105,27 @@ def make_mix(path: Path, expert_path: Path, medium_path: Path) -> dict:
     return info
 
 
-class Runner:
-    """Runs one gpdp command at a time; SIGTERM / SIGINT is passed to it, and no further command starts."""
+class Stopped(Exception):
+    """A signal arrived between two commands: what is done is kept."""
 
-    def __init__(self):
-        self.child: subprocess.Popen | None = None
-        self.signal: int | None = None
 
-    def __enter__(self):
-        self.old = {s: signal.signal(s, self._stop) for s in (signal.SIGTERM, signal.SIGINT)}
-        return self
+class Steps:
+    """Runs `gpdp` commands one after another in this process (`gpdp.cli.run_command`, as `gpdp sweep` does).
+    SIGINT / SIGTERM during a training run stops it at its next checkpoint (gpdp.Interrupted); between commands
+    it starts no further one."""
 
-    def __exit__(self, *exc):
-        for s, h in self.old.items():
-            signal.signal(s, h)
-
-    def _stop(self, signum, frame):
-        self.signal = signum
-        if self.child is not None and self.child.poll() is None:
-            self.child.send_signal(signum)
+    def __init__(self, stop: GracefulStop):
+        self.stop = stop
 
     def __call__(self, args: list[str]) -> None:
-        if self.signal is not None:
-            raise GPDPError("stopped by a signal; run the same command again to go on")
+        if self.stop.requested:
+            raise Stopped(self.stop.first_signal)
+        from gpdp.cli import run_command
+
         print("+ gpdp " + " ".join(args), flush=True)
-        self.child = subprocess.Popen([sys.executable, "-m", "gpdp.cli", *args])
-        rc = self.child.wait()
-        self.child = None
+        rc = run_command(args)
         if rc:
-            raise GPDPError(f"`gpdp {args[0]} {args[1]}` exited with status {rc}"
-                            + ("; its checkpoint is kept: run the same command again to go on" if self.signal else ""))
+            raise GPDPError(f"`gpdp {args[0]} {args[1]}` exited with status {rc}")
 
 
 def trained(run: Path, dataset_hash: str, steps: int = 100_000) -> bool:
@@ -188,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
                     raise GPDPError(f"{need} not found: {d} must be a task folder with its dataset and its GPDP "
                                     "run (gpdp sweep results/walker2d-v5-recipes/sweep.toml --step ...)")
         mixes = {f"{a}-expert+{b}-medium": (args.a, args.b), f"{b}-expert+{a}-medium": (args.b, args.a)}
-        with Runner() as run_cmd:
+        with GracefulStop("the crossover") as stop:
+            run_cmd = Steps(stop)
             for name, (e, m) in mixes.items():
                 info = make_mix(args.out / name / "dataset.npz", e / "dataset.npz", m / "dataset.npz")
                 run = args.out / name / RUN
@@ -205,6 +197,13 @@ def main(argv: list[str] | None = None) -> int:
                 for kind in ("gpdp", "diffusion"):
                     rec = evaluate(run_cmd, f"{kind}:{r['run']}", ev / f"{r['dataset']}-{kind}.json", args.episodes)
                     r[kind] = summary(rec)
+    except Interrupted as exc:
+        print(f"data_crossover: interrupted: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except Stopped as exc:
+        print(f"data_crossover: interrupted by {signal_name(exc.args[0])} between two steps; what is done is kept: "
+              "run the same command again to go on", file=sys.stderr)
+        return 128 + exc.args[0]
     except GPDPError as exc:
         print(f"data_crossover: error: {exc}", file=sys.stderr)
         return 2
