@@ -969,9 +969,10 @@ def remaining_seconds(step: Step) -> float:
     return left * SECONDS_PER_UNIT[kind]
 
 
-def chain_seconds(steps: list[Step] | tuple[Step, ...]) -> dict[str, float]:
-    """Each step's own remaining work plus the longest chain of steps that need it, in rough single-core
-    seconds: the time below which the sweep cannot end once that step starts, however many cores it has."""
+def chain_seconds(steps: list[Step] | tuple[Step, ...], own: dict[str, float] | None = None) -> dict[str, float]:
+    """Each step's own remaining work (`own`, else `remaining_seconds`) plus the longest chain of steps that
+    need it, in rough single-core seconds: the time below which the sweep cannot end once that step starts,
+    however many cores it has."""
     after: dict[str, list[str]] = {s.name: [] for s in steps}
     for s in steps:
         for d in s.needs:
@@ -979,16 +980,17 @@ def chain_seconds(steps: list[Step] | tuple[Step, ...]) -> dict[str, float]:
                 after[d].append(s.name)
     chain: dict[str, float] = {}
     for s in reversed(steps):  # the steps are in an order that respects every `needs`
-        chain[s.name] = remaining_seconds(s) + max((chain[n] for n in after[s.name]), default=0.0)
+        left = own[s.name] if own is not None else remaining_seconds(s)
+        chain[s.name] = left + max((chain[n] for n in after[s.name]), default=0.0)
     return chain
 
 
-def start_order(steps: list[Step]) -> list[Step]:
+def start_order(steps: list[Step], chain: dict[str, float] | None = None) -> list[Step]:
     """The unfinished steps in the order `--jobs` starts them once they are ready: the longest remaining chain
     first (list scheduling on the critical path), the file's order between equals. On a campaign whose behaviour
     agents differ in how far they got, the furthest from done starts first, and a D-QL run before a GPDP run of
     the same dataset."""
-    chain = chain_seconds(steps)
+    chain = chain if chain is not None else chain_seconds(steps)
     return sorted(steps, key=lambda s: -chain[s.name])
 
 
@@ -1316,13 +1318,13 @@ def describe(sweep: Sweep) -> str:
             lines.append(f"{task.name}{TABLE_STEP} -> {_show(task.out / 'table.md')}")
     unfinished = [s for s, state in zip(sweep.steps, states, strict=True) if state == "to run"]
     if unfinished:
-        chain = chain_seconds(unfinished)
         own = {s.name: remaining_seconds(s) for s in unfinished}  # each loop.json read once
+        chain = chain_seconds(unfinished, own)
         lines.append(f"--jobs N starts the {len(unfinished)} unfinished step(s) longest remaining chain first (rough "
                      f"single-core hours left, own work plus the longest chain after it; "
                      f"{sum(own.values()) / 3600:.1f} h in all):")
         lines += [f"    {s.name}: {own[s.name] / 3600:.1f} h, chain {chain[s.name] / 3600:.1f} h"
-                  for s in sorted(unfinished, key=lambda s: -chain[s.name])]  # start_order, from the same chain
+                  for s in start_order(unfinished, chain)]
     return "\n".join(lines)
 
 
