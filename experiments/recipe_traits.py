@@ -46,6 +46,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from cli_args import named_path
 
 from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.collect import EXPERT
@@ -300,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sweep", type=Path, default=Path("results/walker2d-v5-recipes/sweep.toml"))
     p.add_argument("--results", type=Path, default=None,
                    help="the campaign table's results.json (default: beside the sweep file)")
-    p.add_argument("--dataset", action="append", metavar="NAME=PATH",
+    p.add_argument("--dataset", action="append", metavar="NAME=PATH", type=named_path("NAME=PATH"),
                    help="traits of these datasets instead of the campaign's (repeatable; no correlations)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: the sweep file's folder)")
     p.add_argument("--neighbours", type=int, default=16)
@@ -318,11 +319,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.dataset:
             entries = []
-            for spec in args.dataset:
-                name, sep, f = spec.partition("=")
-                if not sep or not name or not f:
-                    raise GPDPError(f"--dataset expects NAME=PATH, got {spec!r}")
-                entries.append({"name": name, "recipe": "-", "path": Path(f)})
+            for name, f in args.dataset:
+                entries.append({"name": name, "recipe": "-", "path": f})
             table = {}
         else:
             from recipes_table import campaign_tasks

@@ -30,6 +30,7 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+from cli_args import named_path
 
 from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.errors import GPDPError
@@ -367,19 +368,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sweep", type=Path, default=Path("results/walker2d-v5-recipes/sweep.toml"))
     p.add_argument("--out", type=Path, default=None, help="where table.md, results.json and the figure go "
                    "(default: the sweep file's folder)")
-    p.add_argument("--reference", action="append", metavar="NAME=RESULTS_JSON",
+    p.add_argument("--reference", action="append", metavar="NAME=RESULTS_JSON", type=named_path("NAME=RESULTS_JSON"),
                    help="a report with several GPDP training seeds on one dataset, for the training-seed variance "
                         "(repeatable; default: the three such folders of this repository)")
     args = p.parse_args(argv)
     references = dict(TRAINING_SEED_REFERENCES)
     if args.reference:
-        references = {}
-        for spec in args.reference:
-            name, sep, f = spec.partition("=")
-            if not sep or not name or not f:
-                print(f"recipes_table: error: --reference expects NAME=RESULTS_JSON, got {spec!r}", file=sys.stderr)
-                return 2
-            references[name] = Path(f)
+        references = dict(args.reference)
     out = args.out or args.sweep.parent
     try:
         tasks = campaign_tasks(args.sweep)

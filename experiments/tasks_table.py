@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from cli_args import named_path
 
 from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.envs import ActuatorFailureConfig
@@ -155,18 +156,12 @@ def plot(summaries: dict[str, dict], path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("results/tasks"))
-    p.add_argument("--task", action="append", metavar="ENV=RESULTS_JSON",
+    p.add_argument("--task", action="append", metavar="ENV=RESULTS_JSON", type=named_path("ENV=RESULTS_JSON"),
                    help="a task and its results.json (repeatable; default: the three tasks of this repository)")
     args = p.parse_args(argv)
     sources = dict(TASKS)
     if args.task:
-        sources = {}
-        for spec in args.task:
-            env_id, sep, f = spec.partition("=")
-            if not sep or not env_id or not f:
-                print(f"tasks_table: error: --task expects ENV=RESULTS_JSON, got {spec!r}", file=sys.stderr)
-                return 2
-            sources[env_id] = Path(f)
+        sources = dict(args.task)
     summaries: dict[str, dict | None] = {}
     for t, f in sources.items():
         if not f.exists():

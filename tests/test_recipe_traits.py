@@ -123,7 +123,9 @@ def test_the_campaign_mode_reads_the_table_and_lists_what_it_has(tmp_path, capsy
     out = tmp_path / "other"
     assert recipe_traits.main(["--dataset", f"x={tmp_path / 'none.npz'}", "--out", str(out)]) == 2
     assert "no dataset at" in capsys.readouterr().err
-    assert recipe_traits.main(["--dataset", "x", "--out", str(out)]) == 2
+    with pytest.raises(SystemExit) as exc:
+        recipe_traits.main(["--dataset", "x", "--out", str(out)])
+    assert exc.value.code == 2 and "expects NAME=PATH, got 'x'" in capsys.readouterr().err
     assert recipe_traits.main(["--sweep", str(sweep), "--neighbours", "0", "--out", str(out)]) == 2
     assert not out.exists()
 

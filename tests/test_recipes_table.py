@@ -164,5 +164,7 @@ def test_bad_input_is_an_error_that_writes_nothing(tmp_path, capsys):
     assert run(tmp_path, sweep)[0] == 2 and "cannot read" in capsys.readouterr().err
     sweep.write_text('tasks = ["walker"]\n[task.walker]\nout = "x"\n')
     assert run(tmp_path, sweep)[0] == 2 and "is not RECIPE-sacSEED" in capsys.readouterr().err
-    assert recipes_table.main(["--sweep", str(sweep), "--reference", "no-equals-sign"]) == 2
+    with pytest.raises(SystemExit) as exc:  # argparse's usage error: exit status 2, the form in the message
+        recipes_table.main(["--sweep", str(sweep), "--reference", "no-equals-sign"])
+    assert exc.value.code == 2 and "expects NAME=RESULTS_JSON, got 'no-equals-sign'" in capsys.readouterr().err
     assert not out.exists()

@@ -191,7 +191,9 @@ def test_reproduce_end_to_end_tiny(tiny_sac_dir, tmp_path):
     r = summary["Walker2d-v5"]["algorithms"]["GPDP"]["recovery"]
     assert gpdp_row.endswith(f"| {r['recovered']}/{r['episodes']} |")
     assert (tasks / "fig_tasks.png").stat().st_size > 1000
-    assert tasks_table.main(["--out", str(tasks), "--task", "Walker2d-v5"]) == 2
+    with pytest.raises(SystemExit) as exc:  # no "=": argparse's usage error, exit status 2
+        tasks_table.main(["--out", str(tasks), "--task", "Walker2d-v5"])
+    assert exc.value.code == 2
 
 
 def test_curves_table_and_figure(tmp_path):
