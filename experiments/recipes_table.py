@@ -39,6 +39,7 @@ from gpdp.report import bootstrap_ci, probability_of_improvement, recovery_split
 REFERENCE_RECIPE = "ours"
 COLUMNS = ("SAC-D", "GPDP", "Diffusion (no guidance)", "D-QL")
 CLAIM_BASELINES = ("SAC-S", "SAC-D", "D-QL")  # claim (1): GPDP above every baseline's shifted average
+CLAIM1_NEEDED = 2  # the rule: claim (1) on at least this many of a recipe's behaviour agents
 FIRST = 10  # the protocol's evaluation: its first 10 episode seeds are the first 10 of a longer evaluation
 TRAINING_SEED_REFERENCES = {
     "authors' SAC agent, protocol collection (GPDP 100k)": Path("results/walker2d-v5-authors-starts/results.json"),
@@ -162,12 +163,23 @@ def decision(summaries: dict[str, dict]) -> dict:
     """The campaign issue's rule: a recipe replaces the default if claim (1) holds on at least 2 of its 3
     behaviour agents and its GPDP shifted mean is above the reference recipe's with an interval (the recipe's
     bootstrap over behaviour seeds) that excludes the reference's mean. Undecided until every planned agent of
-    the recipe and of the reference is evaluated."""
+    the recipe and of the reference is evaluated, unless claim (1) already fails on more of the recipe's agents
+    than the rule allows: a row's verdict is final (each task's report holds all of its planned runs), so the
+    rest cannot change it."""
     ref = summaries.get(REFERENCE_RECIPE, {})
     ref_done = len(ref.get("behaviour_seeds", [])) == ref.get("planned", -1)
     verdicts = {}
     for recipe, s in summaries.items():
         if recipe == REFERENCE_RECIPE:
+            continue
+        c1 = s.get("claim1", {"holds": 0, "of": 0})  # no row yet: nothing fails
+        fails = c1["of"] - c1["holds"]
+        if fails > s["planned"] - CLAIM1_NEEDED:
+            verdicts[recipe] = {"state": "does not qualify", "claim1": f"{c1['holds']} of {c1['of']}",
+                                "claim1_ok": False, "early": True,
+                                "why": f"claim (1) fails on {fails} of its {c1['of']} behaviour agents "
+                                       f"evaluated, and the rule needs it on {CLAIM1_NEEDED} of {s['planned']}, "
+                                       "whatever the rest give"}
             continue
         if not ref_done or len(s["behaviour_seeds"]) < s["planned"]:
             verdicts[recipe] = {"state": "undecided", "why": f"{len(s['behaviour_seeds'])} of {s['planned']} "
@@ -175,7 +187,7 @@ def decision(summaries: dict[str, dict]) -> dict:
                                 f" of {ref.get('planned', 0)})"}
             continue
         cell, ref_mean = s["cells"]["GPDP/shifted"], ref["cells"]["GPDP/shifted"]["mean"]
-        claim_ok = s["claim1"]["holds"] >= 2
+        claim_ok = s["claim1"]["holds"] >= CLAIM1_NEEDED
         above = cell["mean"] > ref_mean and cell["ci95"] is not None and cell["ci95"][0] > ref_mean
         verdicts[recipe] = {"state": "qualifies" if claim_ok and above else "does not qualify",
                             "claim1": f"{s['claim1']['holds']} of {s['claim1']['of']}",
@@ -299,9 +311,12 @@ def markdown(tasks: list[dict], rows: list[dict], summaries: dict, verdict: dict
     for recipe, v in verdict["recipes"].items():
         if v["state"] == "undecided":
             md.append(f"- `{recipe}`: undecided, {v['why']}.")
+        elif v.get("early"):
+            md.append(f"- `{recipe}`: {v['state']}: {v['why']}.")
         else:
             md.append(f"- `{recipe}`: {v['state']}: claim (1) on {v['claim1']} agents "
-                      f"({'enough' if v['claim1_ok'] else 'fewer than 2'}); GPDP shifted {v['gpdp_shifted']:.0f} "
+                      f"({'enough' if v['claim1_ok'] else f'fewer than {CLAIM1_NEEDED}'}); "
+                      f"GPDP shifted {v['gpdp_shifted']:.0f} "
                       f"[{v['ci95'][0]:.0f}, {v['ci95'][1]:.0f}] against the `{REFERENCE_RECIPE}` mean "
                       f"{v['reference_mean']:.0f} "
                       f"({'excluded' if v['above_reference_ok'] else 'not excluded'}).")

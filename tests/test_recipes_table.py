@@ -78,17 +78,43 @@ def run(tmp_path, sweep, ref=None, capsys=None):
 
 
 def test_an_unfinished_campaign_lists_what_is_missing_and_decides_nothing(tmp_path):
-    rc, out = run(tmp_path, campaign(tmp_path, skip=("alpha-0.2-sac2",)))
+    # alpha-0.2's seed 0 fails claim (1) (1050 against SAC-D's 1800) and seed 1 fails too: without seed 0 one
+    # failure of two leaves the rule open
+    rc, out = run(tmp_path, campaign(tmp_path, skip=("alpha-0.2-sac0",)))
     assert rc == 0
     md = (out / "table.md").read_text()
-    assert "Not evaluated yet (1 of 9): alpha-0.2-sac2." in md
+    assert "Not evaluated yet (1 of 9): alpha-0.2-sac0." in md
     rec = json.loads((out / "results.json").read_text())
-    assert rec["missing"] == ["alpha-0.2-sac2"] and len(rec["tasks"]) == 8
+    assert rec["missing"] == ["alpha-0.2-sac0"] and len(rec["tasks"]) == 8
     assert rec["decision"]["outcome"] == "undecided"
+    assert rec["decision"]["recipes"]["alpha-0.2"]["state"] == "undecided"
     assert rec["decision"]["recipes"]["alpha-0.2"]["why"].startswith("2 of 3 behaviour agents evaluated")
     # the authors' recipe is complete and so is the reference: it is decided already
     assert rec["decision"]["recipes"]["authors"]["state"] == "qualifies"
     assert "| alpha-0.2 | 2 of 3 |" in md
+
+
+def test_a_recipe_that_fails_claim_1_on_two_agents_is_out_before_its_third_is_evaluated(tmp_path):
+    # seeds 0 and 1 of alpha-0.2 both fail: no third agent can give it claim (1) on 2 of 3
+    rc, out = run(tmp_path, campaign(tmp_path, skip=("alpha-0.2-sac2", "ours-sac0")))
+    assert rc == 0
+    d = json.loads((out / "results.json").read_text())["decision"]
+    a = d["recipes"]["alpha-0.2"]
+    assert a["state"] == "does not qualify" and a["early"] and a["claim1"] == "0 of 2"
+    assert a["why"].startswith("claim (1) fails on 2 of its 2 behaviour agents evaluated")
+    # the authors' recipe waits for the reference's missing agent, so the outcome does too
+    assert d["recipes"]["authors"]["state"] == "undecided" and d["outcome"] == "undecided"
+    md = (out / "table.md").read_text()
+    assert "- `alpha-0.2`: does not qualify: claim (1) fails on 2 of its 2" in md
+    # once the authors' recipe is out as well (its seed 0 made to fail beside its seed 2), the default stays
+    # although the reference is still incomplete
+    rep = report("authors", 0)
+    rep["records"]["GPDP"][0]["conditions"]["shifted"] = condition(1000.0, recovered=2, shifted=True)
+    (tmp_path / "authors-sac0" / "results.json").write_text(json.dumps(rep))
+    rc, out = run(tmp_path, tmp_path / "sweep.toml")
+    d = json.loads((out / "results.json").read_text())["decision"]
+    assert rc == 0 and d["recipes"]["authors"]["early"] and d["recipes"]["authors"]["claim1"] == "1 of 3"
+    assert d["outcome"] == "no recipe qualifies: the default (ours) stays"
 
 
 def test_every_number_of_a_finished_campaign_by_hand(tmp_path):
@@ -168,3 +194,10 @@ def test_bad_input_is_an_error_that_writes_nothing(tmp_path, capsys):
         recipes_table.main(["--sweep", str(sweep), "--reference", "no-equals-sign"])
     assert exc.value.code == 2 and "expects NAME=RESULTS_JSON, got 'no-equals-sign'" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_recipe_with_no_agent_evaluated_is_undecided(tmp_path):
+    rc, out = run(tmp_path, campaign(tmp_path, skip=tuple(f"alpha-0.2-sac{s}" for s in range(3))))
+    d = json.loads((out / "results.json").read_text())["decision"]
+    assert rc == 0 and d["recipes"]["alpha-0.2"]["state"] == "undecided" and d["outcome"] == "undecided"
+    assert d["recipes"]["alpha-0.2"]["why"].startswith("0 of 3 behaviour agents evaluated")
