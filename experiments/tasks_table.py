@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from cli_args import named_path
+from _cli_args import named_path
 
 from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.envs import ActuatorFailureConfig

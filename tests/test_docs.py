@@ -134,7 +134,8 @@ def test_no_finished_run_keeps_its_resumable_state_in_the_repository():
     assert not [n for n in tracked if n.endswith("replay.npz")]
 
 
-@pytest.mark.parametrize("script", sorted(p.name for p in (ROOT / "experiments").glob("*.py")))
+@pytest.mark.parametrize("script", sorted(p.name for p in (ROOT / "experiments").glob("*.py")
+                                            if not p.name.startswith("_")))  # _name.py: a helper module
 def test_every_experiment_script_answers_help(script):
     proc = subprocess.run([sys.executable, str(ROOT / "experiments" / script), "--help"], cwd=ROOT,
                           capture_output=True, text=True, timeout=300)

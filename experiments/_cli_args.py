@@ -1,4 +1,5 @@
-"""Argument types shared by the scripts in experiments/.
+"""Argument types shared by the scripts in experiments/: a helper module, not a script (the leading underscore
+keeps it out of the scripts that the docs tests call with --help).
 
 `named_path("NAME=PATH")` parses the repeatable `--dataset NAME=PATH`, `--reference NAME=RESULTS_JSON` and
 `--task ENV=RESULTS_JSON` options: an argparse type, so a malformed value ends with argparse's usage line and
