@@ -33,6 +33,11 @@ the table only; trains and evaluates nothing. In campaign mode each dataset's tr
 (TRAITS_FILE, a few hundred bytes, committed): the datasets (about 100 MB each) stay local, and a campaign that
 runs over several machines uses the saved traits of a dataset that is no longer there, with the same settings
 and, where the table has the row, the hash of the dataset GPDP trained on.
+
+A task whose table waits for another run (its D-QL) can still give GPDP's numbers: its `control/gpdp-shifted.json`,
+the record of `gpdp evaluate --policy gpdp:TASK/runs/gpdp-seed0 --condition shifted --episodes 30 --out ...`
+(the table's own GPDP evaluation: the same run, protocol and episode seeds), stands in for the row and is marked
+so in traits.md. The table's row, once written, takes its place.
 """
 
 from __future__ import annotations
@@ -239,6 +244,34 @@ FORMAT = {"expert_falls": _pct, "saturated": _pct, "action_spread": lambda x: f"
           "expert_return": lambda x: f"{x:.0f}"}
 
 
+CONTROL = Path("control") / "gpdp-shifted.json"  # a task's GPDP evaluated before its table (module docstring)
+
+
+def control_outcomes(folder: Path) -> dict | None:
+    """GPDP's shifted average and recovery count from a task's control evaluation of its `runs/gpdp-seed0`, or
+    None without one. A record of another policy or without the shift is an error, not a stand-in."""
+    from gpdp.report import recovery_split
+
+    f = folder / CONTROL
+    if not f.exists():
+        return None
+    try:
+        rec = json.loads(f.read_text())
+        cond = rec["conditions"]["shifted"]
+        policy = rec["policy"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise GPDPError(f"cannot read the control evaluation {f}: {exc}") from exc
+    kind, _, run = policy.partition(":")
+    if rec.get("kind") != "gpdp-evaluation" or kind != "gpdp" or Path(run).parts[-3:] != (folder.name, "runs",
+                                                                                            "gpdp-seed0"):
+        raise GPDPError(f"{f} evaluates {policy!r}, not gpdp:{folder}/runs/gpdp-seed0")
+    if "shift" not in cond or not cond.get("episodes"):
+        raise GPDPError(f"{f} has no shifted episodes")
+    split = recovery_split([{"conditions": {"shifted": cond}}])
+    return {"gpdp_shifted": float(np.mean([e["return"] for e in cond["episodes"]])),
+            "gpdp_recovered": split["recovered"], "episodes": split["episodes"], "gpdp_source": str(f)}
+
+
 def markdown(rows: list[dict], corr: dict | None, best: dict | None, settings: dict) -> str:
     md = ["# What in the data teaches recovery: dataset traits against GPDP under the failure", "",
           "Written by `python experiments/recipe_traits.py` (definitions in its docstring; height below "
@@ -250,8 +283,12 @@ def markdown(rows: list[dict], corr: dict | None, best: dict | None, settings: d
     for r in rows:
         outs = " | ".join("-" if r.get(o) is None else (f"{r[o]:.0f}" if o == "gpdp_shifted" else
                                                          f"{r[o]}/{r['episodes']}") for o in OUTCOMES)
-        md.append(f"| {r['name']} | {r['traits']['hash']} | " +
+        mark = " (control)" if r.get("gpdp_source") not in (None, "table") else ""
+        md.append(f"| {r['name']}{mark} | {r['traits']['hash']} | " +
                   " | ".join(FORMAT[t](r["traits"][t]) for t in TRAITS) + f" | {outs} |")
+    if any(r.get("gpdp_source") not in (None, "table") for r in rows):
+        md += ["", "(control): GPDP's numbers from the task's control evaluation (`control/gpdp-shifted.json`: the "
+               "same run, protocol and 30 episode seeds as its table's), as the table waits for another run."]
     if corr is not None:
         md += ["", "Spearman's rank correlation over the datasets (rho, two-sided permutation p, exact up to 9 "
                "datasets):", "",
@@ -354,10 +391,14 @@ def main(argv: list[str] | None = None) -> int:
                         raise GPDPError(f"{e['name']}: the traits are of dataset {tr['hash']} ({source}) but {run} "
                                         f"trained on dataset {trained_on[:8]}: make the runs and the traits from "
                                         "the same dataset")
-            rows.append({"name": e["name"], "recipe": e["recipe"], "dataset": source, "traits": tr,
-                         "gpdp_shifted": None if r is None else r["algorithms"]["GPDP"]["all"]["shifted"]["average"],
-                         "gpdp_recovered": None if r is None else r["gpdp_recovery"]["recovered"],
-                         "episodes": None if r is None else r["gpdp_recovery"]["episodes"]})
+            outcome = {"gpdp_shifted": None, "gpdp_recovered": None, "episodes": None, "gpdp_source": None}
+            if r is not None:
+                outcome = {"gpdp_shifted": r["algorithms"]["GPDP"]["all"]["shifted"]["average"],
+                           "gpdp_recovered": r["gpdp_recovery"]["recovered"],
+                           "episodes": r["gpdp_recovery"]["episodes"], "gpdp_source": "table"}
+            elif not args.dataset:
+                outcome = control_outcomes(e["path"].parent) or outcome
+            rows.append({"name": e["name"], "recipe": e["recipe"], "dataset": source, "traits": tr, **outcome})
         if not rows:
             raise GPDPError("none of the campaign's datasets is there yet (gpdp sweep makes them)")
     except GPDPError as exc:

@@ -163,3 +163,58 @@ def test_saved_traits_stand_in_for_a_dataset_that_is_gone_and_must_match_it(tmp_
     (folder / recipe_traits.TRAITS_FILE).write_text(json.dumps(old))
     assert recipe_traits.main(opts) == 2
     assert "lacks traits added since it was written (expert_return)" in capsys.readouterr().err
+
+
+def control_record(policy: str, shifted: bool = True) -> dict:
+    """A `gpdp evaluate` record of the shifted condition: 3 episodes that walk again after the window (steps
+    3-4), one that does not."""
+    up, down = [4.0, 4.0, 4.0, 1.0, 1.0] + [4.0] * 5, [4.0, 4.0, 4.0, 1.0, 1.0] + [0.0] * 5
+    eps = [{"seed": i, "return": float(sum(r)), "length": 10, "rewards": r} for i, r in enumerate([up, up, up, down])]
+    cond = {"average": 29.0, "episodes": eps}
+    if shifted:
+        cond["shift"] = {"joints": [0], "first_step": 3, "num_steps": 2}
+    return {"schema": 1, "kind": "gpdp-evaluation", "policy": policy, "conditions": {"shifted": cond}}
+
+
+def test_a_control_evaluation_stands_in_for_a_row_the_table_has_not_yet(tmp_path, capsys):
+    sweep = tmp_path / "sweep.toml"
+    lines = ['tasks = ["ours-sac0", "ours-sac1"]']
+    for label in ("ours-sac0", "ours-sac1"):
+        make(tmp_path / label, "dataset.npz")
+        lines += [f'[task.{label}]', f'out = "{tmp_path / label}"']
+    sweep.write_text("\n".join(lines) + "\n")
+    (tmp_path / "results.json").write_text(json.dumps({"tasks": [
+        {"label": "ours-sac0", "algorithms": {"GPDP": {"all": {"shifted": {"average": 1234.0}}}},
+         "gpdp_recovery": {"recovered": 5, "episodes": 30}}]}))
+    control = tmp_path / "ours-sac1" / "control" / "gpdp-shifted.json"
+    control.parent.mkdir()
+    control.write_text(json.dumps(control_record(f"gpdp:{tmp_path / 'ours-sac1' / 'runs' / 'gpdp-seed0'}")))
+    assert recipe_traits.main(["--sweep", str(sweep), "--neighbours", "4", "--queries", "50"]) == 0
+    rows = {r["name"]: r for r in json.loads((tmp_path / "traits.json").read_text())["rows"]}
+    assert rows["ours-sac0"]["gpdp_source"] == "table" and rows["ours-sac0"]["gpdp_shifted"] == 1234.0
+    c = rows["ours-sac1"]
+    assert c["gpdp_shifted"] == pytest.approx((3 * 34 + 14) / 4) and (c["gpdp_recovered"], c["episodes"]) == (3, 4)
+    assert c["gpdp_source"] == str(control)
+    md = (tmp_path / "traits.md").read_text()
+    assert "| ours-sac1 (control) |" in md and "| ours-sac0 |" in md and "(control): GPDP's numbers" in md
+    # the table's row wins over the control once it is there
+    table = json.loads((tmp_path / "results.json").read_text())
+    table["tasks"].append({"label": "ours-sac1", "algorithms": {"GPDP": {"all": {"shifted": {"average": 99.0}}}},
+                           "gpdp_recovery": {"recovered": 1, "episodes": 30}})
+    (tmp_path / "results.json").write_text(json.dumps(table))
+    assert recipe_traits.main(["--sweep", str(sweep), "--neighbours", "4", "--queries", "50"]) == 0
+    rows = {r["name"]: r for r in json.loads((tmp_path / "traits.json").read_text())["rows"]}
+    assert rows["ours-sac1"]["gpdp_shifted"] == 99.0 and rows["ours-sac1"]["gpdp_source"] == "table"
+    # a control of another run, or without the failure, is an error that writes nothing
+    table["tasks"].pop()
+    (tmp_path / "results.json").write_text(json.dumps(table))
+    out = tmp_path / "other"
+    for bad, says in ((control_record(f"gpdp:{tmp_path / 'ours-sac0' / 'runs' / 'gpdp-seed0'}"), "not gpdp:"),
+                      (control_record(f"dql:{tmp_path / 'ours-sac1' / 'runs' / 'gpdp-seed0'}"), "not gpdp:"),
+                      (control_record(f"gpdp:{tmp_path / 'ours-sac1' / 'runs' / 'gpdp-seed0'}", shifted=False),
+                       "no shifted episodes")):
+        control.write_text(json.dumps(bad))
+        capsys.readouterr()
+        assert recipe_traits.main(["--sweep", str(sweep), "--neighbours", "4", "--queries", "50",
+                                   "--out", str(out)]) == 2
+        assert says in capsys.readouterr().err and not out.exists()
