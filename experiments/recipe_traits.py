@@ -244,34 +244,6 @@ FORMAT = {"expert_falls": _pct, "saturated": _pct, "action_spread": lambda x: f"
           "expert_return": lambda x: f"{x:.0f}"}
 
 
-CONTROL = Path("control") / "gpdp-shifted.json"  # a task's GPDP evaluated before its table (module docstring)
-
-
-def control_outcomes(folder: Path) -> dict | None:
-    """GPDP's shifted average and recovery count from a task's control evaluation of its `runs/gpdp-seed0`, or
-    None without one. A record of another policy or without the shift is an error, not a stand-in."""
-    from gpdp.report import recovery_split
-
-    f = folder / CONTROL
-    if not f.exists():
-        return None
-    try:
-        rec = json.loads(f.read_text())
-        cond = rec["conditions"]["shifted"]
-        policy = rec["policy"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise GPDPError(f"cannot read the control evaluation {f}: {exc}") from exc
-    kind, _, run = policy.partition(":")
-    if rec.get("kind") != "gpdp-evaluation" or kind != "gpdp" or Path(run).parts[-3:] != (folder.name, "runs",
-                                                                                            "gpdp-seed0"):
-        raise GPDPError(f"{f} evaluates {policy!r}, not gpdp:{folder}/runs/gpdp-seed0")
-    if "shift" not in cond or not cond.get("episodes"):
-        raise GPDPError(f"{f} has no shifted episodes")
-    split = recovery_split([{"conditions": {"shifted": cond}}])
-    return {"gpdp_shifted": float(np.mean([e["return"] for e in cond["episodes"]])),
-            "gpdp_recovered": split["recovered"], "episodes": split["episodes"], "gpdp_source": str(f)}
-
-
 def markdown(rows: list[dict], corr: dict | None, best: dict | None, settings: dict) -> str:
     md = ["# What in the data teaches recovery: dataset traits against GPDP under the failure", "",
           "Written by `python experiments/recipe_traits.py` (definitions in its docstring; height below "
@@ -360,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
                 entries.append({"name": name, "recipe": "-", "path": f})
             table = {}
         else:
-            from recipes_table import campaign_tasks
+            from recipes_table import campaign_tasks, control_gpdp
 
             entries = [{"name": t["label"], "recipe": t["recipe"], "path": t["folder"] / "dataset.npz"}
                        for t in campaign_tasks(args.sweep)]
@@ -397,7 +369,10 @@ def main(argv: list[str] | None = None) -> int:
                            "gpdp_recovered": r["gpdp_recovery"]["recovered"],
                            "episodes": r["gpdp_recovery"]["episodes"], "gpdp_source": "table"}
             elif not args.dataset:
-                outcome = control_outcomes(e["path"].parent) or outcome
+                c = control_gpdp(e["path"].parent)
+                if c is not None:
+                    outcome = {"gpdp_shifted": c["average"], "gpdp_recovered": c["recovered"],
+                               "episodes": c["episodes"], "gpdp_source": c["source"]}
             rows.append({"name": e["name"], "recipe": e["recipe"], "dataset": source, "traits": tr, **outcome})
         if not rows:
             raise GPDPError("none of the campaign's datasets is there yet (gpdp sweep makes them)")

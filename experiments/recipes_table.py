@@ -17,6 +17,11 @@ labelled RECIPE-sacSEED, and writes beside the sweep file:
     python experiments/recipes_table.py                      # after the sweep; a task not evaluated is listed
     python experiments/recipes_table.py --sweep S --out DIR  # another campaign of RECIPE-sacSEED tasks
 
+A task whose report waits for its D-QL run may have a control evaluation of its GPDP run
+(`TASK/control/gpdp-shifted.json`, see control_gpdp): it is no row, but once every agent of a recipe and of
+`ours` has GPDP's shifted average from a row or a control, the decision checks the interval half of the rule on
+them, since the rows to come repeat those GPDP evaluations.
+
 Trains and evaluates nothing: it only reads the reports.
 """
 
@@ -65,6 +70,33 @@ def campaign_tasks(sweep: Path) -> list[dict]:
     if not out:
         raise GPDPError(f"{sweep} names no tasks")
     return out
+
+
+CONTROL = Path("control") / "gpdp-shifted.json"
+
+
+def control_gpdp(folder: Path) -> dict | None:
+    """GPDP's shifted numbers from a task's control evaluation, made before its table waits for another run (its
+    D-QL): `gpdp evaluate --policy gpdp:TASK/runs/gpdp-seed0 --condition shifted --episodes 30 --out
+    TASK/control/gpdp-shifted.json`, the same run, protocol and episode seeds as the table's own evaluation of it.
+    None without one; a record of another policy or without the failure is an error, not a stand-in."""
+    f = folder / CONTROL
+    if not f.exists():
+        return None
+    try:
+        rec = json.loads(f.read_text())
+        cond, policy = rec["conditions"]["shifted"], rec["policy"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise GPDPError(f"cannot read the control evaluation {f}: {exc}") from exc
+    kind, _, run = policy.partition(":")
+    if rec.get("kind") != "gpdp-evaluation" or kind != "gpdp" or Path(run).parts[-3:] != (folder.name, "runs",
+                                                                                            "gpdp-seed0"):
+        raise GPDPError(f"{f} evaluates {policy!r}, not gpdp:{folder}/runs/gpdp-seed0")
+    if "shift" not in cond or not cond.get("episodes"):
+        raise GPDPError(f"{f} has no shifted episodes")
+    split = recovery_split([{"conditions": {"shifted": cond}}])
+    return {"average": float(np.mean([e["return"] for e in cond["episodes"]])), "recovered": split["recovered"],
+            "episodes": split["episodes"], "source": str(f)}
 
 
 def first_episodes(cond: dict, n: int | None) -> list[float]:
@@ -159,13 +191,19 @@ def recipe_summaries(rows: list[dict], planned: dict[str, int]) -> dict[str, dic
     return out
 
 
-def decision(summaries: dict[str, dict]) -> dict:
+def decision(summaries: dict[str, dict], gpdp_all: dict[str, dict] | None = None) -> dict:
     """The campaign issue's rule: a recipe replaces the default if claim (1) holds on at least 2 of its 3
     behaviour agents and its GPDP shifted mean is above the reference recipe's with an interval (the recipe's
     bootstrap over behaviour seeds) that excludes the reference's mean. Undecided until every planned agent of
     the recipe and of the reference is evaluated, unless claim (1) already fails on more of the recipe's agents
     than the rule allows: a row's verdict is final (each task's report holds all of its planned runs), so the
-    rest cannot change it."""
+    rest cannot change it.
+
+    gpdp_all: per recipe, GPDP's shifted average of every agent that has one, from its row or, where the row waits
+    for its D-QL run, from its control evaluation ({"values": [...], "controls": [labels], "planned": n}). Once the
+    recipe and the reference have one for every planned agent, the interval half of the rule is settled too (the
+    rows to come hold the same GPDP evaluations): a recipe that fails it is out."""
+    gpdp_all = gpdp_all or {}
     ref = summaries.get(REFERENCE_RECIPE, {})
     ref_done = len(ref.get("behaviour_seeds", [])) == ref.get("planned", -1)
     verdicts = {}
@@ -181,6 +219,22 @@ def decision(summaries: dict[str, dict]) -> dict:
                                        f"evaluated, and the rule needs it on {CLAIM1_NEEDED} of {s['planned']}, "
                                        "whatever the rest give"}
             continue
+        mine, theirs = gpdp_all.get(recipe), gpdp_all.get(REFERENCE_RECIPE)
+        if (mine and theirs and len(mine["values"]) == mine["planned"] > 1 and len(theirs["values"]) ==
+                theirs["planned"] and (len(s["behaviour_seeds"]) < s["planned"] or not ref_done)):
+            m, ci = float(np.mean(mine["values"])), bootstrap_ci(mine["values"])
+            ref_m = float(np.mean(theirs["values"]))
+            if not (m > ref_m and ci[0] > ref_m):
+                verdicts[recipe] = {"state": "does not qualify", "claim1": f"{c1['holds']} of {c1['of']}",
+                                    "claim1_ok": None, "early": True, "gpdp_shifted": m, "ci95": ci,
+                                    "reference_mean": ref_m, "above_reference_ok": False,
+                                    "controls": mine["controls"] + theirs["controls"],
+                                    "why": f"its GPDP shifted mean over all {mine['planned']} agents, {m:.0f} "
+                                           f"[{ci[0]:.0f}, {ci[1]:.0f}], does not exclude `{REFERENCE_RECIPE}`'s "
+                                           f"{ref_m:.0f}, with the control evaluations of "
+                                           f"{', '.join(mine['controls'] + theirs['controls'])} standing in for "
+                                           "their rows (their D-QL runs cannot change GPDP's numbers)"}
+                continue
         if not ref_done or len(s["behaviour_seeds"]) < s["planned"]:
             verdicts[recipe] = {"state": "undecided", "why": f"{len(s['behaviour_seeds'])} of {s['planned']} "
                                 f"behaviour agents evaluated ({REFERENCE_RECIPE}: {len(ref.get('behaviour_seeds', []))}"
@@ -407,7 +461,18 @@ def main(argv: list[str] | None = None) -> int:
         for t in tasks:
             planned[t["recipe"]] = planned.get(t["recipe"], 0) + 1
         summaries = recipe_summaries(rows, planned)
-        verdict = decision(summaries)
+        have = {r["label"]: r for r in rows}
+        controls = {t["label"]: c for t in tasks if t["label"] not in have
+                    and (c := control_gpdp(t["folder"])) is not None}
+        gpdp_all = {}
+        for t in tasks:
+            g = gpdp_all.setdefault(t["recipe"], {"values": [], "controls": [], "planned": planned[t["recipe"]]})
+            if t["label"] in have:
+                g["values"].append(have[t["label"]]["algorithms"]["GPDP"]["all"]["shifted"]["average"])
+            elif t["label"] in controls:
+                g["values"].append(controls[t["label"]]["average"])
+                g["controls"].append(t["label"])
+        verdict = decision(summaries, gpdp_all)
         variance = variance_split(rows, references)
     except GPDPError as exc:
         print(f"recipes_table: error: {exc}", file=sys.stderr)
@@ -416,7 +481,7 @@ def main(argv: list[str] | None = None) -> int:
     record = {"kind": "gpdp-recipes", "sweep": str(args.sweep), "git_commit": git_commit(),
               "reference_recipe": REFERENCE_RECIPE, "claim1_baselines": list(CLAIM_BASELINES), "first": FIRST,
               "tasks": rows, "missing": [t["label"] for t in tasks if t["label"] not in {r["label"] for r in rows}],
-              "recipes": summaries, "decision": verdict, "variance": variance}
+              "controls": controls, "recipes": summaries, "decision": verdict, "variance": variance}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "table.md", lambda fh: fh.write(text), mode="w")
     atomic_write_json(out / "results.json", record)

@@ -201,3 +201,42 @@ def test_a_recipe_with_no_agent_evaluated_is_undecided(tmp_path):
     d = json.loads((out / "results.json").read_text())["decision"]
     assert rc == 0 and d["recipes"]["alpha-0.2"]["state"] == "undecided" and d["outcome"] == "undecided"
     assert d["recipes"]["alpha-0.2"]["why"].startswith("0 of 3 behaviour agents evaluated")
+
+
+def write_control(tmp_path: Path, label: str, average: float) -> Path:
+    """A task's control evaluation of its GPDP run (the record `gpdp evaluate --out` writes), 30 episodes."""
+    folder = tmp_path / label
+    f = folder / "control" / "gpdp-shifted.json"
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_text(json.dumps({"kind": "gpdp-evaluation", "policy": f"gpdp:{folder / 'runs' / 'gpdp-seed0'}",
+                             "conditions": {"shifted": condition(average, recovered=1, shifted=True)}}))
+    return f
+
+
+def test_control_evaluations_settle_the_interval_half_of_the_rule_before_the_rows(tmp_path):
+    # alpha-0.2's seed 0 and the reference's seed 0 wait for their D-QL runs; their controls give GPDP 1050 and
+    # 1000. alpha-0.2 then has 1050, 1150, 1900 (mean 1367, the bootstrap's lower end its lowest agent, 1050)
+    # against ours' 1000, 1100, 1200 (mean 1100): the interval does not exclude 1100, so alpha-0.2 is out
+    sweep = campaign(tmp_path, skip=("alpha-0.2-sac0", "ours-sac0"))
+    write_control(tmp_path, "alpha-0.2-sac0", 1050.0)
+    write_control(tmp_path, "ours-sac0", 1000.0)
+    rc, out = run(tmp_path, sweep)
+    rec = json.loads((out / "results.json").read_text())
+    a = rec["decision"]["recipes"]["alpha-0.2"]
+    assert rc == 0 and a["state"] == "does not qualify" and a["early"] and not a["above_reference_ok"]
+    assert a["gpdp_shifted"] == pytest.approx(np.mean([1050, 1150, 1900]))
+    assert a["reference_mean"] == pytest.approx(1100)
+    assert a["ci95"] == pytest.approx(recipes_table.bootstrap_ci([1050.0, 1150.0, 1900.0]))
+    assert a["controls"] == ["alpha-0.2-sac0", "ours-sac0"]
+    assert set(rec["controls"]) == {"alpha-0.2-sac0", "ours-sac0"} and rec["controls"]["ours-sac0"]["recovered"] == 1
+    assert rec["missing"] == ["ours-sac0", "alpha-0.2-sac0"]  # the rows themselves are still missing
+    assert "standing in for their rows" in (out / "table.md").read_text()
+    # a control that would put the interval above the reference decides nothing before the rows: claim (1) on
+    # the missing row is not known without its D-QL run
+    write_control(tmp_path, "alpha-0.2-sac0", 5000.0)
+    rc, out = run(tmp_path, sweep)
+    assert json.loads((out / "results.json").read_text())["decision"]["recipes"]["alpha-0.2"]["state"] == "undecided"
+    # a control of another run is an error, not a stand-in
+    f = write_control(tmp_path, "alpha-0.2-sac0", 1050.0)
+    f.write_text(f.read_text().replace("alpha-0.2-sac0/runs", "alpha-0.2-sac1/runs"))
+    assert run(tmp_path, sweep)[0] == 2
