@@ -126,9 +126,11 @@ def test_no_finished_run_keeps_its_resumable_state_in_the_repository():
         run = path.parent
         if (run / "agent.json").exists():  # an offline run with its final agent
             finished_state.append(name)
-        elif (run / "loop.json").exists() and (run / "config.json").exists():  # a SAC behaviour agent
+        elif (run / "loop.json").exists() and (run / "config.json").exists():  # a SAC agent or an offline run
             step = json.loads((run / "loop.json").read_text())["step"]
-            if step >= json.loads((run / "config.json").read_text())["total_steps"]:
+            config = json.loads((run / "config.json").read_text())
+            total = config.get("total_steps", config.get("steps"))  # SAC's env steps, an offline run's updates
+            if total is None or step >= total:
                 finished_state.append(name)
     assert not finished_state, finished_state
     assert not [n for n in tracked if n.endswith("replay.npz")]
