@@ -186,7 +186,9 @@ def test_committed_recipe_sweep_prints_each_behaviour_agents_command(capsys, mon
         assert f"gpdp collect sac --env Walker2d-v5 --steps 1000000 {settings} --eval-every 20000" in text, label
     assert "ours-sac0 behaviour" not in text and "--policy Walker2d-v5 --env Walker2d-v5" in text
     assert "--policy src/gpdp/assets/Walker2d-v5/sac-authors" in text
-    assert text.count(" gpdp-seed0 [") == 9 and text.count(" dql-seed0 [") == 3
+    # D-QL on every recipe's seed 0 and on alpha-0.2's seeds 1 and 2, where GPDP beats both SAC agents
+    assert text.count(" gpdp-seed0 [") == 9 and text.count(" dql-seed0 [") == 5
+    assert "alpha-0.2-sac1 dql-seed0 [" in text and "ours-sac1 dql-seed0 [" not in text
 
 
 def test_expansion_gives_stable_names_and_dependencies(tmp_path):
