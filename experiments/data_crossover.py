@@ -36,6 +36,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from _steps import Steps, Stopped
 
 from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.collect import EXPERT, MEDIUM
@@ -103,29 +104,6 @@ def make_mix(path: Path, expert_path: Path, medium_path: Path) -> dict:
             "best_episode_return": float(ds.episode_returns().max())}
     atomic_write_json(info_path, info)
     return info
-
-
-class Stopped(Exception):
-    """A signal arrived between two commands: what is done is kept."""
-
-
-class Steps:
-    """Runs `gpdp` commands one after another in this process (`gpdp.cli.run_command`, as `gpdp sweep` does).
-    SIGINT / SIGTERM during a training run stops it at its next checkpoint (gpdp.Interrupted); between commands
-    it starts no further one."""
-
-    def __init__(self, stop: GracefulStop):
-        self.stop = stop
-
-    def __call__(self, args: list[str]) -> None:
-        if self.stop.requested:
-            raise Stopped(self.stop.first_signal)
-        from gpdp.cli import run_command
-
-        print("+ gpdp " + " ".join(args), flush=True)
-        rc = run_command(args)
-        if rc:
-            raise GPDPError(f"`gpdp {args[0]} {args[1]}` exited with status {rc}")
 
 
 def trained(run: Path, dataset_hash: str, steps: int = 100_000) -> bool:

@@ -1,0 +1,31 @@
+"""Runs `gpdp` commands one after another in this process, for the scripts in experiments/: a helper module, not
+a script (the leading underscore keeps it out of the scripts that the docs tests call with --help).
+
+`Steps(stop)` runs each command through `gpdp.cli.run_command`, as `gpdp sweep` runs its own steps, under one
+`gpdp.interrupt.GracefulStop`: SIGINT / SIGTERM during a training run stops it at its next checkpoint
+(gpdp.Interrupted); between two commands it starts no further one (`Stopped`).
+"""
+
+from __future__ import annotations
+
+from gpdp.errors import GPDPError
+from gpdp.interrupt import GracefulStop
+
+
+class Stopped(Exception):
+    """A signal arrived between two commands: what is done is kept. args[0] is the signal's number."""
+
+
+class Steps:
+    def __init__(self, stop: GracefulStop):
+        self.stop = stop
+
+    def __call__(self, args: list[str]) -> None:
+        if self.stop.requested:
+            raise Stopped(self.stop.first_signal)
+        from gpdp.cli import run_command
+
+        print("+ gpdp " + " ".join(args), flush=True)
+        rc = run_command(args)
+        if rc:
+            raise GPDPError(f"`gpdp {args[0]} {args[1]}` exited with status {rc}")
