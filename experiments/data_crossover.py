@@ -36,13 +36,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from _steps import Steps, Stopped
+from _steps import Steps, Stopped, failed
 
 from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.collect import EXPERT, MEDIUM
 from gpdp.data import OfflineDataset
 from gpdp.errors import GPDPError
-from gpdp.interrupt import GracefulStop, Interrupted, signal_name
+from gpdp.interrupt import GracefulStop, Interrupted
 
 RECIPES = Path("results/walker2d-v5-recipes")
 RUN = Path("runs") / "gpdp-seed0"
@@ -175,16 +175,8 @@ def main(argv: list[str] | None = None) -> int:
                 for kind in ("gpdp", "diffusion"):
                     rec = evaluate(run_cmd, f"{kind}:{r['run']}", ev / f"{r['dataset']}-{kind}.json", args.episodes)
                     r[kind] = summary(rec)
-    except Interrupted as exc:
-        print(f"data_crossover: interrupted: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except Stopped as exc:
-        print(f"data_crossover: interrupted by {signal_name(exc.args[0])} between two steps; what is done is kept: "
-              "run the same command again to go on", file=sys.stderr)
-        return 128 + exc.args[0]
-    except GPDPError as exc:
-        print(f"data_crossover: error: {exc}", file=sys.stderr)
-        return 2
+    except (Interrupted, Stopped, GPDPError) as exc:
+        return failed("data_crossover", exc)
     text = markdown(rows, args)
     record = {"kind": "gpdp-data-crossover", "git_commit": git_commit(), "a": str(args.a), "b": str(args.b),
               "episodes": args.episodes, "train": TRAIN, "rows": rows}

@@ -34,15 +34,15 @@ import json
 import math
 import shutil
 import sys
-import tomllib
 from pathlib import Path
 
 import numpy as np
-from _steps import Steps, Stopped
+from _steps import Steps, Stopped, failed
+from recipes_table import campaign_tasks
 
 from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.errors import GPDPError
-from gpdp.interrupt import GracefulStop, Interrupted, signal_name
+from gpdp.interrupt import GracefulStop, Interrupted
 from gpdp.report import bootstrap_ci, paired_difference, recovery_split
 
 SWEEP = Path("results/walker2d-v5-recipes/sweep.toml")
@@ -51,20 +51,6 @@ VARIANT = "gp-targets-dataset"
 RUN_FILES = ("agent.json", "agent.msgpack", "config.json", "history.json", "guidance.npz")
 BASELINES = ("SAC-S", "SAC-D", "D-QL")
 HORIZON = 1000  # Walker2d-v5's time limit: a normal episode shorter than this fell
-
-
-def sweep_tasks(sweep: Path) -> list[tuple[str, Path]]:
-    try:
-        spec = tomllib.loads(sweep.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise GPDPError(f"cannot read the sweep file {sweep}: {exc}") from exc
-    out = []
-    for label in spec.get("tasks", []):
-        folder = spec.get("task", {}).get(label, {}).get("out")
-        if folder is None:
-            raise GPDPError(f"{sweep}: task {label!r} has no `out` folder in [task.{label}]")
-        out.append((label, Path(folder)))
-    return out
 
 
 def _conditions(rec: dict, source: Path) -> dict:
@@ -240,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         p.error("--episodes must be positive")
     try:
-        tasks = sweep_tasks(args.sweep)
+        tasks = [(t["label"], t["folder"]) for t in campaign_tasks(args.sweep)]
         if args.tasks:
             unknown = sorted(set(args.tasks) - {t for t, _ in tasks})
             if unknown:
@@ -259,16 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         for label, folder in tasks:
             r = row(label, folder, folder / VARIANT / "evaluation.json")
             (rows.append(r) if r else missing.append(label))
-    except Interrupted as exc:
-        print(f"gp_targets: interrupted: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except Stopped as exc:
-        print(f"gp_targets: interrupted by {signal_name(exc.args[0])} between two steps; what is done is kept: run "
-              "the same command again to go on", file=sys.stderr)
-        return 128 + exc.args[0]
-    except GPDPError as exc:
-        print(f"gp_targets: error: {exc}", file=sys.stderr)
-        return 2
+    except (Interrupted, Stopped, GPDPError) as exc:
+        return failed("gp_targets", exc)
     if not rows:
         print("gp_targets: no task has both evaluations yet", file=sys.stderr)
         return 1
