@@ -87,11 +87,10 @@ def altered_record(folder: Path) -> tuple[dict, dict, str] | None:
     return conds, base, " and ".join(str(f) for f in files)
 
 
-def refit_and_evaluate(run_cmd, folder: Path, episodes: int) -> Path:
-    out = folder / VARIANT
-    copy, evaluation = out / "run", out / "evaluation.json"
-    if evaluation.exists():
-        return evaluation
+def refit(run_cmd, folder: Path) -> Path:
+    """The run's networks with their guidance refitted on the dataset's actions, in `TASK/gp-targets-dataset/run`
+    (made unless its refit.json exists; the refit draws nothing, so a second one gives the same GP)."""
+    copy = folder / VARIANT / "run"
     source = folder / RUN
     done = copy / "refit.json"
     if not done.exists():
@@ -101,6 +100,14 @@ def refit_and_evaluate(run_cmd, folder: Path, episodes: int) -> Path:
         run_cmd(["train", "gpdp", "--dataset", str(folder / "dataset.npz"), "--out", str(copy), "--refit-guidance",
                  "--gp-targets", "dataset", "--quiet"])
         atomic_write_json(done, {"from": str(source), "gp_targets": "dataset", "git_commit": git_commit()})
+    return copy
+
+
+def refit_and_evaluate(run_cmd, folder: Path, episodes: int) -> Path:
+    evaluation = folder / VARIANT / "evaluation.json"
+    if evaluation.exists():
+        return evaluation
+    copy = refit(run_cmd, folder)
     run_cmd(["evaluate", "--policy", f"gpdp:{copy}", "--condition", "both", "--episodes", str(episodes),
              "--out", str(evaluation), "--quiet"])
     return evaluation
