@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import sys
 from pathlib import Path
@@ -125,6 +126,18 @@ def build_and_evaluate(run_cmd, folder: Path, name: str, episodes: int) -> Path:
     return evaluation
 
 
+def fisher_exact(a: int, b: int, n: int) -> float:
+    """Two-sided Fisher exact p-value for a of n against b of n events (the tables as or less likely than this one,
+    with both margins fixed)."""
+    total = a + b
+
+    def prob(k: int) -> float:
+        return math.comb(n, k) * math.comb(n, total - k) / math.comb(2 * n, total)
+    observed = prob(a)
+    return min(1.0, sum(prob(k) for k in range(max(0, total - n), min(n, total) + 1)
+                        if prob(k) <= observed * (1 + 1e-9)))
+
+
 def hyper_of(path: Path) -> dict[str, float]:
     with np.load(path, allow_pickle=False) as z:
         return {k: float(np.mean(z[k])) for k in HYPER}
@@ -160,6 +173,7 @@ def summarise(label: str, folder: Path) -> dict:
         rows.append({"cell": name, "targets": t, "hyperparameters": h, "dataset_actions_at_steps": span,
                      "hyperparameter_values": hyper_of(hfile), "source": evaluated[name][1],
                      **{k: side[k] for k in ("normal", "shifted", "shifted_ci95", "normal_falls", "walks_again")},
+                     "falls_p": fisher_exact(side["normal_falls"], ref["normal_falls"], ref["episodes"]),
                      "normal_difference": _paired(ref["returns"]["normal"], side["returns"]["normal"]),
                      "shifted_difference": _paired(ref["returns"]["shifted"], side["returns"]["shifted"])})
     new = json.loads(sources[next(iter(CROSSED))].read_text())
@@ -190,14 +204,15 @@ def markdown(s: dict, command: str) -> str:
              f"{s['episodes']} protocol episodes per condition, the table's episode seeds; "
              f"{m.get('cpu_model', '?')} ({m.get('instruction_set', '?')}), MuJoCo {s['versions'].get('mujoco')}. "
              "'Falls': normal episodes shorter than 1000 steps; 'walks again': at least half the pre-failure reward "
-             "rate after the failure; differences: against the first row, paired by episode seed [95 % t interval "
-             "over episodes].", "",
-             "| targets | hyper-parameters (noise, lengthscale) | normal | falls | shifted [95 % CI] | walks again "
-             "| normal difference | shifted difference |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+             "rate after the failure; p: the falls against the first row's, Fisher's exact test (two-sided); "
+             "differences: against the first row, paired by episode seed [95 % t interval over episodes].", "",
+             "| targets | hyper-parameters (noise, lengthscale) | normal | falls | p | shifted [95 % CI] | walks again "
+             "| normal difference | shifted difference |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in s["rows"]:
         hv, nd, sd = r["hyperparameter_values"], r["normal_difference"], r["shifted_difference"]
         lines.append(f"| {_targets(r)} | {r['hyperparameters']} ({hv['noise_variance']:.3f}, "
-                     f"{hv['lengthscale']:.2f}) | {r['normal']:.1f} | {r['normal_falls']} | {r['shifted']:.1f} "
+                     f"{hv['lengthscale']:.2f}) | {r['normal']:.1f} | {r['normal_falls']} | {r['falls_p']:.2f} | "
+                     f"{r['shifted']:.1f} "
                      f"[{r['shifted_ci95'][0]:.0f}, {r['shifted_ci95'][1]:.0f}] | {r['walks_again']} | "
                      f"{nd['mean']:+.0f} [{nd['ci95'][0]:+.0f}, {nd['ci95'][1]:+.0f}] | "
                      f"{sd['mean']:+.0f} [{sd['ci95'][0]:+.0f}, {sd['ci95'][1]:+.0f}] |")

@@ -86,9 +86,18 @@ def test_the_table_pairs_every_cell_with_the_run_as_trained(tmp_path, monkeypatc
     assert m1["shifted_difference"]["mean"] == pytest.approx(50.0)
     table = gp_swap.markdown(s, "python experiments/gp_swap.py")
     assert f"| altered, dataset at steps 0-{gp_swap.SPLIT - 1} | altered (0.100, 7.00) |" in table
-    assert "| dataset | dataset (0.200, 8.00) | 400.0 | 0 | 250.0 " in table
-    assert "| altered, M = 1 | own fit (0.050, 6.00) | 300.0 | 1 | 250.0 " in table
+    assert "| dataset | dataset (0.200, 8.00) | 400.0 | 0 | 0.40 | 250.0 " in table  # 0 of 3 against 2: 6 / 15
+    assert "| altered, M = 1 | own fit (0.050, 6.00) | 300.0 | 1 | 1.00 | 250.0 " in table
     assert "SAC-S 180.0, SAC-D 240.0, D-QL 210.0" in table
+
+
+def test_fishers_exact_test_by_hand():
+    # 2 of 2 against 0 of 2: the tables with 0, 1, 2 events in the first row have probabilities 1/6, 4/6, 1/6
+    assert gp_swap.fisher_exact(2, 0, 2) == pytest.approx(1 / 3)
+    assert gp_swap.fisher_exact(1, 1, 2) == pytest.approx(1.0)
+    assert gp_swap.fisher_exact(0, 0, 30) == 1.0
+    # 3 of 3 against 0 of 3: 2 * 1 / C(6, 3)
+    assert gp_swap.fisher_exact(3, 0, 3) == pytest.approx(2 / 20)
 
 
 def test_a_missing_evaluation_is_a_clear_error(tmp_path):
