@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -81,10 +80,11 @@ def main() -> int:
     import jax
 
     from gpdp import kernels
+    from gpdp.checkpoint import git_commit, machine
 
     report = {"command": "python benchmarks/precision_update.py " + " ".join(sys.argv[1:]),
-              "machine": {"cpus": os.cpu_count(), "processor": platform.processor(), "jax": jax.__version__,
-                          "bf16_matmul": kernels.acceleration()},
+              "git_commit": git_commit(),
+              "machine": {**machine(), "jax": jax.__version__, "bf16_matmul": kernels.acceleration()},
               "updates_per_s": run_routes(args.rounds, args.repeats)}
     report["medians"] = {k: {r: statistics.median(v) for r, v in d.items() if all(isinstance(x, float) for x in v)}
                          for k, d in report["updates_per_s"].items()}
