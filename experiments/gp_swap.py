@@ -92,15 +92,7 @@ def build(run_cmd, folder: Path, name: str) -> Path:
     """The cell's policy folder `TASK/gp-swap/NAME/run` (not committed), made unless it is complete."""
     copy = folder / "gp-swap" / name / "run"
     if name in REFIT:
-        if not (copy / "refit.json").exists():
-            copy.mkdir(parents=True, exist_ok=True)
-            for f in RUN_FILES:
-                shutil.copy2(folder / RUN / f, copy / f)
-            run_cmd(["train", "gpdp", "--dataset", str(folder / "dataset.npz"), "--out", str(copy),
-                     "--refit-guidance", *REFIT[name][1], "--quiet"])
-            atomic_write_json(copy / "refit.json", {"from": str(folder / RUN), "options": REFIT[name][1],
-                                                    "git_commit": git_commit()})
-        return copy
+        return refit(run_cmd, folder, copy, tuple(REFIT[name][1]))
     if (copy / "swap.json").exists():
         return copy
     copy.mkdir(parents=True, exist_ok=True)

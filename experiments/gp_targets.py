@@ -87,10 +87,12 @@ def altered_record(folder: Path) -> tuple[dict, dict, str] | None:
     return conds, base, " and ".join(str(f) for f in files)
 
 
-def refit(run_cmd, folder: Path) -> Path:
-    """The run's networks with their guidance refitted on the dataset's actions, in `TASK/gp-targets-dataset/run`
-    (made unless its refit.json exists; the refit draws nothing, so a second one gives the same GP)."""
-    copy = folder / VARIANT / "run"
+def refit(run_cmd, folder: Path, copy: Path | None = None, options: tuple[str, ...] = ("--gp-targets", "dataset")
+          ) -> Path:
+    """The run's networks with their guidance refitted with `options`, in `copy` (default
+    `TASK/gp-targets-dataset/run`, the dataset's actions as targets); made unless its refit.json exists. The
+    refit draws eq. 11's candidates with the run's own seed, so a second one gives the same GP."""
+    copy = copy or folder / VARIANT / "run"
     source = folder / RUN
     done = copy / "refit.json"
     if not done.exists():
@@ -98,8 +100,8 @@ def refit(run_cmd, folder: Path) -> Path:
         for f in RUN_FILES:
             shutil.copy2(source / f, copy / f)
         run_cmd(["train", "gpdp", "--dataset", str(folder / "dataset.npz"), "--out", str(copy), "--refit-guidance",
-                 "--gp-targets", "dataset", "--quiet"])
-        atomic_write_json(done, {"from": str(source), "gp_targets": "dataset", "git_commit": git_commit()})
+                 *options, "--quiet"])
+        atomic_write_json(done, {"from": str(source), "options": list(options), "git_commit": git_commit()})
     return copy
 
 
