@@ -25,7 +25,6 @@ protocol (results/walker2d-v5-hours, our SAC and dataset), with each column's ve
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from pathlib import Path
 
@@ -110,16 +109,17 @@ def seeds_of(result: dict, algo: str) -> str:
 
 def write_claims_table() -> Path:
     from gpdp.checkpoint import atomic_write_bytes, provenance
+    from gpdp.records import read_record
     from gpdp.report import PAPER_TABLE1, claims
 
     columns = [("paper (Table 1)", None)]
     for name, (*_, heading) in COLUMNS.items():
         f = ROOT / name / "results.json"
         if f.exists():
-            columns.append((heading, json.loads(f.read_text())))
+            columns.append((heading, read_record(f)))
     ours = OURS / "results.json"
     columns.append(("our protocol: our SAC and dataset, recommended, 300k/150k updates",
-                    json.loads(ours.read_text())))
+                    read_record(ours)))
     md = ["# Claim (1) with the authors' pipeline: every column", "",
           "`python experiments/authors_claims.py` (the columns' own tables: `*/table.md`, every episode in "
           "`*/results.json`). Cells: average return over training seeds [95 % Student t interval over the "

@@ -43,6 +43,7 @@ from gpdp.collect import EXPERT, MEDIUM
 from gpdp.data import OfflineDataset
 from gpdp.errors import GPDPError
 from gpdp.interrupt import GracefulStop, Interrupted
+from gpdp.records import read_record
 
 RECIPES = Path("results/walker2d-v5-recipes")
 RUN = Path("runs") / "gpdp-seed0"
@@ -122,7 +123,7 @@ def evaluate(run_cmd, policy: str, out: Path, episodes: int) -> dict:
     if not out.exists():
         run_cmd(["evaluate", "--policy", policy, "--condition", "both", "--episodes", str(episodes),
                  "--out", str(out), "--quiet"])
-    return json.loads(out.read_text())
+    return read_record(out)
 
 
 def summary(rec: dict) -> dict:

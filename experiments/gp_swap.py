@@ -33,7 +33,6 @@ dataset-target row), and the task's dataset (`gpdp sweep ... --step "TASK datase
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import shutil
 import sys
@@ -47,6 +46,7 @@ from recipes_table import campaign_tasks
 from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.errors import GPDPError
 from gpdp.interrupt import GracefulStop, Interrupted
+from gpdp.records import read_record
 
 HYPER = ("noise_variance", "signal_variance", "lengthscale")
 SPLIT = 200  # the best episode's step where the spliced cells switch targets
@@ -153,7 +153,7 @@ def summarise(label: str, folder: Path) -> dict:
     for key, f in sources.items():
         if not f.exists():
             raise GPDPError(f"{label}: {f} does not exist (run experiments/gp_targets.py first for the dataset cell)")
-        evaluated[key] = (_conditions(json.loads(f.read_text()), f), str(f))
+        evaluated[key] = (_conditions(read_record(f), f), str(f))
     sides = {k: _side(c) for k, (c, _) in evaluated.items()}
     ref = sides["as-trained"]
     for k, s in sides.items():
@@ -168,7 +168,7 @@ def summarise(label: str, folder: Path) -> dict:
                      "falls_p": fisher_exact(side["normal_falls"], ref["normal_falls"], ref["episodes"]),
                      "normal_difference": _paired(ref["returns"]["normal"], side["returns"]["normal"]),
                      "shifted_difference": _paired(ref["returns"]["shifted"], side["returns"]["shifted"])})
-    new = json.loads(sources[next(iter(CROSSED))].read_text())
+    new = read_record(sources[next(iter(CROSSED))], traces=False)
     return {"kind": "gpdp-gp-swap", "task": label, "git_commit": git_commit(), "episodes": ref["episodes"],
             "baselines_shifted": base, "rows": rows, "machine": new.get("machine"),
             "versions": {k: new.get("versions", {}).get(k) for k in ("jax", "mujoco", "gymnasium")}}

@@ -30,7 +30,6 @@ an evaluation whose output exists is read, not redone; SIGTERM / Ctrl-C starts n
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import shutil
 import sys
@@ -43,6 +42,7 @@ from recipes_table import campaign_tasks
 from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.errors import GPDPError
 from gpdp.interrupt import GracefulStop, Interrupted
+from gpdp.records import read_record
 from gpdp.report import bootstrap_ci, paired_difference, recovery_split
 
 SWEEP = Path("results/walker2d-v5-recipes/sweep.toml")
@@ -65,7 +65,7 @@ def altered_record(folder: Path) -> tuple[dict, dict, str] | None:
     and where they come from; None when neither the table nor both control evaluations exist."""
     table = folder / "results.json"
     if table.exists():
-        res = json.loads(table.read_text())
+        res = read_record(table)
         recs = res.get("records", {})
         if "GPDP" in recs:
             base = {b: recs[b][0]["conditions"]["shifted"]["average"] for b in BASELINES if b in recs}
@@ -75,7 +75,7 @@ def altered_record(folder: Path) -> tuple[dict, dict, str] | None:
         return None
     conds = {}
     for c, f in zip(("normal", "shifted"), files, strict=True):
-        rec = json.loads(f.read_text())
+        rec = read_record(f)
         if not str(rec.get("policy", "")).endswith(f"{folder.name}/{RUN}"):
             raise GPDPError(f"{f} evaluates {rec.get('policy')!r}, not gpdp:{folder / RUN}")
         conds[c] = rec["conditions"][c]
@@ -83,7 +83,7 @@ def altered_record(folder: Path) -> tuple[dict, dict, str] | None:
     for b, name in (("SAC-S", "sac-s"), ("SAC-D", "sac-d")):
         f = folder / "control" / f"{name}.json"
         if f.exists():
-            base[b] = json.loads(f.read_text())["conditions"]["shifted"]["average"]
+            base[b] = read_record(f, traces=False)["conditions"]["shifted"]["average"]
     return conds, base, " and ".join(str(f) for f in files)
 
 
@@ -145,7 +145,7 @@ def row(label: str, folder: Path, evaluation: Path) -> dict | None:
     if alt is None or not evaluation.exists():
         return None
     conds, base, source = alt
-    new = json.loads(evaluation.read_text())
+    new = read_record(evaluation)
     a, d = _side(conds), _side(_conditions(new, evaluation))
     if a["seeds"] != d["seeds"]:
         raise GPDPError(f"{label}: {evaluation} evaluated other episode seeds than {source}")

@@ -17,18 +17,19 @@ also writes each folder's table.md, results.json and figures again from its reco
 
 from __future__ import annotations
 
-import json
+import re
 import sys
 from pathlib import Path
 
 from gpdp.checkpoint import atomic_write_bytes, git_commit
+from gpdp.records import read_record
 from gpdp.report import aggregate, bootstrap_ci, poi_markdown
 
 CONDITIONS = ("normal", "shifted")
 
 
 def intervals_markdown(folder: Path) -> str:
-    res = json.loads((folder / "results.json").read_text())
+    res = read_record(folder / "results.json")
     records = res["records"]
     machine = res.get("machine", {})
     lines = [f"# Intervals of {folder.as_posix()}/table.md, recomputed", "",
@@ -62,7 +63,7 @@ def rewrite_table(folder: Path) -> None:
 
     from gpdp.reproduce import Preset, write_report
 
-    res = json.loads((folder / "results.json").read_text())
+    res = read_record(folder / "results.json")
     if res.get("kind") != "gpdp-reproduce":
         raise SystemExit(f"intervals: error: {folder}/results.json is not a gpdp reproduce report")
     known = {f.name for f in fields(Preset)}
@@ -74,6 +75,16 @@ def rewrite_table(folder: Path) -> None:
                  curves=res.get("curves") or None, notes=notes, scale=scale,
                  gif=any("gpdp-shifted.gif" in ln for ln in old), episode_seeds=res.get("episode_seeds", "protocol"),
                  evaluated=res)
+
+
+def _same_but_commit(path: Path, md: str) -> bool:
+    """Whether `path` already says `md`, but for the commit it was recomputed at: then it is left as it is."""
+    try:
+        old = path.read_text()
+    except OSError:
+        return False
+    recomputed = re.compile(r"at commit [0-9a-f?]+\.")
+    return recomputed.sub("", old) == recomputed.sub("", md)
 
 
 def main(folders: list[str]) -> int:
@@ -89,7 +100,8 @@ def main(folders: list[str]) -> int:
         return 2
     for f in folders:
         md = intervals_markdown(Path(f))
-        atomic_write_bytes(Path(f) / "intervals.md", md.encode())
+        if not _same_but_commit(Path(f) / "intervals.md", md):
+            atomic_write_bytes(Path(f) / "intervals.md", md.encode())
         print(md)
         if rewrite:
             rewrite_table(Path(f))

@@ -39,6 +39,7 @@ from _cli_args import named_path
 
 from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.errors import GPDPError
+from gpdp.records import read_record
 from gpdp.report import bootstrap_ci, probability_of_improvement, recovery_split
 
 REFERENCE_RECIPE = "ours"
@@ -84,7 +85,7 @@ def control_gpdp(folder: Path) -> dict | None:
     if not f.exists():
         return None
     try:
-        rec = json.loads(f.read_text())
+        rec = read_record(f)
         cond, policy = rec["conditions"]["shifted"], rec["policy"]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise GPDPError(f"cannot read the control evaluation {f}: {exc}") from exc
@@ -286,7 +287,7 @@ def variance_split(rows: list[dict], references: dict[str, Path]) -> dict:
         if not path.exists():
             continue
         try:
-            res = json.loads(path.read_text())
+            res = read_record(path)
             recs = res["records"]["GPDP"]
         except (OSError, ValueError, KeyError) as exc:
             raise GPDPError(f"cannot read GPDP's records from {path}: {exc}") from exc
@@ -453,7 +454,7 @@ def main(argv: list[str] | None = None) -> int:
             if not f.exists():
                 continue
             try:
-                res = json.loads(f.read_text())
+                res = read_record(f)
             except (OSError, ValueError) as exc:
                 raise GPDPError(f"cannot read {f}: {exc}") from exc
             rows.append(task_summary(t, res, f))

@@ -24,6 +24,8 @@ from _cli_args import named_path
 
 from gpdp.checkpoint import atomic_write, atomic_write_json, git_commit
 from gpdp.envs import ActuatorFailureConfig
+from gpdp.errors import GPDPError
+from gpdp.records import read_record
 from gpdp.report import aggregate, poi_cell, poi_notes, recovery_split
 
 TASKS = {
@@ -168,8 +170,8 @@ def main(argv: list[str] | None = None) -> int:
             summaries[t] = None
             continue
         try:
-            res = json.loads(f.read_text())
-        except (OSError, ValueError) as exc:
+            res = read_record(f)
+        except (OSError, ValueError, GPDPError) as exc:
             print(f"tasks_table: error: cannot read {f}: {exc}", file=sys.stderr)
             return 1
         if res.get("kind") != "gpdp-reproduce" or res.get("env_id") != t:

@@ -187,7 +187,7 @@ def test_bad_input_is_an_error_that_writes_nothing(tmp_path, capsys):
     assert rc == 2 and "SAC-S has 2 training runs" in capsys.readouterr().err
     assert not out.exists()
     bad.write_text("{not json")
-    assert run(tmp_path, sweep)[0] == 2 and "cannot read" in capsys.readouterr().err
+    assert run(tmp_path, sweep)[0] == 2 and "is not valid JSON" in capsys.readouterr().err
     sweep.write_text('tasks = ["walker"]\n[task.walker]\nout = "x"\n')
     assert run(tmp_path, sweep)[0] == 2 and "is not RECIPE-sacSEED" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:  # argparse's usage error: exit status 2, the form in the message

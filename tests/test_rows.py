@@ -7,6 +7,7 @@ import pytest
 
 from gpdp.cli import main
 from gpdp.policies import load_policy
+from gpdp.records import read_record
 from gpdp.rows import POLICY_ROWS, in_rows
 
 ENV = "Walker2d-v5"
@@ -116,7 +117,7 @@ def test_the_video_is_the_recorded_episode_0(tmp_path):
     rec_file = tmp_path / "e.json"
     assert main(["evaluate", "--policy", f"sac-s:{ENV}", "--condition", "shifted", "--episodes", "3", "--seed", "2",
                  "--out", str(rec_file), "--quiet"]) == 0
-    rewards = json.loads(rec_file.read_text())["conditions"]["shifted"]["episodes"][0]["rewards"]
+    rewards = read_record(rec_file)["conditions"]["shifted"]["episodes"][0]["rewards"]
     res = subprocess.run([sys.executable, "-m", "gpdp.cli", "render", "--policy", f"sac-s:{ENV}", "--seed", "2",
                           "--condition", "shifted", "--max-steps", "400", "--every", "50", "--width", "64",
                           "--height", "48", "--quiet", "--out", str(tmp_path / "v.gif")],
@@ -125,4 +126,7 @@ def test_the_video_is_the_recorded_episode_0(tmp_path):
     video = json.loads(res.stdout.strip().splitlines()[-1])
     steps = min(400, len(rewards))
     assert video["steps"] == steps
-    assert video["return"] == pytest.approx(float(np.sum(rewards[:steps])), abs=1e-6)
+    # The record keeps its per-step rewards in float32 (gpdp.records); each differs from the float64 reward the
+    # render sums by at most half a float32 ulp, so the two sums agree within that bound over the rendered steps.
+    bound = float(np.sum(np.abs(rewards[:steps]))) * 2.0 ** -24 + 1e-9
+    assert video["return"] == pytest.approx(float(np.sum(rewards[:steps], dtype=np.float64)), abs=bound)

@@ -446,9 +446,10 @@ def _warn_if_guidance_differs(policy, profile: str | None, spec: str) -> None:
 
 
 def cmd_evaluate(args) -> int:
-    from gpdp.checkpoint import atomic_write_json, check_output
+    from gpdp.checkpoint import check_output
     from gpdp.evaluation import evaluate, evaluation_record, format_table
     from gpdp.policies import load_policy
+    from gpdp.records import write_record
 
     if args.out is not None:
         check_output(args.out, args.force)
@@ -475,7 +476,7 @@ def cmd_evaluate(args) -> int:
                                    {"guidance": not args.no_guidance, "condition": args.condition,
                                     "profile": args.profile, **options, "sampler": settings,
                                     "guidance_fit": guidance}, episode_seeds=evaluation["episode_seeds"])
-        atomic_write_json(args.out, record)
+        write_record(args.out, record)  # its per-step rewards in a traces file beside it (gpdp.records)
         print(f"wrote {args.out}")
     return 0
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from gpdp.envs import ActuatorFailureConfig
 from gpdp.errors import GPDPError
+from gpdp.records import phase_sums
 
 PAPER_TABLE1 = {  # docs/protocol.md (Walker2d, 10 episodes)
     "SAC-S": {"normal": (4580.59, 5170.57), "shifted": (1899.57, 2518.87)},
@@ -358,14 +359,24 @@ def recovery_split(recs: list[dict], shift: ActuatorFailureConfig | None = None)
     episodes earn at least half their pre-failure reward rate afterwards (each over its own remaining steps)."""
     shift = shift or condition_shift([r["conditions"]["shifted"] for r in recs])
     a, b = shift.first_step, shift.first_step + shift.num_steps
-    eps = [e for r in recs for e in r["conditions"]["shifted"]["episodes"]]
-    pre = np.array([np.sum(e["rewards"][:a]) for e in eps])
-    during = np.array([np.sum(e["rewards"][a:b]) for e in eps])
-    post = np.array([np.sum(e["rewards"][b:]) for e in eps])
-    lengths = np.array([len(e["rewards"]) for e in eps])
-    again = (lengths > b) & (post / np.maximum(1, lengths - b) >= 0.5 * pre / a)
+    phases = [_phases(e, a, b) for r in recs for e in r["conditions"]["shifted"]["episodes"]]
+    pre, during, post = (np.array([p[k] for p in phases]) for k in ("before", "during", "after"))
+    again = np.array([p["walks_again"] for p in phases])
     return {"before": float(pre.mean()), "during": float(during.mean()), "after": float(post.mean()),
-            "after_best": float(post.max()), "recovered": int(again.sum()), "episodes": len(eps)}
+            "after_best": float(post.max()), "recovered": int(again.sum()), "episodes": len(phases)}
+
+
+def _phases(episode: dict, a: int, b: int) -> dict:
+    """An episode's phase sums at the window [a, b): those a compact record stored (summed in float64 from the
+    rewards as evaluated) where they are at this window, else summed from its rewards."""
+    stored = episode.get("phases")
+    if stored is not None and list(stored["window"]) == [a, b]:
+        return stored
+    if "rewards" not in episode:
+        raise GPDPError(f"this record keeps its episodes' phase sums at the failure window "
+                        f"{stored['window'] if stored else '(none)'} only; read it with its reward traces "
+                        f"(gpdp.records.read_record) to split it at [{a}, {b})")
+    return phase_sums(episode["rewards"], a, b)
 
 
 def recovery_markdown(records: dict[str, list[dict]], shift: ActuatorFailureConfig | None = None) -> str:
