@@ -121,9 +121,10 @@ def test_no_finished_run_keeps_its_resumable_state_in_the_repository():
     finished_state = []
     for name in tracked:
         path = ROOT / name
-        if path.name not in ("state.msgpack", "actions.npz", "replay.npz"):
+        in_log = path.parent.name == "actions" and path.suffix == ".npz"  # a SAC run's chunked action log
+        if path.name not in ("state.msgpack", "actions.npz", "replay.npz") and not in_log:
             continue
-        run = path.parent
+        run = path.parent.parent if in_log else path.parent
         if (run / "agent.json").exists():  # an offline run with its final agent
             finished_state.append(name)
         elif (run / "loop.json").exists() and (run / "config.json").exists():  # a SAC agent or an offline run

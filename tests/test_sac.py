@@ -191,45 +191,118 @@ def test_bad_sac_settings_are_one_error_line_and_write_nothing(tmp_path, capsys)
     assert not (tmp_path / "run2").exists()
 
 
-def test_resume_from_the_action_log_alone(tmp_path):
-    """Without replay.npz a resume replays actions.npz into the same buffer: the committable checkpoint."""
-    cfg = SACConfig(total_steps=900, warmup_steps=200, hidden=(32, 32), batch_size=32, eval_every=400,
-                    eval_episodes=1, checkpoint_every=300)
-    train_sac(cfg, tmp_path / "a", progress=False)
-    train_sac(cfg, tmp_path / "b", progress=False, stop_after=700)
-    meta = json.loads((tmp_path / "b" / "loop.json").read_text())
-    with np.load(tmp_path / "b" / "actions.npz") as z:
-        assert z["actions"].shape == (meta["step"], 6) and z["actions"].dtype == np.float32
+# small runs whose action log spans several chunks of 64 steps: an uninterrupted one and one stopped between
+# chunk boundaries (its checkpoint at the first episode end after 300 steps)
+CHUNKED = SACConfig(total_steps=520, warmup_steps=100, hidden=(16, 16), batch_size=16, buffer_size=1000,
+                    eval_every=520, eval_episodes=1, checkpoint_every=300)
+
+
+@pytest.fixture(scope="module")
+def chunked_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("chunked")
+    train_sac(CHUNKED, root / "a", progress=False, log_chunk_steps=64)
+    train_sac(CHUNKED, root / "b", progress=False, stop_after=400, log_chunk_steps=64)
+    return root / "a", root / "b"
+
+
+def _params_hash(run):
+    lines = [ln for ln in describe_checkpoint(run).splitlines() if ln.startswith("params-hash:")]
+    assert len(lines) == 1
+    return lines[0]
+
+
+def _chunks(run):
+    return {p.name: p.read_bytes() for p in sorted((run / "actions").glob("chunk-*.npz"))}
+
+
+def _copy(src, dst):
     import shutil
 
-    shutil.copytree(tmp_path / "b", tmp_path / "c")
-    (tmp_path / "b" / "replay.npz").unlink()
-    rest = train_sac(cfg, tmp_path / "b", progress=False, resume=True)
-    assert rest["done"] and rest["steps_this_call"] == 900 - meta["step"]
-    ha = [ln for ln in describe_checkpoint(tmp_path / "a").splitlines() if ln.startswith("params-hash:")]
-    hb = [ln for ln in describe_checkpoint(tmp_path / "b").splitlines() if ln.startswith("params-hash:")]
-    assert ha == hb and len(ha) == 1
-    # a replay.npz from another checkpoint is replaced by the replay of this checkpoint's action log
-    stale = tmp_path / "stale"
-    shutil.copytree(tmp_path / "c", stale)
-    shutil.copy(tmp_path / "a" / "replay.npz", stale / "replay.npz")
-    assert train_sac(cfg, stale, progress=False, resume=True)["done"]
-    hs = [ln for ln in describe_checkpoint(stale).splitlines() if ln.startswith("params-hash:")]
-    assert hs == ha
-    # a log that does not replay into the checkpointed buffer is refused, before anything is trained
-    c = tmp_path / "c"
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_resume_from_the_chunked_action_log_alone(chunked_runs, tmp_path):
+    """Without replay.npz a resume replays the chunks into the same buffer: the committable checkpoint. Across
+    chunk boundaries, the full chunks on disk stay as they are and the new ones are those of an uninterrupted run."""
+    a, b = chunked_runs
+    meta = json.loads((b / "loop.json").read_text())
+    step, entry = meta["step"], meta["action_log"]
+    assert 300 <= step < 400 and step % 64 and len(entry["chunks"]) == step // 64
+    assert entry["partial"] == {"file": "actions/partial.npz", "steps": step % 64,
+                                "sha256": entry["partial"]["sha256"]}
+    assert not (b / "actions.npz").exists()
+    c = _copy(b, tmp_path / "c")
     (c / "replay.npz").unlink()
-    with np.load(c / "actions.npz") as z:
+    kept = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in (c / "actions").glob("chunk-*.npz")}
+    rest = train_sac(CHUNKED, c, progress=False, resume=True)  # the default chunk size: the run keeps its 64
+    assert rest["done"] and rest["steps_this_call"] == 520 - step
+    assert _params_hash(c) == _params_hash(a)
+    assert {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in (c / "actions").glob("chunk-*.npz")
+            if p.name in kept} == kept  # never rewritten
+    assert _chunks(c) == _chunks(a) and len(_chunks(a)) == 520 // 64  # byte for byte
+    assert (c / "actions" / "partial.npz").read_bytes() == (a / "actions" / "partial.npz").read_bytes()
+    final = json.loads((c / "loop.json").read_text())["action_log"]
+    assert final == json.loads((a / "loop.json").read_text())["action_log"]
+    # a replay.npz from another checkpoint is replaced by the replay of this checkpoint's action log
+    stale = _copy(b, tmp_path / "stale")
+    (stale / "replay.npz").write_bytes((a / "replay.npz").read_bytes())
+    assert train_sac(CHUNKED, stale, progress=False, resume=True, log_chunk_steps=64)["done"]
+    assert _params_hash(stale) == _params_hash(a)
+
+
+def test_a_changed_or_missing_chunk_refuses_the_resume(chunked_runs, tmp_path):
+    from gpdp.agents.action_log import npz_bytes, sha256
+
+    _, b = chunked_runs
+    c = _copy(b, tmp_path / "c")
+    (c / "replay.npz").unlink()
+    before = (c / "state.msgpack").read_bytes()
+    chunk = c / "actions" / "chunk-000002.npz"
+    with np.load(chunk) as z:
         bad = z["actions"].copy()
     bad[-1] = -bad[-1]
-    np.savez_compressed(c / "actions.npz", actions=bad)
-    before = (c / "state.msgpack").read_bytes()
-    with pytest.raises(CheckpointError, match="differs from the one checkpointed"):
-        train_sac(cfg, c, progress=False, resume=True)
-    assert (c / "state.msgpack").read_bytes() == before
-    (c / "actions.npz").unlink()
-    with pytest.raises(CheckpointError, match="neither replay.npz nor actions.npz"):
-        train_sac(cfg, c, progress=False, resume=True)
+    good = chunk.read_bytes()
+    chunk.write_bytes(npz_bytes(bad))
+    with pytest.raises(CheckpointError, match=r"chunk-000002\.npz differs from the one checkpointed"):
+        train_sac(CHUNKED, c, progress=False, resume=True, log_chunk_steps=64)
+    # the same file with its digest in loop.json: it no longer replays into the checkpointed buffer
+    meta = json.loads((c / "loop.json").read_text())
+    meta["action_log"]["chunks"][2]["sha256"] = sha256(chunk.read_bytes())
+    (c / "loop.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="replay of the action log .* differs from the one checkpointed"):
+        train_sac(CHUNKED, c, progress=False, resume=True, log_chunk_steps=64)
+    chunk.write_bytes(good)
+    (c / "actions" / "chunk-000001.npz").unlink()
+    with pytest.raises(CheckpointError, match=r"action log file .*chunk-000001\.npz is missing"):
+        train_sac(CHUNKED, c, progress=False, resume=True, log_chunk_steps=64)
+    del meta["action_log"]
+    (c / "loop.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="neither replay.npz nor an action log"):
+        train_sac(CHUNKED, c, progress=False, resume=True, log_chunk_steps=64)
+    assert (c / "state.msgpack").read_bytes() == before  # refused before anything is trained
+
+
+def test_a_single_file_action_log_resumes_exactly_and_becomes_chunks(chunked_runs, tmp_path):
+    """A run folder of a gpdp before the chunks: the whole log in actions.npz, loop.json without action_log."""
+    from gpdp.agents.action_log import read_chunked
+
+    a, b = chunked_runs
+    old = _copy(b, tmp_path / "old")
+    meta = json.loads((old / "loop.json").read_text())
+    actions = read_chunked(old, meta.pop("action_log"), meta["step"], 6)
+    np.savez_compressed(old / "actions.npz", actions=actions)
+    (old / "loop.json").write_text(json.dumps(meta))
+    import shutil
+
+    shutil.rmtree(old / "actions")
+    (old / "replay.npz").unlink()  # the buffer is rebuilt from actions.npz
+    assert train_sac(CHUNKED, old, progress=False, resume=True, log_chunk_steps=64)["done"]
+    assert _params_hash(old) == _params_hash(a)
+    assert not (old / "actions.npz").exists()
+    assert _chunks(old) == _chunks(a)
+    assert json.loads((old / "loop.json").read_text())["action_log"] == json.loads(
+        (a / "loop.json").read_text())["action_log"]
 
 
 @pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])

@@ -35,6 +35,7 @@ import numpy as np
 import optax
 from flax import serialization, struct
 
+from gpdp.agents.action_log import CHUNK_STEPS, LEGACY, ActionLog
 from gpdp.checkpoint import (
     atomic_write,
     atomic_write_bytes,
@@ -470,22 +471,9 @@ def replay_action_log(config: SACConfig, actions: np.ndarray, buffer: ReplayBuff
     return episode
 
 
-def _read_action_log(path: Path, steps: int, action_dim: int) -> np.ndarray:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            actions = z["actions"]
-    except FileNotFoundError:
-        raise CheckpointError(f"action log not found: {path}") from None
-    except (ValueError, OSError, KeyError) as exc:
-        raise CheckpointError(f"cannot read action log {path}: {type(exc).__name__}") from None
-    if actions.shape != (steps, action_dim) or actions.dtype != np.float32:
-        raise CheckpointError(f"action log {path} holds {actions.shape} {actions.dtype}, but the checkpoint is at "
-                              f"step {steps} with {action_dim} action dimensions (float32)")
-    return actions
-
-
 def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: bool = False,
-              progress: bool | None = None, stop_after: int | None = None, profile: str | None = None) -> dict:
+              progress: bool | None = None, stop_after: int | None = None, profile: str | None = None,
+              log_chunk_steps: int = CHUNK_STEPS) -> dict:
     """Train SAC online; checkpoints into `out` and resumes exactly from the last checkpoint.
 
     `stop_after` stops the process after that many steps of this call (for tests of resume). SIGINT or SIGTERM
@@ -495,10 +483,13 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     states (the protocol's rule, seeds 10000 + step + ...) and one episode from the single start state that
     `reset_seeds="authors"` trains on (seed + 2203), the authors' test condition.
     `profile` (a name) is only recorded in history.json. Returns a summary dict. Writes: config.json,
-    progress.csv, state.msgpack + loop.json + actions.npz + replay.npz (the resumable checkpoint) and
-    policy.msgpack/policy.json (the actor alone, for evaluation). replay.npz (about 40 floats per step) is the
-    fast path of a resume; without it the buffer is rebuilt from actions.npz (`replay_action_log`), so
-    state.msgpack + loop.json + actions.npz alone (a few MB) carry a run to another checkout.
+    progress.csv, state.msgpack + loop.json + the action log in actions/ + replay.npz (the resumable checkpoint)
+    and policy.msgpack/policy.json (the actor alone, for evaluation). replay.npz (about 40 floats per step) is the
+    fast path of a resume; without it the buffer is rebuilt from the action log (`replay_action_log`), so
+    state.msgpack + loop.json + actions/ alone (a few MB) carry a run to another checkout. The log is kept in
+    append-only chunks of `log_chunk_steps` steps (`gpdp.agents.action_log`; a run keeps the chunk size it
+    started with), and a run folder's single actions.npz of an older gpdp is read and, at the next checkpoint,
+    replaced by the chunks.
     """
     from tqdm.auto import tqdm
 
@@ -531,8 +522,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
         explore_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 4]))
         loop = _Loop()
         # every action taken, in order: replaying it rebuilds the buffer (replay_action_log)
-        action_log = np.zeros((config.total_steps, action_dim), np.float32)
-        log_complete = True
+        log = ActionLog(out, action_dim, config.total_steps, log_chunk_steps)
 
         config_dict = asdict(config)
         if resume and ckpt_file.exists():
@@ -551,33 +541,30 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
             if params_hash(serialization.to_state_dict(state)) != meta["state_hash"]:
                 raise CheckpointError(f"{out}/state.msgpack does not match its loop.json (corrupt checkpoint?)")
             steps = int(meta["step"])
-            if steps > len(action_log):  # resumed with a smaller total_steps: nothing more is trained
-                action_log = np.zeros((steps, action_dim), np.float32)
-            log_file = out / "actions.npz"
+            logged = log.load(meta, steps)  # the chunks loop.json names (checked), or an older gpdp's actions.npz
             digest = meta.get("buffer_digest")
             where = None
             if (out / "replay.npz").exists():
                 buffer.load(out / "replay.npz")
                 where = "replay.npz"
-                if digest is not None and buffer.digest() != digest and log_file.exists():
+                if digest is not None and buffer.digest() != digest and logged:
                     # a replay.npz left from another checkpoint (e.g. an older local one under a newer committed
                     # checkpoint): the action log of this checkpoint rebuilds the right buffer
                     buffer, where = ReplayBuffer(config.buffer_size, obs_dim, action_dim), None
-            logged = _read_action_log(log_file, steps, action_dim) if log_file.exists() else None
             if where is None:
-                if logged is None:
-                    raise CheckpointError(f"cannot resume {out}: neither replay.npz nor actions.npz is there")
-                replay_action_log(config, logged, buffer, low, high, progress)
-                where = "the replay of actions.npz"
+                if not logged:
+                    raise CheckpointError(f"cannot resume {out}: neither replay.npz nor an action log (actions/ "
+                                          f"named in loop.json, or {LEGACY}) is there")
+                replay_action_log(config, log.actions[:steps], buffer, low, high, progress)
+                where = "the replay of the action log"
             if digest is not None and buffer.digest() != digest:
                 raise CheckpointError(f"the replay buffer from {where} in {out} differs from the one checkpointed "
                                       "(corrupt file, or a MuJoCo build that steps differently)")
-            if logged is not None:
-                action_log[:steps] = logged
-            elif buffer.size == steps and buffer.position == steps % buffer.capacity:
-                action_log[:steps] = buffer.actions[:steps]  # checkpointed before the log existed, buffer not wrapped
-            else:
-                log_complete = False
+            if not logged:
+                if buffer.size == steps and buffer.position == steps % buffer.capacity:
+                    log.actions[:steps] = buffer.actions[:steps]  # checkpointed before the log existed, not wrapped
+                else:
+                    log.complete = False
             rng.bit_generator.state = meta["rng_state"]
             warm_rng.bit_generator.state = meta["warm_rng_state"]
             if "explore_rng_state" not in meta:
@@ -597,14 +584,14 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
             sd = serialization.to_state_dict(state)
             atomic_write_bytes(out / "state.msgpack", tree_to_bytes(sd))
             buffer.save(out / "replay.npz")
-            if log_complete:
-                log = action_log[:loop.step]
-                atomic_write(out / "actions.npz", lambda f: np.savez_compressed(f, actions=log))
-            atomic_write_json(ckpt_file, {"step": loop.step, "episode": loop.episode, "state_hash": params_hash(sd),
-                                          "buffer_digest": buffer.digest(),
-                                          "rng_state": rng.bit_generator.state,
-                                          "warm_rng_state": warm_rng.bit_generator.state,
-                                          "explore_rng_state": explore_rng.bit_generator.state})
+            log_entry = log.save(loop.step)  # the new full chunks and the partial one (None: no complete log)
+            record = {"step": loop.step, "episode": loop.episode, "state_hash": params_hash(sd),
+                      "buffer_digest": buffer.digest(), "rng_state": rng.bit_generator.state,
+                      "warm_rng_state": warm_rng.bit_generator.state,
+                      "explore_rng_state": explore_rng.bit_generator.state}
+            atomic_write_json(ckpt_file, record if log_entry is None else {**record, "action_log": log_entry})
+            if log_entry is not None:
+                log.remove_legacy()  # loop.json names the chunks now
             save_policy(out, state.actor, config, obs_dim, action_dim, low, high, loop.step, history)
 
         fields = ["step", "episode", "eval_return_mean", "eval_return_std", "eval_return_max", "train_return_mean",
@@ -652,7 +639,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
                     a = host_actor(host_params, obs[None].astype(np.float32), noise)[0].astype(np.float32)
                 next_obs, reward, terminated, truncated, _ = env.step(to_env(a, low, high))
                 buffer.add(obs, a, reward, next_obs, terminated)
-                action_log[loop.step] = a
+                log.actions[loop.step] = a
                 loop.episode_return += float(reward)
                 loop.episode_length += 1
                 loop.step += 1
