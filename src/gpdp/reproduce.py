@@ -22,6 +22,7 @@ from pathlib import Path
 
 from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, provenance
 from gpdp.errors import GPDPError
+from gpdp.records import same_record, write_record
 from gpdp.rows import POLICY_ROWS
 
 
@@ -438,10 +439,6 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
     """Evaluate every `runs/*/snapshots/step-N/`: GPDP guided (its guidance refitted on that snapshot with the
     run's own settings) and unguided, D-QL as it acts, each with the profile's sampling settings (as the final
     agents). One record per (run, step, policy), cached in `cache`."""
-    from gpdp.agents.diffusion_ql import DQLPolicy
-    from gpdp.agents.gpdp import GPDPPolicy, refit_guidance
-    from gpdp.evaluation import evaluate
-
     cache.mkdir(parents=True, exist_ok=True)
     points: list[dict] = []
     for run in sorted(runs.glob("*-seed*")):
@@ -450,33 +447,76 @@ def learning_curves(runs: Path, dataset, env_id: str, episodes: int, episode_see
             continue  # another profile's run kept beside these (e.g. gpdp-authors-seed0): not this table's
         for snap in sorted((run / "snapshots").glob("step-*")):
             step = int(snap.name[5:])
-            makers = {"D-QL": lambda s=snap: DQLPolicy.load(s, seed=0, **(dql_sampling or {}))} if kind == "dql" else {
-                "GPDP": lambda s=snap: GPDPPolicy.load(s, seed=0, **(gpdp_sampling or {})),
-                "Diffusion (no guidance)": lambda s=snap: GPDPPolicy.load(s, guidance=False, seed=0,
-                                                                          **(gpdp_sampling or {}))}
             settings = (dql_sampling if kind == "dql" else gpdp_sampling) or {}
-            for algo, make in makers.items():
+            for algo in SNAPSHOT_POLICIES[kind]:
                 f = cache / f"{run.name}-{algo.split(' ')[0].lower()}-{snap.name}.json"
                 key = evaluation_key(snap, algo, env_id, episodes, episode_seeds, settings)
                 rec = cached_record(f, key, log)
                 if rec is not None:
                     points.append(rec)
                     continue
-                if algo == "GPDP" and not (snap / "guidance.npz").exists():
-                    log(f"[3/4] fitting the guidance of {snap}")
-                    refit_guidance(snap, dataset, {})  # the run's own seed, as at the end of training
-                    key = evaluation_key(snap, algo, env_id, episodes, episode_seeds, settings)  # with its guidance
-                log(f"[3/4] evaluating {algo} of {run.name} at {step} updates")
-                pol = make()
+                ev = evaluate_snapshot(snap, algo, dataset, env_id, episodes, episode_seeds, settings, progress,
+                                       log, f"{algo} of {run.name} at {step} updates", prefix="[3/4] ")
                 rec = {"algorithm": algo, "run": run.name, "training_seed": int(seed), "updates": step,
-                       "conditions": {c: {k: v for k, v in evaluate(pol, env_id, c, episodes, seed=0,
-                                                                    progress=progress,
-                                                                    episode_seeds=episode_seeds).items()
-                                          if k != "episodes"} for c in ("normal", "shifted")},
-                       "evaluated_on": key}
+                       "conditions": {c: {k: v for k, v in cond.items() if k != "episodes"}
+                                      for c, cond in ev["conditions"].items()},
+                       "evaluated_on": ev["evaluated_on"]}
                 atomic_write_json(f, rec)
                 points.append(rec)
     return points
+
+
+# the policies a run's snapshot is evaluated as, per kind of run, in this order (GPDP first: its guidance is
+# refitted into the snapshot before the unguided networks' evaluation key is taken)
+SNAPSHOT_POLICIES = {"gpdp": ("GPDP", "Diffusion (no guidance)"), "dql": ("D-QL",)}
+
+
+def snapshot_policy(folder: Path, algo: str, sampling: dict | None = None):
+    """A snapshot's (or a run's) policy as the learning curves evaluate it: seed 0 and the profile's sampling
+    settings; "GPDP" guided by the folder's guidance, "Diffusion (no guidance)" its networks alone, "D-QL" as
+    it acts."""
+    from gpdp.agents.diffusion_ql import DQLPolicy
+    from gpdp.agents.gpdp import GPDPPolicy
+
+    if algo == "D-QL":
+        return DQLPolicy.load(folder, seed=0, **(sampling or {}))
+    if algo not in SNAPSHOT_POLICIES["gpdp"]:
+        raise GPDPError(f"no snapshot policy {algo!r}; choose one of GPDP, Diffusion (no guidance), D-QL")
+    return GPDPPolicy.load(folder, guidance=algo == "GPDP", seed=0, **(sampling or {}))
+
+
+def fit_snapshot_guidance(snap: Path, dataset, log=print, prefix: str = "") -> bool:
+    """Fit GPDP's guidance into a snapshot folder that has none, as at the end of training (`refit_guidance` with
+    the run's own settings and seed); whether it fitted one."""
+    from gpdp.agents.gpdp import refit_guidance
+
+    if (Path(snap) / "guidance.npz").exists():
+        return False
+    log(f"{prefix}fitting the guidance of {snap}")
+    refit_guidance(snap, dataset, {})  # the run's own seed, as at the end of training
+    return True
+
+
+def evaluate_snapshot(snap: Path, algo: str, dataset, env_id: str, episodes: int, episode_seeds: str,
+                      settings: dict | None, progress: bool | None, log=print, what: str | None = None,
+                      prefix: str = "") -> dict:
+    """One policy of a snapshot (or run) folder evaluated under both conditions with the protocol, as the learning
+    curves do: GPDP's guidance is first fitted into the folder when it has none (`refit_guidance` with the run's
+    own settings and seed, as at the end of training; `dataset`: the run's OfflineDataset, only read then).
+    Returns `evaluated_on` (`evaluation_key`, taken after the fit), `sampler` and the full condition records,
+    every episode's rewards included."""
+    from gpdp.evaluation import evaluate
+
+    snap = Path(snap)
+    if algo == "GPDP":
+        fit_snapshot_guidance(snap, dataset, log, prefix)
+    key = evaluation_key(snap, algo, env_id, episodes, episode_seeds, settings)  # with its guidance
+    log(f"{prefix}evaluating {what or f'{algo} of {snap}'}")
+    pol = snapshot_policy(snap, algo, settings)
+    return {"evaluated_on": key,
+            "sampler": pol.sampler_settings() if hasattr(pol, "sampler_settings") else None,
+            "conditions": {c: evaluate(pol, env_id, c, episodes, seed=0, progress=progress,
+                                       episode_seeds=episode_seeds) for c in ("normal", "shifted")}}
 
 
 def behaviour_recipe(sac_dir: Path) -> str:
@@ -541,11 +581,18 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
     scale = scale or (f"preset `{preset.name}`: {preset.dataset_size} transitions, GPDP {preset.gpdp_steps} and D-QL "
              f"{preset.dql_steps} updates, training seeds {', '.join(map(str, preset.seeds))}, "
              f"{preset.episodes} evaluation episodes per condition, profile `{profile}`")
+    clauses = []
     if behaviour:
-        scale += f"; the behaviour agent (SAC-S / SAC-D and the dataset's source): {behaviour}"
+        clauses.append(f"; the behaviour agent (SAC-S / SAC-D and the dataset's source): {behaviour}")
     if episode_seeds != "protocol":
-        scale += (f", episode seeds `{episode_seeds}` (every test episode resets with seed 2203, as in the authors' "
-                  "code)")
+        clauses.append(f", episode seeds `{episode_seeds}` (every test episode resets with seed 2203, as in the "
+                       "authors' code)")
+    # a scale line kept from an older table (experiments/intervals.py --rewrite) already has its clauses
+    scale += "".join(c for c in clauses if c not in scale)
+    for c in clauses:  # and a table rewritten before this rule could have one twice
+        while scale.count(c) > 1:
+            i = scale.rfind(c)
+            scale = scale[:i] + scale[i + len(c):]
     paper = env_id.split("-")[0] == "Walker2d"  # the paper's Table 1 is Walker2d's only
     if not paper:
         cells = cells.replace(" (paper)", "")
@@ -579,7 +626,7 @@ def write_report(records: dict[str, list[dict]], out: Path, preset: Preset, env_
         return {"table": str(out / "table.md"), "results": str(out / "results.json"), "claims": checked,
                 "unchanged": True}
     atomic_write_bytes(out / "table.md", "\n".join(md).encode())
-    atomic_write_json(out / "results.json", result)
+    write_record(out / "results.json", result)  # the per-step rewards in a traces file beside it (gpdp.records)
     first = {a: recs[0]["conditions"]["shifted"] for a, recs in records.items()}
     plot_shifted_rewards(first, out / "fig_shifted_rewards.png")
     per_algo = {a: {c: [e["return"] for r in recs for e in r["conditions"][c]["episodes"]]
@@ -594,15 +641,11 @@ RESULT_KEYS = ("kind", "preset", "profile", "env_id", "episode_seeds", "aggregat
 
 def _same_results(out: Path, result: dict) -> bool:
     """Whether out/results.json already holds these results (everything but when, where and by which commit they
-    were written): a table step called again over unchanged evaluations then rewrites nothing."""
-    try:
-        old = json.loads((out / "results.json").read_text())
-    except (OSError, ValueError):
-        return False
+    were written; the rewards compared as stored, in float32): a table step called again over unchanged
+    evaluations then rewrites nothing, whether the committed record is compact or in the older one-file form."""
     if not (out / "table.md").exists():
         return False
-    new = json.loads(json.dumps({k: result.get(k) for k in RESULT_KEYS}))
-    return all(old.get(k) == new[k] for k in RESULT_KEYS)
+    return same_record(out / "results.json", result, RESULT_KEYS)
 
 
 def preset_from_args(name: str, seeds: tuple[int, ...] | None) -> Preset:

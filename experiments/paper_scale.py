@@ -1,0 +1,735 @@
+"""GPDP at the paper's training length: its learning curve to 2,000,000 updates, the authors' model selection both
+ways, and claim (1) at the final agent and at each selected snapshot (issue 46, items 2 and 3).
+
+`gpdp sweep results/walker2d-v5-paper-scale/sweep.toml` trains GPDP (recommended profile, training seed 0) on two
+of the recipe campaign's datasets and keeps a snapshot every 100k updates in `TASK/runs/gpdp-seed0/snapshots/`.
+This script evaluates every snapshot there (and the final agent once it has the sweep file's updates) with the
+protocol, both conditions, 30 episodes each, as `gpdp reproduce`'s learning curves do
+(`gpdp.reproduce.evaluate_snapshot`): GPDP guided, its guidance first fitted into the snapshot as at the end of
+training, and its unguided networks, both with the profile's sampling settings, so that each number is comparable
+with the recipe campaign's table (results/walker2d-v5-recipes/TASK/table.md). Per snapshot and policy it writes a
+compact record, `TASK/curve/step-N-{gpdp,diffusion}.json` (`final-*.json` for the final agent): per condition the
+summary statistics and each episode's seed, return, length and, under the failure, its phase sums and
+`walks_again` (gpdp.records), no per-step rewards. A record evaluated on the same agent files, episodes and
+settings (`gpdp.reproduce.evaluation_key`) is kept, so a rerun evaluates only the new snapshots; SIGTERM / Ctrl-C
+stops at once and leaves no half-written record or guidance.
+
+From the records (the snapshots themselves are not needed) it writes beside the sweep file:
+
+- `table.md` and `results.json`: per task and snapshot GPDP's and the unguided networks' normal and shifted
+  averages [95 % percentile bootstrap interval over episodes] and the shifted episodes that walk again; the model
+  selections (a) the final agent, (b) the snapshot with the best normal average, (c) the snapshot with the best
+  shifted average on the protocol's first 10 episodes, reported on the other 20, beside its average on the same
+  10 (the paper's practice); claim (1) against SAC-S, SAC-D and D-QL (100k) of the recipe campaign's record at
+  the latest snapshot and at each selection; whether the unguided networks' shifted return falls with training
+  and whether GPDP's holds; and the free check of the issue: the 100k snapshot against the recipe campaign's 100k
+  agent (parameters, guidance, evaluations);
+- `fig_TASK.png`: normal and shifted return against updates (log x), GPDP and unguided, the recipe campaign's
+  SAC-S, SAC-D and D-QL as flat lines, and the shifted episodes that walk again.
+
+    python experiments/paper_scale.py                          # evaluate the new snapshots, then the table
+    python experiments/paper_scale.py --tasks ours-sac0        # one task (the table lists only it)
+    python experiments/paper_scale.py --summary-only           # the table from the records there are
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import hashlib
+import io
+import signal
+import sys
+import time
+import tomllib
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+from _steps import Stopped, failed
+
+from gpdp.checkpoint import atomic_write, atomic_write_json, provenance, read_json
+from gpdp.errors import GPDPError
+from gpdp.evaluation import episode_seed
+from gpdp.interrupt import HANDLED, GracefulStop, Interrupted
+from gpdp.records import compact, read_record, write_record
+from gpdp.report import bootstrap_ci
+
+SWEEP = Path("results/walker2d-v5-paper-scale/sweep.toml")
+RECIPES = Path("results/walker2d-v5-recipes")
+RUN = Path("runs") / "gpdp-seed0"
+CURVE = "curve"
+PROFILE = "recommended"  # the sweep trains with it; its sampling settings are the recipe table's
+EPISODE_SEEDS = "protocol"
+POLICIES = {"gpdp": "GPDP", "diffusion": "Diffusion (no guidance)"}
+BASELINES = ("SAC-S", "SAC-D", "D-QL")
+SELECT = 10  # (c) selects on the protocol's first 10 episodes and reports the others
+FREE_CHECK_UPDATES = 100_000  # the recipe campaign's GPDP was trained for this many updates
+MIN_TREND = 3  # snapshots needed before the sentence on training length says anything
+
+
+# ---------------------------------------------------------------------------------------------------
+# The sweep's tasks and the points to evaluate
+
+
+def read_sweep(sweep: Path) -> tuple[list[dict], int]:
+    """The sweep file's tasks in its order (label, folder, env) and the GPDP run's updates."""
+    try:
+        spec = tomllib.loads(Path(sweep).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise GPDPError(f"cannot read the sweep file {sweep}: {exc}") from exc
+    tasks = []
+    for label in spec.get("tasks", []):
+        t = spec.get("task", {}).get(label, {})
+        if "out" not in t:
+            raise GPDPError(f"{sweep}: task {label!r} has no `out` folder in [task.{label}]")
+        tasks.append({"label": label, "folder": Path(t["out"]), "env": t.get("env", "Walker2d-v5")})
+    steps = [int(r["steps"]) for r in spec.get("runs", []) if "gpdp" in r.get("algorithms", []) and "steps" in r]
+    if not tasks or not steps:
+        raise GPDPError(f"{sweep} names no tasks or no GPDP run with `steps`")
+    return tasks, max(steps)
+
+
+def choose_tasks(tasks: list[dict], wanted: list[str] | None, sweep: Path) -> list[dict]:
+    if wanted:
+        unknown = [t for t in wanted if t not in {x["label"] for x in tasks}]
+        if unknown:
+            raise GPDPError(f"{sweep} has no task {', '.join(unknown)} (it has {', '.join(t['label'] for t in tasks)})")
+        tasks = [t for t in tasks if t["label"] in wanted]
+    for t in tasks:
+        if not t["folder"].is_dir():
+            raise GPDPError(f"no task folder {t['folder']} for {t['label']}: train it first with `gpdp sweep {sweep}`")
+    return tasks
+
+
+def sources(folder: Path, steps: int) -> list[tuple[str, int, Path]]:
+    """(point name, updates, folder) of every complete snapshot (its agent.json is written last) and of the final
+    agent once it has `steps` updates and its guidance (fitted by the training itself, never here)."""
+    run = folder / RUN
+    out = []
+    for snap in sorted((run / "snapshots").glob("step-*")):
+        if snap.name[5:].isdigit() and (snap / "agent.json").exists():
+            out.append((snap.name, int(snap.name[5:]), snap))
+    if (run / "agent.json").exists() and (run / "guidance.npz").exists():
+        if int(read_json(run / "agent.json", "agent record").get("trained_steps") or 0) == steps:
+            out.append(("final", steps, run))
+    return out
+
+
+def record_path(folder: Path, point: str, policy: str) -> Path:
+    return folder / CURVE / f"{point}-{policy}.json"
+
+
+# ---------------------------------------------------------------------------------------------------
+# Evaluation
+
+
+@contextmanager
+def stop_at_once():
+    """SIGINT / SIGTERM raise Stopped where the program is (an evaluation in progress is given up: it has written
+    nothing); `GracefulStop` blocks inside it defer the signal over a write."""
+    def handle(signum, frame):
+        raise Stopped(signum)
+
+    old = {}
+    for s in HANDLED:
+        if signal.getsignal(s) is not signal.SIG_IGN:
+            old[s] = signal.signal(s, handle)
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+@contextmanager
+def whole(what: str):
+    """Finish `what` (a write) whatever signal comes, then stop if one came."""
+    with GracefulStop(what) as g:
+        yield
+    if g.requested:
+        raise Stopped(g.first_signal)
+
+
+def guidance_digest(path: Path) -> str | None:
+    """SHA-256 over a guidance file's arrays but its fit time: two fits of the same GP give the same digest."""
+    if not path.exists():
+        return None
+    h = hashlib.sha256()
+    with np.load(path, allow_pickle=False) as z:
+        for name in sorted(z.files):
+            if name == "fit_seconds":
+                continue
+            a = np.ascontiguousarray(z[name])
+            h.update(name.encode() + str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
+    return h.hexdigest()
+
+
+_DATASETS: dict[Path, object] = {}  # the dataset of the task being evaluated, read once
+_PROVENANCE: dict = {}
+
+
+def evaluate_point(task: dict, point: str, updates: int, src: Path, policy: str, episodes: int, log=print,
+                   progress: bool | None = None) -> bool:
+    """Evaluate one policy of one point unless its record exists and was evaluated on the same agent files,
+    episodes and settings; whether it wrote a record."""
+    from gpdp.agents.gpdp import GPDPConfig
+    from gpdp.data import OfflineDataset
+    from gpdp.profiles import sampler_options
+    from gpdp.reproduce import evaluate_snapshot, evaluation_key, fit_snapshot_guidance
+
+    algo, folder, env = POLICIES[policy], task["folder"], task["env"]
+    settings = sampler_options(PROFILE, GPDPConfig)
+    f = record_path(folder, point, policy)
+    if f.exists() and read_json(f, "curve record").get("evaluated_on") == evaluation_key(
+            src, algo, env, episodes, EPISODE_SEEDS, settings):
+        return False
+    header = read_json(src / "agent.json", "agent record")  # before a fit rewrites it: the training's machine
+    if algo == "GPDP" and not (src / "guidance.npz").exists():
+        if point == "final":
+            raise GPDPError(f"{src} has {updates} updates but no guidance: the training is still writing it")
+        ds_path = folder / "dataset.npz"
+        if ds_path not in _DATASETS:
+            if not ds_path.exists():
+                raise GPDPError(f"{src} needs its guidance fitted on {ds_path}, which is not there (`gpdp sweep` "
+                                "makes it again)")
+            log(f"{task['label']}: reading {ds_path}")
+            _DATASETS.clear()  # one 1e6 dataset in memory at a time
+            _DATASETS[ds_path] = OfflineDataset.load(ds_path)
+        with whole(f"fitting the guidance of {src}"):
+            fit_snapshot_guidance(src, _DATASETS[ds_path], log, prefix=f"{task['label']}: ")
+    t0 = time.perf_counter()
+    ev = evaluate_snapshot(src, algo, None, env, episodes, EPISODE_SEEDS, settings, progress, log,
+                           f"{algo} of {task['label']} at {updates:,} updates ({point})", prefix=f"{task['label']}: ")
+    seconds = time.perf_counter() - t0
+    meta = read_json(src / "agent.json", "agent record")
+    if not _PROVENANCE:  # the commit, machine and versions, once per process (a call takes a second or more)
+        _PROVENANCE.update(provenance())
+    prov = {**_PROVENANCE, "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}
+    rec = {"kind": "gpdp-paper-scale-point", "task": task["label"], "point": point, "updates": updates,
+           "final": point == "final", "algorithm": algo, "policy": policy, "source": str(src),
+           "params_hash": meta.get("params_hash"), "dataset_hash": meta.get("dataset_hash"),
+           "header_machine": (header.get("provenance") or {}).get("machine"),
+           "guidance": meta.get("guidance") if algo == "GPDP" else None,
+           "guidance_arrays_sha256": guidance_digest(src / "guidance.npz") if algo == "GPDP" else None,
+           "sampler": ev["sampler"], "profile": PROFILE, "episodes": episodes, "episode_seeds": EPISODE_SEEDS,
+           "evaluated": {"created": prov["created"], "git_commit": prov["git_commit"], "machine": prov["machine"],
+                         "versions": prov["versions"], "seconds": round(seconds, 1)},
+           "conditions": ev["conditions"], "evaluated_on": ev["evaluated_on"]}
+    doc, _ = compact(rec)  # phase sums from the rewards; the rewards themselves are not kept
+    for cond in doc["conditions"].values():
+        cond.pop("trace", None)
+    with whole(f"writing {f}"):
+        write_record(f, doc)
+    c = doc["conditions"]
+    log(f"{task['label']}: {algo} at {updates:,} updates: normal {c['normal']['average']:.1f}, shifted "
+        f"{c['shifted']['average']:.1f} ({seconds / 60:.1f} min) -> {f}")
+    return True
+
+
+# ---------------------------------------------------------------------------------------------------
+# Statistics from the records
+
+
+def side(rec: dict) -> dict:
+    """One record's numbers per condition: average, bootstrap interval, per-episode seeds and returns, and under
+    the failure the episodes that walk again."""
+    out = {}
+    for c in ("normal", "shifted"):
+        eps = rec["conditions"][c]["episodes"]
+        r = [float(e["return"]) for e in eps]
+        d = {"average": float(np.mean(r)), "ci95": list(bootstrap_ci(r)), "episodes": len(r),
+             "seeds": [int(e["seed"]) for e in eps], "returns": r}
+        if c == "shifted":
+            walks = [bool((e.get("phases") or {}).get("walks_again")) for e in eps]
+            d["walks"] = walks
+            d["walks_again"] = sum(walks)
+        out[c] = d
+    return out
+
+
+def subset_mean(s: dict, seeds: list[int]) -> float | None:
+    """The average return over the episodes with these reset seeds (None unless every one is there)."""
+    by_seed = dict(zip(s["seeds"], s["returns"], strict=True))
+    if not all(x in by_seed for x in seeds):
+        return None
+    return float(np.mean([by_seed[x] for x in seeds]))
+
+
+def selection_seeds(episodes: int) -> tuple[list[int], list[int]]:
+    """The protocol's first SELECT episodes' reset seeds (selection) and the others' (report)."""
+    return ([episode_seed(n, 0, EPISODE_SEEDS) for n in range(min(SELECT, episodes))],
+            [episode_seed(n, 0, EPISODE_SEEDS) for n in range(SELECT, episodes)])
+
+
+def load_points(folder: Path) -> list[dict]:
+    """Every evaluated point of a task, by updates (a snapshot before the final agent at the same updates), each
+    with its GPDP and unguided numbers (None for a policy not evaluated yet)."""
+    points: dict[str, dict] = {}
+    for f in sorted((folder / CURVE).glob("*.json")):
+        rec = read_record(f, traces=False)
+        if rec.get("kind") != "gpdp-paper-scale-point":
+            continue
+        p = points.setdefault(rec["point"], {"point": rec["point"], "updates": int(rec["updates"]),
+                                             "final": bool(rec["final"]), "gpdp": None, "diffusion": None,
+                                             "records": {}})
+        p[rec["policy"]] = side(rec)
+        p["records"][rec["policy"]] = rec
+    return sorted(points.values(), key=lambda p: (p["updates"], p["final"]))
+
+
+def curve_points(points: list[dict]) -> list[dict]:
+    """The points the curve, the selections and the trend use: every snapshot, and the final agent only where no
+    snapshot has its updates (the last snapshot holds the final agent's parameters)."""
+    snaps = {p["updates"] for p in points if not p["final"]}
+    return [p for p in points if not p["final"] or p["updates"] not in snaps]
+
+
+def baselines(recipes: Path, label: str) -> dict | None:
+    """SAC-S, SAC-D and D-QL (100k) of the recipe campaign's record of this task: averages and episodes."""
+    f = recipes / label / "results.json"
+    if not f.exists():
+        return None
+    rec = read_record(f, traces=False)
+    out = {}
+    for algo in (*BASELINES, "GPDP", "Diffusion (no guidance)"):
+        recs = (rec.get("records") or {}).get(algo)
+        if recs:
+            out[algo] = side(recs[0])
+    return {"source": str(f), "git_commit": rec.get("git_commit"), "machine": rec.get("machine"), "algorithms": out}
+
+
+def claim1(gpdp: float | None, base: dict[str, float | None], where: str) -> dict:
+    """Claim (1) at one point: GPDP's shifted average above every baseline's, on the same episodes."""
+    if gpdp is None or not base or any(v is None for v in base.values()):
+        return {"where": where, "holds": None, "gpdp": gpdp, "baselines": base,
+                "detail": "undecided: " + ("no recipe record for the baselines" if not base else "episodes missing")}
+    best = max(base, key=lambda a: base[a])
+    holds = all(gpdp > v for v in base.values())
+    return {"where": where, "holds": holds, "gpdp": gpdp, "baselines": base, "best_baseline": best,
+            "detail": f"GPDP {gpdp:.1f} vs " + ", ".join(f"{a} {v:.1f}" for a, v in base.items())}
+
+
+def trend(points: list[dict], policy: str) -> dict | None:
+    """The first and the latest point's shifted average of a policy, and their paired difference over the same
+    episode seeds with its bootstrap interval: 'falls' or 'rises' when that interval excludes 0."""
+    have = [p for p in points if p[policy] is not None]
+    if len(have) < 2:
+        return None
+    a, b = have[0][policy]["shifted"], have[-1][policy]["shifted"]
+    by_seed = dict(zip(a["seeds"], a["returns"], strict=True))
+    diffs = [r - by_seed[s] for s, r in zip(b["seeds"], b["returns"], strict=True) if s in by_seed]
+    lo, hi = bootstrap_ci(diffs)
+    verdict = "falls" if hi < 0 else "rises" if lo > 0 else "no change"
+    return {"first_updates": have[0]["updates"], "latest_updates": have[-1]["updates"],
+            "first": a["average"], "first_ci95": a["ci95"], "latest": b["average"], "latest_ci95": b["ci95"],
+            "difference": float(np.mean(diffs)), "difference_ci95": [lo, hi], "paired_episodes": len(diffs),
+            "verdict": verdict}
+
+
+def _ci(x: list[float]) -> str:
+    return f"[{x[0]:.0f}, {x[1]:.0f}]"
+
+
+def sentence(label: str, points: list[dict], steps: int) -> tuple[str, dict]:
+    """One sentence on whether the unguided networks' shifted return falls with training and whether GPDP's holds,
+    made from the numbers."""
+    n = len(points)
+    if n < MIN_TREND:
+        last = f" (up to {points[-1]['updates']:,} updates)" if points else ""
+        return (f"{label}: too early to tell: {n} snapshot{'s' * (n != 1)} evaluated{last}, the trend needs at least "
+                f"{MIN_TREND}.", {"verdict": "too early to tell", "snapshots": n})
+    u, g = trend(points, "diffusion"), trend(points, "gpdp")
+    if u is None or g is None:
+        return (f"{label}: too early to tell: fewer than two points with both policies evaluated.",
+                {"verdict": "too early to tell", "snapshots": n})
+    moves = {"falls": "falls", "rises": "rises", "no change": "does not change beyond the episode noise"}
+
+    def numbers(t):
+        return (f"{t['first']:.0f} {_ci(t['first_ci95'])} -> {t['latest']:.0f} {_ci(t['latest_ci95'])}, paired "
+                f"difference {t['difference']:+.0f} {_ci(t['difference_ci95'])} over {t['paired_episodes']} episodes")
+
+    gpdp_word = {"falls": "falls too" if u["verdict"] == "falls" else "falls", "rises": "rises",
+                 "no change": "holds"}[g["verdict"]]
+    if u["verdict"] == "falls":
+        conclusion = ("the overfitting the paper describes, and the guidance keeps GPDP from it"
+                      if g["verdict"] != "falls" else "the overfitting the paper describes, and the guidance does "
+                      "not keep GPDP from it")
+    else:
+        conclusion = "no sign of the overfitting the paper describes"
+    so_far = "" if points[-1]["updates"] >= steps else f", so far ({points[-1]['updates']:,} of {steps:,} updates)"
+    text = (f"{label}: from {u['first_updates']:,} to {u['latest_updates']:,} updates the unguided networks' shifted "
+            f"average {moves[u['verdict']]} ({numbers(u)}) and GPDP's {gpdp_word} ({numbers(g)}): {conclusion}"
+            f"{so_far}.")
+    return text, {"verdict": conclusion, "unguided": u, "gpdp": g, "snapshots": n}
+
+
+def selections(points: list[dict], base: dict | None, episodes: int) -> dict:
+    """The model selections (b) and (c) among the curve's points with GPDP evaluated, and claim (1) at each."""
+    have = [p for p in points if p["gpdp"] is not None]
+    out: dict = {}
+    algos = (base or {}).get("algorithms", {})
+
+    def base_on(seeds=None):
+        if not all(a in algos for a in BASELINES):
+            return {}
+        return {a: (algos[a]["shifted"]["average"] if seeds is None else subset_mean(algos[a]["shifted"], seeds))
+                for a in BASELINES}
+
+    if not have:
+        return out
+    b = max(have, key=lambda p: p["gpdp"]["normal"]["average"])  # the first of equal ones
+    out["best_normal"] = {"point": b["point"], "updates": b["updates"], "normal": b["gpdp"]["normal"]["average"],
+                          "normal_ci95": b["gpdp"]["normal"]["ci95"], "shifted": b["gpdp"]["shifted"]["average"],
+                          "shifted_ci95": b["gpdp"]["shifted"]["ci95"],
+                          "claim1": claim1(b["gpdp"]["shifted"]["average"], base_on(),
+                                           f"(b) the snapshot with the best normal average ({b['updates']:,} updates)")}
+    select, report = selection_seeds(episodes)
+    if not report:
+        out["best_shifted_first10"] = {"unavailable": f"needs more than {SELECT} episodes per condition"}
+        return out
+    scored = [(subset_mean(p["gpdp"]["shifted"], select), p) for p in have]
+    scored = [(s, p) for s, p in scored if s is not None]
+    if not scored:
+        return out
+    s, c = max(scored, key=lambda x: x[0])
+    rep = [r for seed, r in zip(c["gpdp"]["shifted"]["seeds"], c["gpdp"]["shifted"]["returns"], strict=True)
+           if seed in set(report)]
+    on_report = subset_mean(c["gpdp"]["shifted"], report)
+    out["best_shifted_first10"] = {
+        "point": c["point"], "updates": c["updates"], "selection_seeds": select, "report_seeds": report,
+        "selected_on_first10": s, "reported_on_other": on_report,
+        "reported_on_other_ci95": list(bootstrap_ci(rep)) if on_report is not None else None,
+        "same_episodes_paper_practice": s, "shifted_all": c["gpdp"]["shifted"]["average"],
+        "claim1": claim1(on_report, base_on(report), f"(c) the snapshot with the best shifted average on episodes "
+                         f"0-{SELECT - 1} ({c['updates']:,} updates), reported on episodes {SELECT}-{episodes - 1}"),
+        "claim1_paper_practice": claim1(s, base_on(select), f"(c) the same snapshot, the paper's practice: "
+                                        f"selected and reported on episodes 0-{SELECT - 1}")}
+    return out
+
+
+def free_check(points: list[dict], base: dict | None, recipes: Path, label: str) -> dict:
+    """The 100k snapshot against the recipe campaign's 100k agent: parameters, dataset, guidance, evaluations."""
+    p = next((x for x in points if x["updates"] == FREE_CHECK_UPDATES and not x["final"]), None)
+    run = recipes / label / RUN
+    if p is None or "gpdp" not in p["records"]:
+        return {"done": False, "why": f"no evaluated {FREE_CHECK_UPDATES:,}-update snapshot yet"}
+    if not (run / "agent.json").exists():
+        return {"done": False, "why": f"no recipe agent {run}"}
+    ours = p["records"]["gpdp"]
+    theirs = read_json(run / "agent.json", "agent record")
+    msg = run / "agent.msgpack"
+    recipe_files = {"agent.msgpack": hashlib.sha256(msg.read_bytes()).hexdigest() if msg.exists() else None}
+    ours_files = ours["evaluated_on"]["agent_files"]
+    out = {"done": True, "snapshot": ours["source"], "recipe_agent": str(run),
+           "trained_steps": {"snapshot": ours["updates"], "recipe": theirs.get("trained_steps")},
+           "machines": {"snapshot_header": ours.get("header_machine"),
+                        "recipe": (theirs.get("provenance") or {}).get("machine")},
+           "dataset_hash": {"snapshot": ours.get("dataset_hash"), "recipe": theirs.get("dataset_hash"),
+                            "identical": ours.get("dataset_hash") == theirs.get("dataset_hash")},
+           "params_hash": {"snapshot": ours.get("params_hash"), "recipe": theirs.get("params_hash"),
+                           "identical": ours.get("params_hash") == theirs.get("params_hash")},
+           "agent_msgpack_sha256": {"snapshot": ours_files.get("agent.msgpack"),
+                                    "recipe": recipe_files["agent.msgpack"],
+                                    "identical": ours_files.get("agent.msgpack") == recipe_files["agent.msgpack"]}}
+    g_recipe = guidance_digest(run / "guidance.npz")
+    out["guidance_arrays_sha256"] = {"snapshot": ours.get("guidance_arrays_sha256"), "recipe": g_recipe,
+                                     "identical": ours.get("guidance_arrays_sha256") == g_recipe,
+                                     "about": "every array of guidance.npz but its fit time"}
+    algos = (base or {}).get("algorithms", {})
+    evals = {}
+    for policy, algo in POLICIES.items():
+        mine, rec = p[policy], algos.get(algo)
+        if mine is None or rec is None:
+            continue
+        e = {}
+        for c in ("normal", "shifted"):
+            same = sum(1 for s, r in zip(mine[c]["seeds"], mine[c]["returns"], strict=True)
+                       if dict(zip(rec[c]["seeds"], rec[c]["returns"], strict=True)).get(s) == r)
+            e[c] = {"snapshot": mine[c]["average"], "recipe": rec[c]["average"],
+                    "difference": mine[c]["average"] - rec[c]["average"], "identical_episodes": same,
+                    "episodes": mine[c]["episodes"]}
+        e["walks_again"] = {"snapshot": mine["shifted"]["walks_again"], "recipe": rec["shifted"]["walks_again"]}
+        evals[algo] = e
+    out["evaluations"] = evals
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# Report
+
+
+def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict:
+    points = load_points(task["folder"])
+    curve = curve_points(points)
+    base = baselines(recipes, task["label"])
+    final = next((p for p in points if p["final"] and p["gpdp"] is not None), None)
+    latest = next((p for p in reversed(curve) if p["gpdp"] is not None), None)
+    algos = (base or {}).get("algorithms", {})
+    base_avg = {a: algos[a]["shifted"]["average"] for a in BASELINES} if all(a in algos for a in BASELINES) else {}
+    sel = selections(curve, base, episodes)
+    if final is not None:
+        sel_final = {"point": "final", "updates": final["updates"], "normal": final["gpdp"]["normal"]["average"],
+                     "normal_ci95": final["gpdp"]["normal"]["ci95"], "shifted": final["gpdp"]["shifted"]["average"],
+                     "shifted_ci95": final["gpdp"]["shifted"]["ci95"],
+                     "claim1": claim1(final["gpdp"]["shifted"]["average"], base_avg, f"(a) the final agent "
+                                      f"({final['updates']:,} updates)")}
+    else:
+        sel_final = {"point": None, "not_reached": True,
+                     "latest_snapshot": latest["updates"] if latest else None}
+    claims = []
+    if latest is not None:
+        where = f"the latest point ({latest['updates']:,} updates" + (", the final agent)" if latest["final"] else ")")
+        claims.append(claim1(latest["gpdp"]["shifted"]["average"], base_avg, where))
+    if final is not None:
+        claims.append(sel_final["claim1"])
+    for k in ("best_normal", "best_shifted_first10"):
+        for ck in ("claim1", "claim1_paper_practice"):
+            if ck in sel.get(k, {}):
+                claims.append(sel[k][ck])
+    text, trend_numbers = sentence(task["label"], curve, steps)
+    seconds = [r["evaluated"]["seconds"] for p in points for r in p["records"].values()]
+    fits = [r["guidance"]["fit_seconds"] for p in points for r in p["records"].values()
+            if not r["final"] and (r.get("guidance") or {}).get("fit_seconds") is not None]
+    seeds = sorted({tuple(s[c]["seeds"]) for p in points for pol in POLICIES if (s := p[pol]) for c in s})
+    slim = [{"point": p["point"], "updates": p["updates"], "final": p["final"],
+             **{pol: p[pol] and {c: {k: v for k, v in p[pol][c].items() if k != "seeds"} for c in p[pol]}
+                for pol in POLICIES}} for p in points]
+    return {"label": task["label"], "folder": str(task["folder"]), "steps": steps,
+            "episode_reset_seeds": [list(x) for x in seeds], "points": slim,
+            "baselines": base and {"source": base["source"], "git_commit": base["git_commit"],
+                                   "machine": base["machine"],
+                                   "algorithms": {a: {c: {k: v for k, v in s[c].items()
+                                                          if k in ("average", "ci95", "walks_again", "episodes")}
+                                                      for c in s} for a, s in base["algorithms"].items()}},
+            "selections": {"final": sel_final, **sel}, "claims": claims, "training_length": trend_numbers,
+            "sentence": text, "free_check": free_check(points, base, recipes, task["label"]),
+            "evaluation_seconds": {"per_policy_mean": float(np.mean(seconds)) if seconds else None,
+                                   "evaluations": len(seconds),
+                                   "guidance_fit_mean": float(np.mean(fits)) if fits else None},
+            "evaluated_at": sorted({(r["evaluated"]["git_commit"] or "?") for p in points
+                                    for r in p["records"].values()}),
+            "evaluated_on_machines": sorted({_cpu(r["evaluated"]["machine"]) for p in points
+                                             for r in p["records"].values()})}
+
+
+def _cpu(m: dict | None) -> str:
+    m = m or {}
+    isa = f" ({m['instruction_set']})" if m.get("instruction_set") else ""
+    return f"{m.get('cpus', '?')} CPUs, {m.get('cpu_model') or m.get('processor', '?')}{isa}"
+
+
+def _cell(s: dict | None, c: str) -> str:
+    if s is None:
+        return "—"
+    return f"{s[c]['average']:.1f} {_ci(s[c]['ci95'])}"
+
+
+def _verdict(c: dict) -> str:
+    return {True: "HOLDS", False: "DOES NOT HOLD", None: "UNDECIDED"}[c["holds"]]
+
+
+def task_markdown(t: dict, episodes: int) -> list[str]:
+    md = [f"## {t['label']}", ""]
+    if not t["points"]:
+        return md + ["No snapshot evaluated yet.", ""]
+    md += [f"Protocol evaluations of `{t['folder']}/{RUN}` ({episodes} episodes per condition; cells: average "
+           "[95 % percentile bootstrap interval over the episodes]; walks again: shifted episodes with at least half "
+           "their pre-failure reward rate after the failure):", "",
+           "| updates | GPDP normal | GPDP shifted | unguided normal | unguided shifted | walks again (GPDP / "
+           "unguided) |", "|---:|---:|---:|---:|---:|---:|"]
+    for p in t["points"]:
+        walks = " / ".join("—" if p[k] is None else f"{p[k]['shifted']['walks_again']}/{p[k]['shifted']['episodes']}"
+                           for k in POLICIES)
+        md.append(f"| {p['updates']:,}{' (final agent)' if p['final'] else ''} | {_cell(p['gpdp'], 'normal')} | "
+                  f"{_cell(p['gpdp'], 'shifted')} | {_cell(p['diffusion'], 'normal')} | "
+                  f"{_cell(p['diffusion'], 'shifted')} | {walks} |")
+    b = t["baselines"]
+    if b:
+        md += ["", f"Baselines (flat lines in `fig_{t['label']}.png`), from the recipe campaign's record "
+               f"`{b['source']}` ({FREE_CHECK_UPDATES:,} updates for D-QL):", "",
+               "| baseline | normal | shifted | walks again |", "|---|---:|---:|---:|"]
+        for a in BASELINES:
+            s = b["algorithms"].get(a)
+            if s:
+                md.append(f"| {a} | {s['normal']['average']:.1f} {_ci(s['normal']['ci95'])} | "
+                          f"{s['shifted']['average']:.1f} {_ci(s['shifted']['ci95'])} | "
+                          f"{s['shifted']['walks_again']}/{s['shifted']['episodes']} |")
+    else:
+        md += ["", "No recipe-campaign record for this task: the baselines and claim (1) are undecided."]
+    sel = t["selections"]
+    md += ["", "Model selections (GPDP):", ""]
+    f = sel["final"]
+    if f.get("not_reached"):
+        md.append(f"- (a) the final agent ({t['steps']:,} updates): not reached yet: latest snapshot "
+                  f"{f['latest_snapshot']:,}" if f["latest_snapshot"] else "- (a) the final agent: not reached yet")
+    else:
+        md.append(f"- (a) the final agent ({f['updates']:,} updates): normal {f['normal']:.1f} "
+                  f"{_ci(f['normal_ci95'])}, shifted {f['shifted']:.1f} {_ci(f['shifted_ci95'])}")
+    b_ = sel.get("best_normal")
+    if b_:
+        md.append(f"- (b) the snapshot with the best normal average: {b_['updates']:,} updates, normal "
+                  f"{b_['normal']:.1f} {_ci(b_['normal_ci95'])}; its shifted average {b_['shifted']:.1f} "
+                  f"{_ci(b_['shifted_ci95'])}")
+    c = sel.get("best_shifted_first10")
+    if c and "unavailable" in c:
+        md.append(f"- (c) selection on the first {SELECT} episodes: {c['unavailable']}")
+    elif c:
+        n = len(c["report_seeds"])
+        md.append(f"- (c) the snapshot with the best shifted average on the protocol's first {SELECT} episodes "
+                  f"(episodes 0-{SELECT - 1}): {c['updates']:,} updates; its shifted average on the other {n} "
+                  f"(episodes {SELECT}-{SELECT + n - 1}, disjoint from the selection): {c['reported_on_other']:.1f} "
+                  f"{_ci(c['reported_on_other_ci95'])}; the paper's practice (selected and reported on the same "
+                  f"episodes): {c['same_episodes_paper_practice']:.1f} on episodes 0-{SELECT - 1}")
+    md += ["", "Claim (1), GPDP's shifted average above SAC-S, SAC-D and D-QL's (the recipe campaign's, on the same "
+           "episodes as GPDP's number):", ""]
+    md += [f"- {_verdict(c)}, {c['where']}: {c['detail']}" for c in t["claims"]] or ["- no point evaluated"]
+    md += ["", "Training length: " + t["sentence"], ""]
+    fc = t["free_check"]
+    md += [f"Free check (the {FREE_CHECK_UPDATES:,}-update snapshot against the recipe campaign's "
+           f"{FREE_CHECK_UPDATES:,}-update agent):", ""]
+    if not fc["done"]:
+        md += [f"- not made: {fc['why']}", ""]
+        return md
+    yes = {True: "identical", False: "different"}
+    md += [f"- trained on: this run's snapshot header {_cpu(fc['machines']['snapshot_header'])}; the recipe agent "
+           f"{_cpu(fc['machines']['recipe'])}",
+           f"- dataset hash: {yes[fc['dataset_hash']['identical']]} ({(fc['dataset_hash']['snapshot'] or '?')[:12]} / "
+           f"{(fc['dataset_hash']['recipe'] or '?')[:12]})",
+           f"- acting parameters (`params_hash`): {yes[fc['params_hash']['identical']]} "
+           f"({(fc['params_hash']['snapshot'] or '?')[:12]} / {(fc['params_hash']['recipe'] or '?')[:12]}); "
+           f"agent.msgpack bytes {yes[fc['agent_msgpack_sha256']['identical']]}",
+           f"- guidance (every array of guidance.npz but its fit time): "
+           f"{yes[fc['guidance_arrays_sha256']['identical']]}"]
+    for algo, e in fc["evaluations"].items():
+        parts = [f"{c} {e[c]['snapshot']:.1f} vs {e[c]['recipe']:.1f} ({e[c]['difference']:+.1f}; "
+                 f"{e[c]['identical_episodes']}/{e[c]['episodes']} episodes with the same return)"
+                 for c in ("normal", "shifted")]
+        md.append(f"- {algo}, this snapshot vs the recipe table: " + "; ".join(parts) +
+                  f"; walks again {e['walks_again']['snapshot']} vs {e['walks_again']['recipe']}")
+    return md + [""]
+
+
+def plot_task(t: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 9), sharex=True, gridspec_kw={"height_ratios": [3, 3, 2]})
+    colours = {"gpdp": "tab:blue", "diffusion": "tab:orange"}
+    base_colours = {"SAC-S": "tab:green", "SAC-D": "tab:red", "D-QL": "tab:purple"}
+    pts = [p for p in t["points"] if not p["final"]]
+    finals = [p for p in t["points"] if p["final"]]
+    for ax, c in zip(axes[:2], ("normal", "shifted"), strict=True):
+        for pol, colour in colours.items():
+            have = [p for p in pts if p[pol] is not None]
+            if have:
+                y = np.array([p[pol][c]["average"] for p in have])
+                ci = np.array([p[pol][c]["ci95"] for p in have]).T
+                shift = 1.0 if pol == "gpdp" else 1.04  # side by side on the log axis: the intervals overlap
+                ax.errorbar([p["updates"] * shift for p in have], y, yerr=[y - ci[0], ci[1] - y], fmt="o-", capsize=3,
+                            color=colour, label=f"{POLICIES[pol]} [95 % interval]")
+            for p in finals:
+                if p[pol] is not None:
+                    ax.plot([p["updates"]], [p[pol][c]["average"]], "*", ms=12, color=colour)
+        for a, colour in base_colours.items():
+            s = ((t["baselines"] or {}).get("algorithms") or {}).get(a)
+            if s:
+                ax.axhline(s[c]["average"], color=colour, ls="--", lw=1,
+                           label=f"{a}{' (100k)' if a == 'D-QL' else ''}")
+        ax.set_ylabel(f"{c} average return")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, ncol=2)
+    ax = axes[2]
+    for pol, colour in colours.items():
+        have = [p for p in t["points"] if p[pol] is not None]
+        ax.plot([p["updates"] for p in have], [p[pol]["shifted"]["walks_again"] for p in have], "s",
+                color=colour, label=POLICIES[pol])
+    for a, colour in base_colours.items():
+        s = ((t["baselines"] or {}).get("algorithms") or {}).get(a)
+        if s:
+            ax.axhline(s["shifted"]["walks_again"], color=colour, ls="--", lw=1)
+    ax.set_ylabel("shifted episodes\nwalking again")
+    ax.set_xlabel("updates (log scale)")
+    ax.set_xscale("log")
+    ax.set_xlim(FREE_CHECK_UPDATES * 0.8, t["steps"] * 1.25)  # the whole training, whatever is evaluated yet
+    ax.grid(alpha=0.3)
+    fig.suptitle(f"{t['label']}: GPDP to {t['steps']:,} updates (stars: the final agent)")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write(out, lambda fh: fh.write(buf.getvalue()))
+
+
+def write_summary(tasks: list[dict], sweep: Path, recipes: Path, steps: int, episodes: int, command: str) -> dict:
+    summaries = [summarize_task(t, recipes, steps, episodes) for t in tasks]
+    prov = provenance()
+    out = sweep.parent
+    m = prov["machine"]
+    md = ["# GPDP at the paper's training length: learning curve, model selection, claim (1)", "",
+          f"`{command}` (experiments/paper_scale.py), from the records in `TASK/{CURVE}/`; the runs: "
+          f"`gpdp sweep {sweep}`, GPDP, profile `{PROFILE}`, training seed 0, {steps:,} updates, a snapshot every "
+          "100k. Each snapshot evaluated with the protocol, both conditions, GPDP guided (its guidance fitted into "
+          "the snapshot as at the end of training) and its networks unguided, as `gpdp reproduce`'s learning curves "
+          f"evaluate them. {episodes} episodes per condition.", "",
+          f"Summary written at commit {prov['git_commit']} on {_cpu(m)}; the evaluations were made at commit(s) "
+          + (", ".join(sorted({c for s in summaries for c in s["evaluated_at"]})) or "—") + " on "
+          + (", ".join(sorted({c for s in summaries for c in s["evaluated_on_machines"]})) or "—") + ".", ""]
+    for s in summaries:
+        md += task_markdown(s, episodes)
+        sec, fit = s["evaluation_seconds"]["per_policy_mean"], s["evaluation_seconds"]["guidance_fit_mean"]
+        if sec:
+            md += [f"One policy's evaluation (both conditions, {episodes} episodes each) took {sec / 60:.1f} min on "
+                   f"average over {s['evaluation_seconds']['evaluations']}"
+                   + (f", a snapshot's guidance fit {fit:.0f} s" if fit else "") +
+                   " (with the training runs on the same cores).", ""]
+        if s["points"]:
+            plot_task(s, out / f"fig_{s['label']}.png")
+            md += [f"![{s['label']}](fig_{s['label']}.png)", ""]
+    text = "\n".join(md)
+    atomic_write(out / "table.md", lambda fh: fh.write(text), mode="w")
+    result = {"kind": "gpdp-paper-scale", "command": command, "sweep": str(sweep), "profile": PROFILE,
+              "episodes": episodes, "episode_seeds": EPISODE_SEEDS, "selection_episodes": SELECT, **prov,
+              "tasks": summaries}
+    atomic_write_json(out / "results.json", result)
+    print(text)
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--sweep", type=Path, default=SWEEP, help="the campaign's sweep file (default: %(default)s)")
+    p.add_argument("--recipes", type=Path, default=RECIPES,
+                   help="the recipe campaign's folder, its TASK/results.json the baselines (default: %(default)s)")
+    p.add_argument("--tasks", nargs="+", metavar="TASK", help="only these tasks of the sweep (default: all)")
+    p.add_argument("--episodes", type=int, default=30, help="protocol episodes per condition (default: 30)")
+    p.add_argument("--summary-only", action="store_true",
+                   help="evaluate nothing: write the table from the records that exist")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error("--episodes must be positive")
+    command = "python experiments/paper_scale.py" + "".join(
+        f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
+    try:
+        tasks, steps = read_sweep(args.sweep)
+        tasks = choose_tasks(tasks, args.tasks, args.sweep)
+        if not args.summary_only:
+            with stop_at_once():
+                todo = sorted(((updates, i, t, point, src) for i, t in enumerate(tasks)
+                               for point, updates, src in sources(t["folder"], steps)), key=lambda x: x[:2])
+                n = 0
+                for updates, _, t, point, src in todo:  # every task's 100k first, then every 200k, ...
+                    for policy in POLICIES:
+                        n += evaluate_point(t, point, updates, src, policy, args.episodes,
+                                            log=lambda s: print(s, flush=True))
+                print(f"paper_scale: {n} record(s) written, {2 * len(todo) - n} kept", flush=True)
+        write_summary(tasks, args.sweep, args.recipes, steps, args.episodes, command)
+    except (Interrupted, Stopped, GPDPError) as exc:
+        return failed("paper_scale", exc)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,364 @@
+"""experiments/paper_scale.py: the paper-scale campaign's learning curve, model selections and claim (1).
+
+A tiny GPDP run with two snapshots and its final agent is evaluated for real (two episodes per condition): the
+records, their reuse on a rerun and their agreement with `gpdp reproduce`'s learning curves. Made-up records of
+30 episodes, whose numbers are chosen so that every selection, claim and the sentence can be checked by hand,
+test the statistics."""
+
+import json
+import os
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import make_dataset
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import paper_scale  # noqa: E402
+
+from gpdp.evaluation import episode_seed  # noqa: E402
+
+SEEDS = [episode_seed(n) for n in range(30)]
+WINDOW = [301, 400]
+
+
+def sweep_file(tmp_path: Path, folders: dict[str, Path], steps: int) -> Path:
+    lines = ["tasks = [" + ", ".join(f'"{t}"' for t in folders) + "]"]
+    for t, f in folders.items():
+        lines += [f'[task."{t}"]', 'env = "Walker2d-v5"', f'out = "{f}"']
+    lines += ["[[runs]]", 'algorithms = ["gpdp"]', "seeds = [0]", f"steps = {steps}"]
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text("\n".join(lines) + "\n")
+    return sweep
+
+
+# ---------------------------------------------------------------------------------------------------
+# A real tiny run
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A task folder with its dataset and a GPDP run's two snapshots, written by the training's own snapshot
+    saver (networks at two initialisations: the script evaluates what a snapshot holds, however trained)."""
+    import jax
+
+    from gpdp.agents.base import snapshot_saver
+    from gpdp.agents.gpdp import GPDP, GPDPConfig, acting_params
+
+    root = tmp_path_factory.mktemp("paper-scale")
+    folder = root / "tiny-sac0"
+    ds = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    folder.mkdir()
+    ds.save(folder / "dataset.npz")
+    cfg = GPDPConfig(hidden=(16, 16, 16), gp_points=30, num_action_samples=4, gp_max_iter=20)
+    agent = GPDP(cfg, 17, 6)
+    save = snapshot_saver("gpdp", agent.config, ds, folder / "runs" / "gpdp-seed0", 0, None, acting_params)
+    init = jax.jit(agent.init)  # one compilation instead of every layer's eagerly
+    for step in (100, 200):
+        save(init(jax.random.PRNGKey(step)), step)
+    return root, folder, sweep_file(root, {"tiny-sac0": folder}, 400), ds
+
+
+def test_every_snapshot_gets_a_compact_record_reused_on_rerun(tiny_run, capsys):
+    root, folder, sweep, ds = tiny_run
+    argv = ["--sweep", str(sweep), "--recipes", str(root / "no-recipes"), "--episodes", "2"]
+    assert paper_scale.main(argv) == 0
+    names = sorted(p.name for p in (folder / "curve").iterdir())
+    assert names == [f"{p}-{k}.json" for p in ("step-0000100", "step-0000200") for k in ("diffusion", "gpdp")]
+    for name in ("step-0000100", "step-0000200"):  # the guidance was fitted into each snapshot
+        assert (folder / "runs" / "gpdp-seed0" / "snapshots" / name / "guidance.npz").exists()
+    rec = json.loads((folder / "curve" / "step-0000100-gpdp.json").read_text())
+    assert rec["algorithm"] == "GPDP" and rec["updates"] == 100 and rec["sampler"]["guided"]
+    u = json.loads((folder / "curve" / "step-0000100-diffusion.json").read_text())
+    assert u["algorithm"] == "Diffusion (no guidance)" and not u["sampler"]["guided"]
+    text = (folder / "curve" / "step-0000100-gpdp.json").read_text()
+    assert "rewards" not in text and "trace" not in text  # no per-step rewards, no traces file beside it
+    assert not list((folder / "curve").glob("*.npz"))
+    for c in ("normal", "shifted"):
+        eps = rec["conditions"][c]["episodes"]
+        assert [e["seed"] for e in eps] == SEEDS[:2] and all({"return", "length"} <= set(e) for e in eps)
+    assert all(e["phases"]["window"] == WINDOW and "walks_again" in e["phases"]
+               for e in rec["conditions"]["shifted"]["episodes"])
+    assert "phases" not in rec["conditions"]["normal"]["episodes"][0]
+    res = json.loads((root / "results.json").read_text())
+    t = res["tasks"][0]
+    assert [p["updates"] for p in t["points"]] == [100, 200] and not t["points"][-1]["final"]
+    assert "(a) the final agent (400 updates): not reached yet: latest snapshot 200" in (root / "table.md").read_text()
+    assert (root / "fig_tiny-sac0.png").stat().st_size > 1000
+    assert res["episodes"] == 2 and res["git_commit"] and res["machine"]["cpus"]
+    # a rerun evaluates nothing: every record matches its agent files, episodes and settings
+    mtimes = {p.name: p.stat().st_mtime_ns for p in (folder / "curve").iterdir()}
+    capsys.readouterr()
+    assert paper_scale.main(argv) == 0
+    assert "0 record(s) written, 4 kept" in capsys.readouterr().out
+    assert {p.name: p.stat().st_mtime_ns for p in (folder / "curve").iterdir()} == mtimes
+
+
+def test_the_records_have_the_learning_curves_evaluation_key(tiny_run, tmp_path):
+    """`gpdp reproduce`'s learning curves take a record of this script, put in their cache, as their own
+    evaluation of that snapshot: the same agent files, guidance, episodes, episode seeds and sampler settings."""
+    import shutil
+
+    from gpdp.agents.gpdp import GPDPConfig
+    from gpdp.profiles import sampler_options
+    from gpdp.reproduce import learning_curves
+
+    root, folder, sweep, ds = tiny_run
+    if not (folder / "curve" / "step-0000200-gpdp.json").exists():
+        paper_scale.main(["--sweep", str(sweep), "--recipes", str(root / "none"), "--episodes", "2"])
+    runs = tmp_path / "runs" / "gpdp-seed0" / "snapshots"
+    runs.mkdir(parents=True)
+    (runs / "step-0000200").symlink_to(folder / "runs" / "gpdp-seed0" / "snapshots" / "step-0000200")
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    for policy, tag in (("gpdp", "gpdp"), ("diffusion", "diffusion")):
+        shutil.copy(folder / "curve" / f"step-0000200-{policy}.json", cache / f"gpdp-seed0-{tag}-step-0000200.json")
+    logs = []
+    pts = learning_curves(tmp_path / "runs", ds, "Walker2d-v5", 2, "protocol", cache, False, logs.append,
+                          sampler_options("recommended", GPDPConfig))
+    assert logs == [] and [p["algorithm"] for p in pts] == ["GPDP", "Diffusion (no guidance)"]  # nothing evaluated
+    assert [p["point"] for p in pts] == ["step-0000200"] * 2
+
+
+# ---------------------------------------------------------------------------------------------------
+# Made-up records: 30 episodes, numbers chosen by hand
+
+
+def condition(first10: float, other20: float, walks: int = 0, shifted: bool = False) -> dict:
+    returns = [first10] * 10 + [other20] * 20
+    eps = []
+    for i, (s, r) in enumerate(zip(SEEDS, returns, strict=True)):
+        e = {"seed": s, "return": r, "length": 1000}
+        if shifted:
+            e["phases"] = {"window": WINDOW, "before": 1000.0, "during": 300.0, "after": r - 1300.0,
+                           "walks_again": i < walks}
+        eps.append(e)
+    return {"average": float(np.mean(returns)), "episodes": eps}
+
+
+def point(folder: Path, updates: int, policy: str, normal: float, shifted: tuple[float, float], walks: int = 0,
+          final: bool = False, params_hash: str = "p", guidance: str = "g", msgpack: str = "m") -> None:
+    name = "final" if final else f"step-{updates:07d}"
+    rec = {"kind": "gpdp-paper-scale-point", "task": folder.name, "point": name, "updates": updates, "final": final,
+           "algorithm": paper_scale.POLICIES[policy], "policy": policy, "source": f"{folder}/snap/{name}",
+           "params_hash": params_hash, "dataset_hash": "d", "header_machine": {"cpus": 2, "cpu_model": "CPU A"},
+           "guidance_arrays_sha256": guidance,
+           "evaluated": {"git_commit": "abc1234", "machine": {"cpus": 2, "cpu_model": "CPU B"}, "seconds": 60.0},
+           "conditions": {"normal": condition(normal, normal), "shifted": condition(*shifted, walks, shifted=True)},
+           "evaluated_on": {"agent_files": {"agent.msgpack": msgpack}}}
+    (folder / "curve").mkdir(parents=True, exist_ok=True)
+    (folder / "curve" / f"{name}-{policy}.json").write_text(json.dumps(rec))
+
+
+def recipe(recipes: Path, label: str, params_hash: str = "p", msgpack: bytes = b"weights") -> None:
+    """The recipe campaign's record: SAC-S 1200 on every shifted episode, SAC-D 2500 on the first 10 and 1000 on
+    the others (1500 over 30), D-QL 1400; its GPDP 4000 / 1600, unguided 4000 / 2000."""
+    shifted = {"SAC-S": (1200.0, 1200.0), "SAC-D": (2500.0, 1000.0), "D-QL": (1400.0, 1400.0),
+               "GPDP": (1600.0, 1600.0), "Diffusion (no guidance)": (2000.0, 2000.0)}
+    records = {a: [{"algorithm": a, "conditions": {"normal": condition(4000.0, 4000.0),
+                                                   "shifted": condition(*s, walks=3, shifted=True)}}]
+               for a, s in shifted.items()}
+    d = recipes / label
+    (d / "runs" / "gpdp-seed0").mkdir(parents=True)
+    (d / "results.json").write_text(json.dumps({"kind": "gpdp-reproduce", "git_commit": "e4be24a",
+                                                "machine": {"cpus": 2}, "records": records}))
+    (d / "runs" / "gpdp-seed0" / "agent.json").write_text(json.dumps(
+        {"params_hash": params_hash, "dataset_hash": "d", "trained_steps": 100_000,
+         "provenance": {"machine": {"cpus": 2, "cpu_model": "CPU C", "instruction_set": "AVX-512, float32"}}}))
+    (d / "runs" / "gpdp-seed0" / "agent.msgpack").write_bytes(msgpack)
+
+
+def made_up(tmp_path: Path, updates=(100_000, 200_000, 300_000), **kw) -> tuple[Path, Path]:
+    """GPDP shifted per (first 10, other 20): 100k (1000, 2000), 200k (3000, 1000), 300k (2000, 1500); normal
+    4000, 4100, 4500. The unguided networks: 2000, 1500, 1000 on every shifted episode."""
+    folder = tmp_path / "task-sac0"
+    gpdp = {100_000: (4000.0, (1000.0, 2000.0), 5), 200_000: (4100.0, (3000.0, 1000.0), 8),
+            300_000: (4500.0, (2000.0, 1500.0), 12)}
+    unguided = {100_000: 2000.0, 200_000: 1500.0, 300_000: 1000.0}
+    for n in updates:
+        point(folder, n, "gpdp", *gpdp[n], **kw)
+        point(folder, n, "diffusion", 4000.0, (unguided[n], unguided[n]), 2)
+    recipe(tmp_path / "recipes", folder.name, msgpack=b"weights")
+    return folder, sweep_file(tmp_path, {folder.name: folder}, 2_000_000)
+
+
+def summary(tmp_path, folder, sweep) -> dict:
+    assert paper_scale.main(["--sweep", str(sweep), "--recipes", str(tmp_path / "recipes"), "--summary-only"]) == 0
+    return json.loads((sweep.parent / "results.json").read_text())["tasks"][0]
+
+
+def test_selection_on_the_first_10_episodes_is_reported_on_the_other_20(tmp_path):
+    folder, sweep = made_up(tmp_path)
+    t = summary(tmp_path, folder, sweep)
+    c = t["selections"]["best_shifted_first10"]
+    # 200k has the best average on episodes 0-9 (3000) although its 30-episode average (1666.7) ties 100k's
+    assert c["updates"] == 200_000 and c["selection_seeds"] == SEEDS[:10] and c["report_seeds"] == SEEDS[10:]
+    assert c["selected_on_first10"] == 3000.0 and c["same_episodes_paper_practice"] == 3000.0
+    assert c["reported_on_other"] == 1000.0 and c["reported_on_other_ci95"] == [1000.0, 1000.0]
+    b = t["selections"]["best_normal"]
+    assert b["updates"] == 300_000 and b["normal"] == 4500.0 and b["shifted"] == pytest.approx(5000 / 3)
+    assert t["selections"]["final"] == {"point": None, "not_reached": True, "latest_snapshot": 300_000}
+    md = (sweep.parent / "table.md").read_text()
+    assert "(a) the final agent (2,000,000 updates): not reached yet: latest snapshot 300,000" in md
+    assert "the paper's practice (selected and reported on the same episodes): 3000.0 on episodes 0-9" in md
+    assert "its shifted average on the other 20 (episodes 10-29, disjoint from the selection): 1000.0" in md
+    assert "| 200,000 | 4100.0 [4100, 4100] | 1666.7 [" in md and "| 8/30 / 2/30 |" in md
+
+
+def test_claim_1_against_the_recipe_baselines_on_the_same_episodes(tmp_path):
+    folder, sweep = made_up(tmp_path)
+    claims = {c["where"].split(" (")[0]: c for c in summary(tmp_path, folder, sweep)["claims"]}
+    latest = claims["the latest point"]  # 1666.7 against 1200 / 1500 / 1400
+    assert latest["holds"] and latest["best_baseline"] == "SAC-D" and latest["baselines"]["SAC-D"] == 1500.0
+    assert claims["(b) the snapshot with the best normal average"]["holds"]
+    # on episodes 10-29 GPDP's 1000 is not above SAC-D's 1000 there (nor D-QL's 1400)
+    disjoint = claims["(c) the snapshot with the best shifted average on episodes 0-9"]
+    assert disjoint["holds"] is False and disjoint["gpdp"] == 1000.0
+    assert disjoint["baselines"] == {"SAC-S": 1200.0, "SAC-D": 1000.0, "D-QL": 1400.0}
+    # on episodes 0-9, as the paper selects and reports, GPDP's 3000 beats SAC-D's 2500 there
+    paper = claims["(c) the same snapshot, the paper's practice: selected and reported on episodes 0-9"]
+    assert paper["holds"] and paper["baselines"]["SAC-D"] == 2500.0
+    md = (sweep.parent / "table.md").read_text()
+    assert "- DOES NOT HOLD, (c) the snapshot with the best shifted average on episodes 0-9 (200,000 updates)" in md
+
+
+def test_the_sentence_on_training_length_is_made_from_the_numbers(tmp_path):
+    folder, sweep = made_up(tmp_path)
+    t = summary(tmp_path, folder, sweep)
+    s = t["sentence"]
+    # unguided 2000 -> 1000 on every episode: falls; GPDP +1000 on 10 episodes and -500 on 20: no change
+    assert t["training_length"]["unguided"]["verdict"] == "falls"
+    assert t["training_length"]["gpdp"]["verdict"] == "no change"
+    assert t["training_length"]["gpdp"]["difference"] == pytest.approx(0.0)
+    assert s.startswith("task-sac0: from 100,000 to 300,000 updates the unguided networks' shifted average falls "
+                        "(2000 [2000, 2000] -> 1000 [1000, 1000], paired difference -1000 [-1000, -1000]")
+    assert "and GPDP's holds" in s and "the guidance keeps GPDP from it" in s
+    assert s.endswith("so far (300,000 of 2,000,000 updates).")
+    assert "Training length: " + s in (sweep.parent / "table.md").read_text()
+
+
+def test_two_snapshots_are_too_early_to_tell(tmp_path):
+    folder, sweep = made_up(tmp_path, updates=(100_000, 200_000))
+    t = summary(tmp_path, folder, sweep)
+    assert t["sentence"] == ("task-sac0: too early to tell: 2 snapshots evaluated (up to 200,000 updates), the trend "
+                             "needs at least 3.")
+    assert t["training_length"]["verdict"] == "too early to tell"
+
+
+def test_the_free_check_reports_what_it_measures(tmp_path):
+    import hashlib
+
+    folder, sweep = made_up(tmp_path, msgpack=hashlib.sha256(b"weights").hexdigest())
+    fc = summary(tmp_path, folder, sweep)["free_check"]
+    assert fc["params_hash"]["identical"] and fc["agent_msgpack_sha256"]["identical"]
+    assert fc["guidance_arrays_sha256"] == {"snapshot": "g", "recipe": None, "identical": False,
+                                            "about": "every array of guidance.npz but its fit time"}
+    e = fc["evaluations"]["GPDP"]
+    assert e["shifted"]["snapshot"] == pytest.approx(5000 / 3) and e["shifted"]["recipe"] == 1600.0
+    assert e["normal"]["difference"] == 0.0 and e["normal"]["identical_episodes"] == 30
+    assert e["shifted"]["identical_episodes"] == 0 and e["walks_again"] == {"snapshot": 5, "recipe": 3}
+    md = (sweep.parent / "table.md").read_text()
+    assert "- acting parameters (`params_hash`): identical (p / p); agent.msgpack bytes identical" in md
+    assert "GPDP, this snapshot vs the recipe table: normal 4000.0 vs 4000.0 (+0.0; 30/30 episodes" in md
+    # other parameters: said so, with the same comparison of the evaluations
+    point(folder, 100_000, "gpdp", 4000.0, (1000.0, 2000.0), 5, params_hash="q")
+    fc = summary(tmp_path, folder, sweep)["free_check"]
+    assert not fc["params_hash"]["identical"] and fc["evaluations"]["GPDP"]["shifted"]["difference"] == \
+        pytest.approx(5000 / 3 - 1600)
+    assert "- acting parameters (`params_hash`): different (q / p)" in (sweep.parent / "table.md").read_text()
+
+
+def test_the_final_agent_is_selection_a_and_its_claim(tmp_path):
+    folder, sweep = made_up(tmp_path)
+    point(folder, 2_000_000, "gpdp", 4200.0, (1000.0, 1000.0), 1, final=True)
+    t = summary(tmp_path, folder, sweep)
+    a = t["selections"]["final"]
+    assert a["updates"] == 2_000_000 and a["shifted"] == 1000.0
+    assert a["claim1"]["holds"] is False and a["claim1"]["where"] == "(a) the final agent (2,000,000 updates)"
+    assert "(a) the final agent (2,000,000 updates): normal 4200.0" in (sweep.parent / "table.md").read_text()
+
+
+def test_a_missing_task_folder_is_one_line_and_a_non_zero_exit(tmp_path, capsys):
+    sweep = sweep_file(tmp_path, {"gone-sac0": tmp_path / "gone-sac0"}, 200)
+    assert paper_scale.main(["--sweep", str(sweep), "--summary-only"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("paper_scale: error: no task folder") and "gone-sac0" in err
+    assert paper_scale.main(["--sweep", str(sweep), "--tasks", "other"]) == 2
+    assert "has no task other" in capsys.readouterr().err
+
+
+def fake_snapshot(tmp_path: Path) -> Path:
+    folder = tmp_path / "task-sac0"
+    snap = folder / "runs" / "gpdp-seed0" / "snapshots" / "step-0000100"
+    snap.mkdir(parents=True)
+    (snap / "agent.json").write_text(json.dumps({"trained_steps": 100}))
+    np.savez(snap / "guidance.npz", x=np.zeros(1))  # no fit: the evaluation or the write is interrupted
+    return folder
+
+
+def fake_evaluation(calls: list | None = None):
+    cond = {c: {"average": 1.0, "episodes": [{"seed": 2203, "return": 1.0, "length": 1, "rewards": [1.0]}],
+                "shift": None} for c in ("normal", "shifted")}
+
+    def evaluate(snap, algo, dataset, env, episodes, episode_seeds, settings, *a, **k):
+        from gpdp.reproduce import evaluation_key
+
+        if calls is not None:
+            calls.append((snap.name, algo, episodes))
+        return {"evaluated_on": evaluation_key(snap, algo, env, episodes, episode_seeds, settings), "sampler": {},
+                "conditions": cond}
+    return evaluate
+
+
+def test_a_record_of_other_episodes_or_another_agent_is_evaluated_again(tmp_path, monkeypatch):
+    import gpdp.reproduce
+
+    folder = fake_snapshot(tmp_path)
+    calls = []
+    monkeypatch.setattr(gpdp.reproduce, "evaluate_snapshot", fake_evaluation(calls))
+    sweep = sweep_file(tmp_path, {folder.name: folder}, 200)
+    argv = ["--sweep", str(sweep), "--recipes", str(tmp_path)]
+    assert paper_scale.main(argv) == 0 and len(calls) == 2
+    assert paper_scale.main(argv) == 0 and len(calls) == 2  # nothing changed: nothing evaluated
+    assert paper_scale.main([*argv, "--episodes", "3"]) == 0 and calls[2:] == [
+        ("step-0000100", "GPDP", 3), ("step-0000100", "Diffusion (no guidance)", 3)]
+    np.savez(folder / "runs" / "gpdp-seed0" / "snapshots" / "step-0000100" / "guidance.npz", x=np.ones(1))
+    assert paper_scale.main([*argv, "--episodes", "3"]) == 0  # another guidance: both again (its digest keys both)
+    assert len(calls) == 6
+    assert paper_scale.main([*argv, "--episodes", "3", "--summary-only"]) == 0 and len(calls) == 6
+
+
+def test_a_signal_during_an_evaluation_leaves_no_record(tmp_path, monkeypatch):
+    import gpdp.reproduce
+
+    folder = fake_snapshot(tmp_path)
+
+    def evaluate(*a, **k):
+        os.kill(os.getpid(), signal.SIGTERM)
+        raise AssertionError("the signal should have stopped the evaluation")
+
+    monkeypatch.setattr(gpdp.reproduce, "evaluate_snapshot", evaluate)
+    sweep = sweep_file(tmp_path, {folder.name: folder}, 200)
+    assert paper_scale.main(["--sweep", str(sweep), "--recipes", str(tmp_path)]) == 128 + signal.SIGTERM
+    assert not (folder / "curve").exists() or not list((folder / "curve").iterdir())
+    assert signal.getsignal(signal.SIGTERM) is not None  # the handlers are given back
+
+
+def test_a_signal_while_a_record_is_written_finishes_the_write(tmp_path, monkeypatch):
+    import gpdp.reproduce
+
+    folder = fake_snapshot(tmp_path)
+    monkeypatch.setattr(gpdp.reproduce, "evaluate_snapshot", fake_evaluation())
+    real = paper_scale.write_record
+
+    def write(path, doc):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(path, doc)
+
+    monkeypatch.setattr(paper_scale, "write_record", write)
+    sweep = sweep_file(tmp_path, {folder.name: folder}, 200)
+    assert paper_scale.main(["--sweep", str(sweep), "--recipes", str(tmp_path)]) == 128 + signal.SIGTERM
+    assert [p.name for p in (folder / "curve").iterdir()] == ["step-0000100-gpdp.json"]  # whole, and no .tmp
+    assert json.loads((folder / "curve" / "step-0000100-gpdp.json").read_text())["updates"] == 100
