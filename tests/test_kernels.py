@@ -264,3 +264,109 @@ def test_bench_names_the_machine_and_the_matmul_limit_and_refuses_unknown_keys(c
     assert m["cpu_model"] == cpu_model() and m["instruction_set"] == instruction_set_path() != ""
     assert res["packages"]["jax"] and res["packages"]["numpy"]
     assert m["cpu_model"] in format_bench(res) and m["instruction_set"] in format_bench(res)
+
+
+# ---- float32-blas: float32 products by the process's BLAS through the FFI call ----------------------------------
+
+HAS_BLAS = kernels.blas_route().startswith("blas")
+needs_blas = pytest.mark.skipif(not HAS_BLAS, reason="no CBLAS sgemm found in this process")
+
+
+@needs_blas
+@pytest.mark.parametrize("m,k,n", SHAPES)
+def test_blas_product_and_its_gradient_are_xlas_within_float32_rounding(m, k, n):
+    """Forward and both backward products against float64 references, within float32 summation error."""
+    rng = np.random.default_rng(m * 7 + k * 3 + n)
+    x = jnp.asarray(rng.normal(size=(m, k)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(k, n)), jnp.float32)
+    x64, w64 = np.asarray(x, np.float64), np.asarray(w, np.float64)
+    tol = 8 * k * np.finfo(np.float32).eps * (np.abs(x64) @ np.abs(w64)).max()
+    out = jax.jit(kernels.blas_matmul)(x, w)
+    assert out.shape == (m, n) and out.dtype == jnp.float32
+    assert np.abs(np.asarray(out, np.float64) - x64 @ w64).max() <= tol
+    g = jnp.asarray(rng.normal(size=(m, n)), jnp.float32)
+    dx, dw = jax.jit(jax.vjp(kernels.blas_matmul, x, w)[1])(g)
+    g64 = np.asarray(g, np.float64)
+    assert np.abs(np.asarray(dx, np.float64) - g64 @ w64.T).max() <= 8 * n * np.finfo(np.float32).eps * (
+        np.abs(g64) @ np.abs(w64.T)).max()
+    assert np.abs(np.asarray(dw, np.float64) - x64.T @ g64).max() <= 8 * m * np.finfo(np.float32).eps * (
+        np.abs(x64.T) @ np.abs(g64)).max()
+
+
+@needs_blas
+def test_blas_product_takes_leading_axes_vmap_and_repeats_bit_for_bit():
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.normal(size=(4, 64, 33)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(2, 33, 30)), jnp.float32)
+    f = jax.jit(kernels.blas_matmul)
+    out = f(x, w[0])
+    assert out.shape == (4, 64, 30)
+    assert np.array_equal(np.asarray(out), np.asarray(f(x, w[0])))
+    np.testing.assert_allclose(np.asarray(out), np.asarray(x @ w[0]), rtol=1e-5, atol=1e-4)
+    ens = jax.jit(jax.vmap(kernels.blas_matmul, (None, 0)))(x[0], w)
+    np.testing.assert_allclose(np.asarray(ens), np.asarray(jnp.einsum("mk,ekn->emn", x[0], w)), rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError, match="Dense's contraction"):
+        kernels.blas_dot_general(jnp.ones((2, 3)), jnp.ones((2, 3)), (((0,), (0,)), ((), ())))
+    assert kernels.dot_general_for("float32-blas") is kernels.blas_dot_general
+    assert kernels.blas_status().startswith("blas (") and "sgemm" in kernels.blas_status()
+
+
+def test_auto_never_resolves_to_float32_blas():
+    assert kernels.resolve_precision("auto") in ("float32", "bfloat16")
+    assert kernels.resolve_precision("float32-blas") == "float32-blas"
+
+
+def test_float32_blas_without_a_blas_is_a_clear_error(monkeypatch):
+    """Where no CBLAS sgemm can be found, an agent asking for float32-blas stops with a GPDPError naming float32."""
+    from gpdp.agents.gpdp import GPDP, GPDPConfig
+
+    monkeypatch.setattr(kernels, "_state", {})
+    monkeypatch.setattr(kernels, "find_sgemm", lambda: None)
+    with pytest.raises(GPDPError, match="float32-blas cannot run here: no CBLAS sgemm found.*use float32"):
+        GPDP(GPDPConfig(hidden=(8, 8), matmul_precision="float32-blas"), 3, 2)
+
+
+@needs_blas
+def test_gpdp_and_dql_train_on_the_blas_route_deterministically_and_close_to_xla():
+    """Updates from the same start on both float32 routes: the BLAS route repeats bit for bit, and its losses
+    stay within float32 drift of XLA's after 20 updates."""
+    from gpdp.agents.diffusion_ql import DQL, DQLConfig
+    from gpdp.agents.gpdp import GPDP, GPDPConfig
+    from gpdp.bench import _random_data
+    from gpdp.checkpoint import params_hash
+    from gpdp.training import make_chunk_fn
+
+    data = _random_data(2000)
+    for agent_cls, config_cls, keys in ((GPDP, GPDPConfig, ("eps_loss", "v_loss", "q_loss")),
+                                        (DQL, DQLConfig, ("bc_loss", "critic_loss"))):
+        losses, hashes = {}, []
+        for precision in ("float32", "float32-blas", "float32-blas"):
+            agent = agent_cls(config_cls(hidden=(64, 64), matmul_precision=precision), 17, 6)
+            state = agent.init(jax.random.PRNGKey(0))
+            chunk = make_chunk_fn(agent.update, 64, 20)
+            state, m = chunk(state, data, jax.random.PRNGKey(1), jnp.uint32(0))
+            losses[precision] = {k: float(np.mean(v)) for k, v in m.items()}
+            if precision == "float32-blas":
+                hashes.append(params_hash(state.params if hasattr(state, "params") else state))
+        assert hashes[0] == hashes[1]
+        for key in keys:
+            assert losses["float32-blas"][key] == pytest.approx(losses["float32"][key], rel=1e-3), key
+
+
+def test_bench_names_the_fastest_matmul_library_and_divides_by_it():
+    """matmul_libraries_256_float32 holds numpy's BLAS, XLA and the FFI route, each a positive rate or why it is
+    unavailable; the best is the largest rate, and the update's share divides by it."""
+    from gpdp.bench import format_bench, run_bench
+
+    res = run_bench(quick=True, only=("matmul_libraries_256_float32", "gpdp_update_steps_per_s", "gpdp_update_gflop"))
+    libs = res["matmul_libraries_256_float32"]
+    assert any(k.startswith("numpy (") for k in libs) and "XLA default" in libs
+    assert "XLA + BLAS FFI (float32-blas)" in libs
+    rates = {k: v for k, v in libs.items() if isinstance(v, float)}
+    assert all(v > 0 for v in rates.values()) and len(rates) >= 2
+    assert all(isinstance(v, float) or v.startswith("unavailable (") for v in libs.values())
+    best = res["matmul_best_256_float32"]
+    assert best["gflops"] == max(rates.values()) and rates[best["library"]] == best["gflops"]
+    assert res["gpdp_update_share_of_matmul_rate"] == pytest.approx(
+        res["gpdp_update_gflops_float32"] / best["gflops"], abs=1e-3)
+    assert best["library"] in format_bench(res)

@@ -43,7 +43,9 @@ class DiffusionAgentConfig:
     matmul_precision: str = "auto"
     """Precision of the networks' matmuls in training and acting: float32, bfloat16 (operands rounded to
     bfloat16, float32 accumulation, float32 parameters; on AMX CPUs through gpdp.kernels), or auto: bfloat16
-    where it is accelerated (AMX CPU, GPU), float32 elsewhere. A run records the precision it resolved to."""
+    where it is accelerated (AMX CPU, GPU), float32 elsewhere; float32-blas: float32 products by the BLAS numpy
+    uses (OpenBLAS in its wheels) through gpdp.kernels' FFI call, on CPU only, never picked by auto (slower end
+    to end where measured, docs/performance.md). A run records the precision it resolved to."""
     sampler_variance: str = "posterior"
     """Noise of each reverse step when acting: posterior (DDPM's posterior variance, what the Diffusion-QL code
     samples with; the recommended profile) or beta (Sigma_theta = beta_i, paper eq. 3); training is unaffected."""

@@ -36,9 +36,15 @@ import numpy as np
 
 from gpdp.errors import GPDPError
 
-MATMUL_PRECISIONS = ("auto", "float32", "bfloat16")
+MATMUL_PRECISIONS = ("auto", "float32", "bfloat16", "float32-blas")
 _TARGET = "gpdp_amx_matmul"
 _SOURCE = Path(__file__).with_name("amx_matmul.cc")
+_BLAS_TARGET = "gpdp_blas_matmul"
+_BLAS_SOURCE = Path(__file__).with_name("blas_matmul.cc")
+# CBLAS sgemm names, most specific first, with the width of their integer arguments: numpy's wheels carry an
+# ILP64 OpenBLAS with prefixed, suffixed symbols; a system OpenBLAS, BLIS or MKL exports plain cblas_sgemm (LP64).
+_SGEMM_SYMBOLS = (("scipy_cblas_sgemm64_", 64), ("cblas_sgemm64_", 64), ("scipy_cblas_sgemm", 32),
+                  ("cblas_sgemm", 32))
 _lock = threading.Lock()
 _state: dict = {}
 
@@ -54,7 +60,9 @@ def resolve_precision(precision: str) -> str:
 
     bfloat16 is the default where it runs faster because it measured 1.6x float32 on the AMX VM and learned
     the same within seed noise (results/bench/precision/equivalence.md); where it would only be emulated it
-    is slower than float32, so auto keeps float32 there."""
+    is slower than float32, so auto keeps float32 there. 'float32-blas' (XLA's float32 products handed to the
+    BLAS numpy uses) is only taken when asked for: auto does not pick it before a training equivalence check
+    like bfloat16's has been made on the CPUs where it is faster (docs/performance.md)."""
     if check_precision(precision) != "auto":
         return precision
     return "bfloat16" if acceleration() in ("amx", "gpu") else "float32"
@@ -82,31 +90,35 @@ def _compiler() -> str | None:
     return None
 
 
-def build(verbose: bool = False) -> Path:
-    """Compile amx_matmul.cc (once per source, compiler and jaxlib version) and return the library's path.
+def build(verbose: bool = False, source: Path = _SOURCE) -> Path:
+    """Compile a kernel source (amx_matmul.cc by default; once per source, compiler and jaxlib version) and
+    return the library's path.
 
     The library is written to a temporary name and renamed, so an interrupted build leaves nothing half-written.
     Raises GPDPError when there is no C++ compiler or the compiler fails."""
     import jaxlib
 
+    amx = source == _SOURCE
     cxx = _compiler()
     if cxx is None:
-        raise GPDPError("bfloat16 matmuls on AMX need a C++ compiler (c++, g++ or clang++ on PATH, or CXX)")
+        what = "bfloat16 matmuls on AMX" if amx else "matmul precision float32-blas"
+        raise GPDPError(f"{what} needs a C++ compiler (c++, g++ or clang++ on PATH, or CXX)")
     include = jax.ffi.include_dir()
-    flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-mamx-tile", "-mamx-bf16", "-mavx512f", "-mavx512bw",
-             "-mavx512bf16", "-w"]
-    key = hashlib.sha256(_SOURCE.read_bytes() + " ".join([cxx, jaxlib.__version__, *flags]).encode()).hexdigest()
-    lib = _cache_dir() / f"libgpdp_amx_{key[:16]}.so"
+    flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-w"]
+    if amx:
+        flags[4:4] = ["-mamx-tile", "-mamx-bf16", "-mavx512f", "-mavx512bw", "-mavx512bf16"]
+    key = hashlib.sha256(source.read_bytes() + " ".join([cxx, jaxlib.__version__, *flags]).encode()).hexdigest()
+    lib = _cache_dir() / f"libgpdp_{'amx' if amx else 'blas'}_{key[:16]}.so"
     if lib.exists():
         return lib
     lib.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=lib.parent, suffix=".so.part")
     os.close(fd)
     try:
-        proc = subprocess.run([cxx, *flags, f"-I{include}", str(_SOURCE), "-o", tmp], capture_output=True,
+        proc = subprocess.run([cxx, *flags, f"-I{include}", str(source), "-o", tmp], capture_output=True,
                               text=True)
         if proc.returncode != 0:
-            raise GPDPError(f"compiling {_SOURCE.name} with {cxx} failed:\n{proc.stderr.strip()[-2000:]}")
+            raise GPDPError(f"compiling {source.name} with {cxx} failed:\n{proc.stderr.strip()[-2000:]}")
         os.replace(tmp, lib)
     finally:
         if os.path.exists(tmp):
@@ -141,6 +153,71 @@ def _load_amx() -> bool:
         return ok
 
 
+def _loaded_blas_libraries() -> list[str]:
+    """The shared libraries with "blas" or "mkl" in their name that this process has mapped (numpy's first)."""
+    import numpy  # noqa: F401  (maps the BLAS numpy links to)
+
+    try:
+        maps = Path("/proc/self/maps").read_text().splitlines()
+    except OSError:
+        return []
+    paths = []
+    for line in maps:
+        path = line.split()[-1] if len(line.split()) >= 6 else ""
+        name = os.path.basename(path).lower()
+        if path.startswith("/") and (".so" in name) and ("blas" in name or "mkl_rt" in name) and path not in paths:
+            paths.append(path)
+    return sorted(paths, key=lambda p: "numpy" not in p)
+
+
+def find_sgemm() -> tuple[str, str, int, int] | None:
+    """(library path, symbol, its integer width, address) of a CBLAS sgemm this process can call, or None."""
+    for path in _loaded_blas_libraries():
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for symbol, bits in _SGEMM_SYMBOLS:
+            fn = getattr(lib, symbol, None)
+            if fn is not None:
+                return path, symbol, bits, ctypes.cast(fn, ctypes.c_void_p).value
+    return None
+
+
+def _load_blas() -> bool:
+    """Build, load and register the BLAS kernel once; False (and why, in _state) when it cannot run here."""
+    with _lock:
+        if "blas" in _state:
+            return _state["blas"]
+        ok, why = False, ""
+        found = find_sgemm()
+        if found is None:
+            why = "no CBLAS sgemm found among this process's libraries"
+        else:
+            path, symbol, bits, address = found
+            try:
+                handle = ctypes.cdll.LoadLibrary(str(build(source=_BLAS_SOURCE)))
+                if handle.gpdp_blas_set_sgemm(ctypes.c_void_p(address), bits) != 1:
+                    why = "the kernel refused the sgemm it was given"
+                else:
+                    jax.ffi.register_ffi_target(_BLAS_TARGET, jax.ffi.pycapsule(handle.GpdpBlasMatmul), platform="cpu")
+                    _state["blas_handle"] = handle
+                    _state["blas_library"] = f"{os.path.basename(path)}:{symbol}"
+                    ok = True
+            except (GPDPError, OSError) as e:
+                why = str(e).splitlines()[0]
+        _state["blas"], _state["blas_why"] = ok, why
+        return ok
+
+
+def blas_route() -> str:
+    """Where float32-blas products run in this process: 'blas (LIBRARY:SYMBOL)', 'gpu' (XLA's dot there) or
+    'unavailable (reason)'."""
+    if jax.default_backend() != "cpu":
+        return "gpu"
+    return f"blas ({_state['blas_library']})" if _load_blas() else f"unavailable ({_state['blas_why']})"
+
+
 def acceleration() -> str:
     """How bfloat16 matmuls run in this process: 'amx', 'gpu' or 'emulated (reason)'."""
     if jax.default_backend() != "cpu":
@@ -155,6 +232,11 @@ def prepare(precision: str) -> str:
     records name the route) and warns once when the products are only emulated. Returns acceleration()."""
     if resolve_precision(precision) == "float32":
         return "float32"
+    if precision == "float32-blas":
+        route = blas_route()
+        if route.startswith("unavailable"):
+            raise GPDPError(f"matmul precision float32-blas cannot run here: {route[13:-1]}; use float32")
+        return route
     route = acceleration()
     if route.startswith("emulated") and not _state.get("warned"):
         _state["warned"] = True
@@ -169,6 +251,13 @@ def status() -> str:
     if "amx" not in _state:
         return "gpu" if _state.get("gpu") else "unused"
     return "amx" if _state["amx"] else f"emulated ({_state['why']})"
+
+
+def blas_status() -> str:
+    """What this process has used for float32-blas products so far, without building anything."""
+    if "blas" not in _state:
+        return "unused"
+    return f"blas ({_state['blas_library']})" if _state["blas"] else f"unavailable ({_state['blas_why']})"
 
 
 def _product(a: jax.Array, b: jax.Array, trans_a: bool = False, trans_b: bool = False) -> jax.Array:
@@ -218,6 +307,52 @@ def bf16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_elem
     return bf16_matmul(lhs, rhs)
 
 
+def _blas_product(a: jax.Array, b: jax.Array, trans_a: bool = False, trans_b: bool = False) -> jax.Array:
+    """op(a) @ op(b) in float32 by the process's BLAS (on CPU; XLA's dot elsewhere), op = transpose where asked."""
+    if jax.default_backend() != "cpu":
+        return jnp.dot(a.T if trans_a else a, b.T if trans_b else b)
+    if not _load_blas():
+        raise GPDPError(f"matmul precision float32-blas cannot run here: {_state['blas_why']}; use float32")
+    m = a.shape[-1] if trans_a else a.shape[-2]
+    n = b.shape[-2] if trans_b else b.shape[-1]
+    call = jax.ffi.ffi_call(_BLAS_TARGET, jax.ShapeDtypeStruct((m, n), jnp.float32), vmap_method="expand_dims")
+    return call(a, b, trans_a=np.int32(trans_a), trans_b=np.int32(trans_b))
+
+
+@jax.custom_vjp
+def blas_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x: (..., K), w: (K, N) float32 -> (..., N) float32, every product (and its gradient's) through BLAS."""
+    lead = x.shape[:-1]
+    y = _blas_product(x.reshape(-1, x.shape[-1]).astype(jnp.float32), w.astype(jnp.float32))
+    return y.reshape(*lead, w.shape[-1])
+
+
+def _blas_fwd(x, w):
+    return blas_matmul(x, w), (x, w)
+
+
+def _blas_bwd(res, g):
+    x, w = res
+    x2, g2 = x.reshape(-1, x.shape[-1]).astype(jnp.float32), g.reshape(-1, g.shape[-1]).astype(jnp.float32)
+    dx = _blas_product(g2, w.astype(jnp.float32), trans_b=True).reshape(x.shape).astype(x.dtype)
+    dw = _blas_product(x2, g2, trans_a=True).astype(w.dtype)
+    return dx, dw
+
+
+blas_matmul.defvjp(_blas_fwd, _blas_bwd)
+
+
+def blas_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """A `dot_general` for flax.linen.Dense whose products run in BLAS (float32-blas)."""
+    (lc, rc), (lb, rb) = dimension_numbers
+    if tuple(lc) != (lhs.ndim - 1,) or tuple(rc) != (0,) or lb or rb or rhs.ndim != 2:
+        raise ValueError(f"blas_dot_general supports Dense's contraction only, got {dimension_numbers}")
+    return blas_matmul(lhs, rhs)
+
+
 def dot_general_for(precision: str):
     """The dot_general flax.linen.Dense should use for `precision` (None: flax's own, float32)."""
-    return None if resolve_precision(precision) == "float32" else bf16_dot_general
+    resolved = resolve_precision(precision)
+    if resolved == "float32":
+        return None
+    return blas_dot_general if resolved == "float32-blas" else bf16_dot_general
