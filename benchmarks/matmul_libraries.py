@@ -7,8 +7,18 @@ be running:
 
 - the float32 products at the update's shapes, batch 256 (M x K x N): a hidden layer 256 x 256 x 256, a
   critic's first layer 256 x 23 x 256 (17-d state + 6-d action), the noise network's first layer 256 x 39 x
-  256 (+ 16 time features), an output layer 256 x 256 x 6; chained products, median GFLOP/s over repeats;
-- for each XLA setting, GPDP's and D-QL's update/s (paper networks, batch 256, float32; gpdp.bench).
+  256 (+ 16 time features), an output layer 256 x 256 x 6; `calls` independent products of one input with
+  different weights, as a layer's forward and backward passes are, all in one call (numpy: a Python loop; XLA:
+  one compiled program with every product written out, so neither a loop nor a slice of the weights is timed),
+  median GFLOP/s over repeats;
+- the chain y <- y @ q of 256^3 products (q orthogonal), gpdp.bench.chain_gflops, the measure `gpdp bench`
+  names the best library by;
+- for each XLA setting, GPDP's and D-QL's update/s (paper networks, batch 256, float32; gpdp.bench), and for
+  the FFI route (XLA's products handed to numpy's BLAS by gpdp.kernels, matmul precision float32-blas) the same.
+
+An earlier version timed XLA's products inside `lax.map`, whose loop and weight slices cost XLA a third of its
+rate at 256^3 and four fifths at 256 x 23 x 256; a single `jax.jit(lambda a, b: a @ b)` call per product pays
+the dispatch each time (68 against 101 GFLOP/s in one program, same run): neither is what a compiled update sees.
 
     python benchmarks/matmul_libraries.py --out results/bench/matmul_libraries.json
 
@@ -28,6 +38,7 @@ SHAPES = ((256, 256, 256), (256, 23, 256), (256, 39, 256), (256, 256, 6))
 CANDIDATES = {  # name: (kind, XLA_FLAGS)
     "numpy (OpenBLAS)": ("numpy", ""),
     "XLA default": ("xla", ""),
+    "XLA + BLAS FFI (matmul precision float32-blas)": ("blas-ffi", ""),
     "XLA + oneDNN (--xla_cpu_use_onednn)": ("xla", "--xla_cpu_use_onednn=true"),
     "XLA + XNNPACK dots (--xla_cpu_experimental_xnn_fusion_type=dot)": (
         "xla", "--xla_cpu_experimental_xnn_fusion_type=dot"),
@@ -64,24 +75,32 @@ def _worker(kind: str, calls: int, repeats: int, updates: bool) -> dict:
             import jax
             import jax.numpy as jnp
 
-            ws = jnp.asarray(np.stack(w))
+            from gpdp import kernels
 
-            @jax.jit
-            def many(x, ws):  # independent products of one input, as a layer's forward and backward passes are
-                return jax.lax.map(lambda wi: x @ wi, ws)
+            mm = kernels.blas_matmul if kind == "blas-ffi" else (lambda a, b: a @ b)
+            ws = [jnp.asarray(wi) for wi in w]
+
+            def many_of(x, ws, mm=mm):  # every product written out in one program: no loop, no slice of the weights
+                return [mm(x, wi) for wi in ws]
+
+            many = jax.jit(many_of)
 
             xs = jnp.asarray(x)
-            seconds = median(lambda xs=xs, ws=ws: jax.block_until_ready(many(xs, ws)))
+            seconds = median(lambda xs=xs, ws=ws, many=many: jax.block_until_ready(many(xs, ws)))
         out["products"][f"{m}x{k}x{n}"] = round(2 * m * k * n * calls / seconds / 1e9, 1)
-    if kind == "xla" and updates:
+    from gpdp.bench import chain_gflops
+
+    out["chain_256"] = round(chain_gflops(kind, 256, calls, repeats), 1)
+    if kind != "numpy" and updates:
         from gpdp.agents.diffusion_ql import DQL, DQLConfig
         from gpdp.agents.gpdp import GPDP, GPDPConfig
         from gpdp.bench import update_steps_per_s
 
+        precision = "float32-blas" if kind == "blas-ffi" else "float32"
         out["gpdp_update_steps_per_s"] = round(update_steps_per_s(
-            GPDP(GPDPConfig(matmul_precision="float32"), 17, 6), 256, 200, repeats), 1)
+            GPDP(GPDPConfig(matmul_precision=precision), 17, 6), 256, 200, repeats), 1)
         out["dql_update_steps_per_s"] = round(update_steps_per_s(
-            DQL(DQLConfig(matmul_precision="float32"), 17, 6), 256, 50, repeats), 1)
+            DQL(DQLConfig(matmul_precision=precision), 17, 6), 256, 50, repeats), 1)
     return out
 
 
@@ -112,10 +131,13 @@ def main(argv: list[str] | None = None) -> int:
         print(name, json.dumps(rows[name]), flush=True)
     ok = {n: r for n, r in rows.items() if "products" in r}
     best = max(ok, key=lambda n: ok[n]["products"]["256x256x256"])
+    best_chain = max(ok, key=lambda n: ok[n]["chain_256"])
     record = {"kind": "gpdp-matmul-libraries", "git_commit": git_commit(), "machine": machine(),
               "threads": os.cpu_count(), "calls": args.calls, "repeats": args.repeats, "candidates": rows,
-              "best_256": {"library": best, "gflops": ok[best]["products"]["256x256x256"]}}
-    print(f"best 256x256x256 float32 product: {best}, {ok[best]['products']['256x256x256']} GFLOP/s")
+              "best_256": {"library": best, "gflops": ok[best]["products"]["256x256x256"]},
+              "best_chain_256": {"library": best_chain, "gflops": ok[best_chain]["chain_256"]}}
+    print(f"best 256x256x256 float32 product: {best}, {ok[best]['products']['256x256x256']} GFLOP/s; "
+          f"best chain: {best_chain}, {ok[best_chain]['chain_256']} GFLOP/s")
     if args.out:
         atomic_write_json(args.out, record)
     return 0

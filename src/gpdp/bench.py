@@ -2,16 +2,22 @@
 
 Keys: gpdp_update_steps_per_s (batch 256, the paper's networks, Adam, matmuls in the default precision, named
 by `matmul_precision`) with gpdp_update_steps_per_s_float32 / _bfloat16 for each precision (the default's is
-the same measurement), the same three for dql_update_steps_per_s, gpdp_action_ms_1 / _10 (one guided
+the same measurement; in a full run also _float32_blas where that route can run), the same for
+dql_update_steps_per_s, gpdp_action_ms_1 / _10 (one guided
 action for 1 / 10 environments, numpy in and out, GP with 1000 points), gp_fit_s_1000 / gp_fit_s_5000
 (hyper-parameter fit + factorisation, 17-d states, 6 outputs), dql_update_steps_per_s,
 sgpr_fit_s_50000_m1000 (sparse GP, 50k states, 1000 inducing points, sigma_p^2 held at 4 as the recommended
 profile does), gpdp_action_ms_1_m1000 / _10_m1000 (one guided action with that sparse GP).
 
-The limit the updates run against: matmul_gflops_256_float32 (a 256 x 256 x 256 float32 product in XLA, the
-shape of a hidden layer at batch 256) and gpdp_update_gflop (XLA's count of one GPDP update's floating-point
-work); gpdp_update_gflops_float32 = updates/s x GFLOP per update, and its share of the matmul rate says how near
-the update runs to what this CPU's products allow.
+The limit the updates run against: matmul_gflops_256_float32 (a chain of 256 x 256 x 256 float32 products in
+XLA, the shape of a hidden layer at batch 256) and gpdp_update_gflop (XLA's count of one GPDP update's
+floating-point work); gpdp_update_gflops_float32 = updates/s x GFLOP per update. XLA's product is not the only
+one on a CPU, so matmul_libraries_256_float32 measures the same chain of products (each one's input the
+previous one's output, an orthogonal matrix so nothing grows) in every library this process can call: numpy's
+BLAS, XLA's default CPU dot, the BLAS through gpdp.kernels' FFI call (matmul precision float32-blas) and, in a
+full run, XLA's dot under its oneDNN and XNNPACK options (one child process each, XLA reads its flags at
+start). matmul_best_256_float32 names the fastest; gpdp_update_share_of_matmul_rate is the update's rate over
+that best one, gpdp_update_share_of_xla_matmul_rate over XLA's tanh chain (the older key).
 """
 
 from __future__ import annotations
@@ -118,7 +124,12 @@ def sgpr_fit_s(n: int, m: int, repeats: int) -> float:
 
 KEYS = ("gpdp_update_steps_per_s", "dql_update_steps_per_s", "gpdp_action_ms_1", "gpdp_action_ms_10",
         "gp_fit_s_1000", "gp_fit_s_5000", "sgpr_fit_s_50000_m1000", "gpdp_action_ms_1_m1000",
-        "gpdp_action_ms_10_m1000", "matmul_gflops_256_float32", "gpdp_update_gflop")
+        "gpdp_action_ms_10_m1000", "matmul_gflops_256_float32", "matmul_libraries_256_float32", "gpdp_update_gflop")
+
+# XLA options that hand its CPU dots to another library (measured in a child process each; `None` where this
+# jaxlib does not know the flag: the child then fails and the library is reported as unavailable)
+XLA_LIBRARY_FLAGS = {"XLA + oneDNN": "--xla_cpu_use_onednn=true",
+                     "XLA + XNNPACK": "--xla_cpu_experimental_xnn_fusion_type=dot"}
 
 
 def matmul_gflops(n: int = 256, calls: int = 200, repeats: int = 5) -> float:
@@ -131,6 +142,72 @@ def matmul_gflops(n: int = 256, calls: int = 200, repeats: int = 5) -> float:
 
     jax.block_until_ready(chain(a))
     return 2 * n**3 * calls / _median_time(lambda: jax.block_until_ready(chain(a)), repeats) / 1e9
+
+
+def _orthogonal(n: int) -> np.ndarray:
+    q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(n, n)))
+    return q.astype(np.float32)
+
+
+def chain_gflops(library: str, n: int = 256, calls: int = 100, repeats: int = 5) -> float:
+    """GFLOP/s of `calls` chained n x n x n float32 products, y <- y @ q (q orthogonal), by one library in this
+    process: 'numpy' (its BLAS, a Python loop), 'xla' (XLA's dot in one compiled loop) or 'blas-ffi' (the BLAS
+    through gpdp.kernels' FFI call, in the same compiled loop)."""
+    q = _orthogonal(n)
+    x0 = np.random.default_rng(1).normal(size=(n, n)).astype(np.float32)
+    if library == "numpy":
+        def run():
+            y = x0
+            for _ in range(calls):
+                y = y @ q
+            return y
+    else:
+        from gpdp import kernels
+
+        mm = (lambda y, w: y @ w) if library == "xla" else kernels.blas_matmul
+        qj, xj = jnp.asarray(q), jnp.asarray(x0)
+        loop = jax.jit(lambda y: jax.lax.fori_loop(0, calls, lambda _, y: mm(y, qj), y))
+
+        def run():
+            return jax.block_until_ready(loop(xj))
+    run()  # compile, warm up
+    return 2 * n**3 * calls / _median_time(run, repeats) / 1e9
+
+
+def _library_in_child(flags: str, n: int, calls: int, repeats: int) -> float | str:
+    """chain_gflops('xla') in a child process whose XLA_FLAGS add `flags`; an error line when it fails."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()}
+    code = ("import json, sys; from gpdp.bench import chain_gflops; "
+            f"print(json.dumps(chain_gflops('xla', {n}, {calls}, {repeats})))")
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    if proc.returncode != 0:
+        return "unavailable (" + ((proc.stderr.strip().splitlines() or ["failed"])[-1])[:200] + ")"
+    return float(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def matmul_libraries(n: int = 256, calls: int = 100, repeats: int = 5, children: bool = True) -> dict:
+    """{library: GFLOP/s or 'unavailable (why)'} for the chain of n^3 float32 products in each library."""
+    from threadpoolctl import threadpool_info
+
+    from gpdp import kernels
+
+    blas = [f"{i.get('internal_api')} {i.get('version') or ''}".strip() + f", {i.get('architecture')} kernel"
+            for i in threadpool_info() if i.get("user_api") == "blas"]
+    out: dict = {f"numpy ({blas[0] if blas else 'its BLAS'})": round(chain_gflops("numpy", n, calls, repeats), 1),
+                 "XLA default": round(chain_gflops("xla", n, calls, repeats), 1)}
+    route = kernels.blas_route()
+    out["XLA + BLAS FFI (float32-blas)"] = (round(chain_gflops("blas-ffi", n, calls, repeats), 1)
+                                           if route.startswith("blas") else route)
+    if children:
+        for name, flags in XLA_LIBRARY_FLAGS.items():
+            rate = _library_in_child(flags, n, calls, repeats)
+            out[f"{name} ({flags})"] = round(rate, 1) if isinstance(rate, float) else rate
+    return out
 
 
 def update_gflop(agent, batch_size: int = 256) -> float | None:
@@ -168,9 +245,11 @@ def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
         if not want(key):
             continue
         default = config_cls().resolved().matmul_precision
-        for precision in ("float32", "bfloat16"):
+        # float32-blas (the BLAS through gpdp.kernels' FFI call) beside XLA's float32 where it can run, in a full run
+        extra = ("float32-blas",) if not quick and kernels.blas_route().startswith("blas") else ()
+        for precision in ("float32", "bfloat16", *extra):
             agent = agent_cls(config_cls(matmul_precision=precision), 17, 6)
-            res[f"{key}_{precision}"] = round(update_steps_per_s(agent, 256, updates, reps), 1)
+            res[f"{key}_{precision.replace('-', '_')}"] = round(update_steps_per_s(agent, 256, updates, reps), 1)
         res[key] = res[f"{key}_{default}"]
         res["matmul_precision"] = default
     if any(k.endswith("_bfloat16") for k in res):
@@ -191,14 +270,23 @@ def run_bench(quick: bool = False, only: tuple[str, ...] = ()) -> dict:
                                                                        sparse=True), 3)
     if want("matmul_gflops_256_float32"):
         res["matmul_gflops_256_float32"] = round(matmul_gflops(calls=50 if quick else 200), 1)
+    if want("matmul_libraries_256_float32"):
+        libs = matmul_libraries(calls=50 if quick else 100, repeats=3 if quick else 5, children=not quick)
+        res["matmul_libraries_256_float32"] = libs
+        rates = {k: v for k, v in libs.items() if isinstance(v, float)}
+        best = max(rates, key=rates.get)
+        res["matmul_best_256_float32"] = {"library": best, "gflops": rates[best]}
     if want("gpdp_update_gflop"):
         flop = update_gflop(GPDP(GPDPConfig(matmul_precision="float32"), 17, 6))
         res["gpdp_update_gflop"] = None if flop is None else round(flop, 3)
     if res.get("gpdp_update_gflop") and "gpdp_update_steps_per_s_float32" in res:
         res["gpdp_update_gflops_float32"] = round(res["gpdp_update_gflop"] * res["gpdp_update_steps_per_s_float32"], 1)
-        if res.get("matmul_gflops_256_float32"):
+        if "matmul_best_256_float32" in res:
             res["gpdp_update_share_of_matmul_rate"] = round(res["gpdp_update_gflops_float32"]
-                                                            / res["matmul_gflops_256_float32"], 3)
+                                                            / res["matmul_best_256_float32"]["gflops"], 3)
+        if res.get("matmul_gflops_256_float32"):
+            res["gpdp_update_share_of_xla_matmul_rate"] = round(res["gpdp_update_gflops_float32"]
+                                                                / res["matmul_gflops_256_float32"], 3)
     if "gpdp_update_steps_per_s" in res and "dql_update_steps_per_s" in res:
         res["dql_to_gpdp_update_ratio"] = round(res["dql_update_steps_per_s"] / res["gpdp_update_steps_per_s"], 3)
     return res
@@ -209,6 +297,11 @@ def format_bench(res: dict) -> str:
     for k, v in res.items():
         if k in ("machine", "quick", "matmul_precision", "packages"):
             continue
+        if k == "matmul_libraries_256_float32":
+            lines += [f"| {k}: {lib} | {rate} |" for lib, rate in v.items()]
+            continue
+        if k == "matmul_best_256_float32":
+            v = f"{v['gflops']} ({v['library']})"
         lines.append(f"| {k} | {'skipped (--quick)' if v is None else v} |")
     m = res["machine"]
     lines.append(f"\n{m['cpus']} CPUs, {m.get('cpu_model', m['processor'])}; {m.get('instruction_set')}; "
