@@ -8,12 +8,13 @@ normal + shifted average return, among the rows measured on every seed).
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 from sampler_ablation import CORE  # noqa: E402  (run from the repository root: experiments/ is on sys.path)
+
+from gpdp.records import read_record
 
 
 def main(dirs: list[Path]) -> None:
@@ -24,7 +25,7 @@ def main(dirs: list[Path]) -> None:
         for name in CORE:
             f = d / (name.replace("/", "__") + ".json")
             if f.exists():
-                rec = json.loads(f.read_text())
+                rec = read_record(f)
                 seed = rec["run"].rsplit("seed", 1)[-1]
                 c = rec["conditions"]
                 rows.setdefault(name, {})[seed] = (c["normal"]["average"], c["shifted"]["average"])

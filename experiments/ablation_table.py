@@ -5,13 +5,14 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
+from gpdp.records import read_record
+
 
 def row(path: Path) -> str:
-    rec = json.loads(path.read_text())
+    rec = read_record(path)
     cfg = rec["config"]
     opts = [("guided" if cfg.get("guidance", True) and rec["policy"].startswith("gpdp:") else "unguided")
             if rec["policy"].split(":")[0] in ("gpdp", "diffusion") else ""]

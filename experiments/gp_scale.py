@@ -21,7 +21,6 @@ OUT/guidance/ (not committed: the script rebuilds them); OUT/gp_scale.md is the 
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import time
 from pathlib import Path
@@ -29,10 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from gpdp.agents.gpdp import GPDPPolicy, refit_guidance
-from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, provenance
+from gpdp.checkpoint import atomic_write_bytes, provenance
 from gpdp.data import OfflineDataset
 from gpdp.envs import ActuatorFailureConfig
 from gpdp.evaluation import evaluate
+from gpdp.records import read_record, write_record
 
 # variant -> guidance options (None: the run's committed guidance file, the recommended exact GP on one episode)
 VARIANTS = {
@@ -102,7 +102,7 @@ def main() -> int:
             rec = {"variant": name, "training_seed": seed, "options": opts, "agent": str(where),
                    "guidance": pol.guidance_summary, "fit": fit, "conditions": evaluate_all(pol, args.episodes),
                    "provenance": provenance()}
-            atomic_write_json(f, rec)
+            write_record(f, rec)  # the per-step rewards in a traces file beside it (gpdp.records)
             c = rec["conditions"]
             print(f"{name} seed {seed}: " + ", ".join(f"{k} {v['average']:.1f}" for k, v in c.items()), flush=True)
     write_table(args.out, seeds, ["unguided", *names])
@@ -116,7 +116,7 @@ def write_table(out: Path, seeds: list[int], names: list[str]) -> None:
     per_seed = ["", "Per training seed (average of 10 episodes):", "",
                 "| variant | seed | " + " | ".join(cols) + " |", "|---|---:|" + "---:|" * len(cols)]
     for name in names:
-        recs = [json.loads((out / f"{name}-seed{s}.json").read_text()) for s in seeds
+        recs = [read_record(out / f"{name}-seed{s}.json") for s in seeds
                 if (out / f"{name}-seed{s}.json").exists()]
         if not recs:
             continue

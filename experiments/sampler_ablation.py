@@ -14,15 +14,15 @@ with another guidance.npz). Then OUT/ablation.md tabulates every record.
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import time
 from pathlib import Path
 
 from gpdp.agents.gpdp import GPDPPolicy, refit_guidance
-from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, provenance
+from gpdp.checkpoint import atomic_write_bytes, provenance
 from gpdp.data import OfflineDataset
 from gpdp.evaluation import evaluate
+from gpdp.records import read_record, write_record
 
 # GP fits: name -> guidance options (refitted on the trained networks); "as-trained" is the run's own file
 # (gp_candidate_variance: the noise of eq. 11's candidates; "as-trained" drew them with beta_i)
@@ -101,7 +101,7 @@ def table(out: Path) -> str:
         f = out / (name.replace("/", "__") + ".json")
         if not f.exists():
             continue
-        rec = json.loads(f.read_text())
+        rec = read_record(f)
         c = rec["conditions"]
         opts = ", ".join(f"{k}={v}" for k, v in rec["sampler"].items() if k != "guided")
         cells = " | ".join(f"{c[k]['average']:.1f} / {c[k]['maximum']:.1f}" for k in ("normal", "shifted"))
@@ -140,7 +140,7 @@ def main() -> None:
         rec = {"kind": "gpdp-sampler-ablation", "run": str(a.run), "variant": name, "gp_fit": gp,
                "gp_fit_options": GP_FITS.get(gp) if gp else None, "sampler": pol.sampler_settings(),
                "guidance": pol.guidance_summary, "episodes": a.episodes, "seed": 0, **provenance(), "conditions": conds}
-        atomic_write_json(f, rec)
+        write_record(f, rec)  # the per-step rewards in a traces file beside it (gpdp.records)
         print(f"{name}: normal {conds['normal']['average']:.1f} shifted {conds['shifted']['average']:.1f} "
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
     md = table(a.out)
