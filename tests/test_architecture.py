@@ -140,3 +140,14 @@ def test_the_code_passes_the_linter():
     res = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", *dirs], cwd=ROOT,
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+MODULE_LINE_LIMIT = 800
+
+
+def test_no_module_over_the_line_limit():
+    """One job per module: a module that outgrows MODULE_LINE_LIMIT lines is split (as gpdp.sweep was into a
+    package), so a reader finds a job by its file name."""
+    long = {str(p.relative_to(PACKAGE)): n for p in sorted(PACKAGE.rglob("*.py"))
+            if (n := len(p.read_text().splitlines())) > MODULE_LINE_LIMIT}
+    assert not long, f"modules over {MODULE_LINE_LIMIT} lines: {long}"
