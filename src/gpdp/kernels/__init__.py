@@ -260,51 +260,25 @@ def blas_status() -> str:
     return f"blas ({_state['blas_library']})" if _state["blas"] else f"unavailable ({_state['blas_why']})"
 
 
+def _ffi_product(target: str, a: jax.Array, b: jax.Array, trans_a: bool, trans_b: bool) -> jax.Array:
+    """op(a) @ op(b) by one of the kernels' FFI targets (both take the operands untransposed, with the flags)."""
+    m = a.shape[-1] if trans_a else a.shape[-2]
+    n = b.shape[-2] if trans_b else b.shape[-1]
+    call = jax.ffi.ffi_call(target, jax.ShapeDtypeStruct((m, n), jnp.float32), vmap_method="expand_dims")
+    return call(a, b, trans_a=np.int32(trans_a), trans_b=np.int32(trans_b))
+
+
 def _product(a: jax.Array, b: jax.Array, trans_a: bool = False, trans_b: bool = False) -> jax.Array:
     """bf16(op(a)) @ bf16(op(b)) in float32, op = transpose where asked; op(a): (M, K), op(b): (K, N).
 
     The AMX kernel transposes while packing, so no transposed copy is made in XLA first."""
     if jax.default_backend() == "cpu" and _load_amx():
-        m = a.shape[-1] if trans_a else a.shape[-2]
-        n = b.shape[-2] if trans_b else b.shape[-1]
-        call = jax.ffi.ffi_call(_TARGET, jax.ShapeDtypeStruct((m, n), jnp.float32), vmap_method="expand_dims")
-        return call(a, b, trans_a=np.int32(trans_a), trans_b=np.int32(trans_b))
+        return _ffi_product(_TARGET, a, b, trans_a, trans_b)
     a, b = (a.T if trans_a else a), (b.T if trans_b else b)
     if jax.default_backend() == "cpu":  # no AMX here: XLA's dot on bfloat16-rounded operands
         return jnp.dot(a.astype(jnp.bfloat16).astype(jnp.float32), b.astype(jnp.bfloat16).astype(jnp.float32))
     _state["gpu"] = True
     return jnp.dot(a.astype(jnp.bfloat16), b.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
-
-
-@jax.custom_vjp
-def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
-    """x: (..., K), w: (K, N) float32 -> (..., N) float32 from bfloat16-rounded operands."""
-    lead = x.shape[:-1]
-    y = _product(x.reshape(-1, x.shape[-1]).astype(jnp.float32), w.astype(jnp.float32))
-    return y.reshape(*lead, w.shape[-1])
-
-
-def _fwd(x, w):
-    return bf16_matmul(x, w), (x, w)
-
-
-def _bwd(res, g):
-    x, w = res
-    x2, g2 = x.reshape(-1, x.shape[-1]).astype(jnp.float32), g.reshape(-1, g.shape[-1]).astype(jnp.float32)
-    dx = _product(g2, w.astype(jnp.float32), trans_b=True).reshape(x.shape).astype(x.dtype)
-    dw = _product(x2, g2, trans_a=True).astype(w.dtype)
-    return dx, dw
-
-
-bf16_matmul.defvjp(_fwd, _bwd)
-
-
-def bf16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
-    """A `dot_general` for flax.linen.Dense (contracting lhs's last axis with rhs's first, no batch axes)."""
-    (lc, rc), (lb, rb) = dimension_numbers
-    if tuple(lc) != (lhs.ndim - 1,) or tuple(rc) != (0,) or lb or rb or rhs.ndim != 2:
-        raise ValueError(f"bf16_dot_general supports Dense's contraction only, got {dimension_numbers}")
-    return bf16_matmul(lhs, rhs)
 
 
 def _blas_product(a: jax.Array, b: jax.Array, trans_a: bool = False, trans_b: bool = False) -> jax.Array:
@@ -313,41 +287,46 @@ def _blas_product(a: jax.Array, b: jax.Array, trans_a: bool = False, trans_b: bo
         return jnp.dot(a.T if trans_a else a, b.T if trans_b else b)
     if not _load_blas():
         raise GPDPError(f"matmul precision float32-blas cannot run here: {_state['blas_why']}; use float32")
-    m = a.shape[-1] if trans_a else a.shape[-2]
-    n = b.shape[-2] if trans_b else b.shape[-1]
-    call = jax.ffi.ffi_call(_BLAS_TARGET, jax.ShapeDtypeStruct((m, n), jnp.float32), vmap_method="expand_dims")
-    return call(a, b, trans_a=np.int32(trans_a), trans_b=np.int32(trans_b))
+    return _ffi_product(_BLAS_TARGET, a, b, trans_a, trans_b)
 
 
-@jax.custom_vjp
-def blas_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
-    """x: (..., K), w: (K, N) float32 -> (..., N) float32, every product (and its gradient's) through BLAS."""
-    lead = x.shape[:-1]
-    y = _blas_product(x.reshape(-1, x.shape[-1]).astype(jnp.float32), w.astype(jnp.float32))
-    return y.reshape(*lead, w.shape[-1])
+def _dense_matmul(product, name: str, what: str):
+    """A matmul x: (..., K), w: (K, N) float32 -> (..., N) float32 whose forward product and both backward
+    products (dx = g w^T, dw = x^T g) are `product`'s, and the `dot_general` that gives it to
+    flax.linen.Dense (contracting lhs's last axis with rhs's first, no batch axes)."""
+
+    @jax.custom_vjp
+    def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+        lead = x.shape[:-1]
+        y = product(x.reshape(-1, x.shape[-1]).astype(jnp.float32), w.astype(jnp.float32))
+        return y.reshape(*lead, w.shape[-1])
+
+    def fwd(x, w):
+        return matmul(x, w), (x, w)
+
+    def bwd(res, g):
+        x, w = res
+        x2, g2 = x.reshape(-1, x.shape[-1]).astype(jnp.float32), g.reshape(-1, g.shape[-1]).astype(jnp.float32)
+        dx = product(g2, w.astype(jnp.float32), trans_b=True).reshape(x.shape).astype(x.dtype)
+        dw = product(x2, g2, trans_a=True).astype(w.dtype)
+        return dx, dw
+
+    matmul.defvjp(fwd, bwd)
+    matmul.__doc__ = f"x: (..., K), w: (K, N) float32 -> (..., N) float32, {what}."
+
+    def dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+        (lc, rc), (lb, rb) = dimension_numbers
+        if tuple(lc) != (lhs.ndim - 1,) or tuple(rc) != (0,) or lb or rb or rhs.ndim != 2:
+            raise ValueError(f"{name}_dot_general supports Dense's contraction only, got {dimension_numbers}")
+        return matmul(lhs, rhs)
+
+    dot_general.__doc__ = f"A `dot_general` for flax.linen.Dense: {what}."
+    return matmul, dot_general
 
 
-def _blas_fwd(x, w):
-    return blas_matmul(x, w), (x, w)
-
-
-def _blas_bwd(res, g):
-    x, w = res
-    x2, g2 = x.reshape(-1, x.shape[-1]).astype(jnp.float32), g.reshape(-1, g.shape[-1]).astype(jnp.float32)
-    dx = _blas_product(g2, w.astype(jnp.float32), trans_b=True).reshape(x.shape).astype(x.dtype)
-    dw = _blas_product(x2, g2, trans_a=True).astype(w.dtype)
-    return dx, dw
-
-
-blas_matmul.defvjp(_blas_fwd, _blas_bwd)
-
-
-def blas_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
-    """A `dot_general` for flax.linen.Dense whose products run in BLAS (float32-blas)."""
-    (lc, rc), (lb, rb) = dimension_numbers
-    if tuple(lc) != (lhs.ndim - 1,) or tuple(rc) != (0,) or lb or rb or rhs.ndim != 2:
-        raise ValueError(f"blas_dot_general supports Dense's contraction only, got {dimension_numbers}")
-    return blas_matmul(lhs, rhs)
+bf16_matmul, bf16_dot_general = _dense_matmul(_product, "bf16", "from bfloat16-rounded operands")
+blas_matmul, blas_dot_general = _dense_matmul(_blas_product, "blas",
+                                              "every product (and its gradient's) through BLAS (float32-blas)")
 
 
 def dot_general_for(precision: str):
