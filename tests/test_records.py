@@ -128,10 +128,12 @@ def test_old_form_is_read_as_it_is_and_compares_equal_to_its_compact_form(tmp_pa
     old = _record()
     (tmp_path / "old.json").write_text(json.dumps(old, indent=2))
     assert read_record(tmp_path / "old.json") == old
+    assert records.has_traces_inline(tmp_path / "old.json")  # what tests/test_repository.py refuses
     keys = ("kind", "claims", "records", "curves")
     assert same_record(tmp_path / "old.json", old, keys)
     f = write_record(tmp_path / "new.json", old)
     assert same_record(f, old, keys)
+    assert not records.has_traces_inline(f)
     changed = _record()
     changed["records"]["GPDP"][0]["conditions"]["shifted"]["episodes"][2]["rewards"][5] += 1e-3
     assert not same_record(f, changed, keys) and not same_record(tmp_path / "old.json", changed, keys)

@@ -3,9 +3,8 @@
 - No tracked file over 5 MB outside src/gpdp/assets/ (the shipped agents), but the resumable state of a run that
   has not finished (docs/sweeps.md: a stop commits it so that a fresh clone resumes exactly).
 - No results JSON over 1 MB: a record keeps its per-step rewards in a traces file beside it (gpdp.records).
+- No record in the older one-file form (per-step rewards inline): `experiments/compact_records.py` converts one.
 - The tracked tree under TREE_BUDGET_MIB.
-The records listed in tests/records_to_convert.txt (still in the older one-file form, awaiting their conversion)
-are exempt, and each must still be such a record: a converted one is struck from the list.
 Checked over the tracked files and the new files git does not ignore, so a file is refused before it is committed.
 """
 
@@ -22,7 +21,6 @@ REPO = Path(__file__).resolve().parents[1]
 FILE_LIMIT = 5_000_000
 JSON_LIMIT = 1_000_000
 TREE_BUDGET_MIB = 200
-PENDING = REPO / "tests" / "records_to_convert.txt"
 
 
 def _files() -> list[str]:
@@ -32,12 +30,6 @@ def _files() -> list[str]:
     except (OSError, subprocess.CalledProcessError):
         pytest.skip("not a git checkout")
     return sorted({f for f in out.decode().split("\0") if f and (REPO / f).is_file()})
-
-
-def _pending() -> set[str]:
-    if not PENDING.exists():
-        return set()
-    return {ln.strip() for ln in PENDING.read_text().splitlines() if ln.strip() and not ln.startswith("#")}
 
 
 def unfinished_run_state(path: Path) -> bool:
@@ -52,12 +44,10 @@ def unfinished_run_state(path: Path) -> bool:
     return int(step) < int(steps)
 
 
-def oversized(files: list[str], sizes: dict[str, int], pending: set[str]) -> list[str]:
+def oversized(files: list[str], sizes: dict[str, int]) -> list[str]:
     """The files that break a size rule, each with the rule it breaks."""
     bad = []
     for f in files:
-        if f in pending:
-            continue
         if f.endswith(".json") and sizes[f] > JSON_LIMIT:
             bad.append(f"{f}: {sizes[f] / 1e6:.1f} MB of JSON (limit 1 MB; a results record keeps its rewards "
                        "in a traces file: gpdp.records.write_record)")
@@ -66,22 +56,20 @@ def oversized(files: list[str], sizes: dict[str, int], pending: set[str]) -> lis
     return bad
 
 
-def tree_mib(files: list[str], sizes: dict[str, int], pending: set[str]) -> float:
-    return sum(sizes[f] for f in files if f not in pending) / 2**20
+def tree_mib(files: list[str], sizes: dict[str, int]) -> float:
+    return sum(sizes[f] for f in files) / 2**20
 
 
 def test_no_file_over_its_limit_and_the_tree_within_budget():
     files = _files()
     sizes = {f: (REPO / f).stat().st_size for f in files}
-    pending = _pending()
-    assert oversized(files, sizes, pending) == []
-    assert tree_mib(files, sizes, pending) < TREE_BUDGET_MIB
+    assert oversized(files, sizes) == []
+    assert tree_mib(files, sizes) < TREE_BUDGET_MIB
 
 
-def test_every_record_awaiting_conversion_is_still_one():
-    files = set(_files())
-    stale = [f for f in sorted(_pending()) if f not in files or not has_traces_inline(REPO / f)]
-    assert stale == [], f"converted or gone, strike from {PENDING.name}: {stale}"
+def test_no_record_keeps_its_rewards_inline():
+    inline = [f for f in _files() if f.endswith(".json") and has_traces_inline(REPO / f)]
+    assert inline == [], f"records with per-step rewards inline (python experiments/compact_records.py PATH): {inline}"
 
 
 def test_each_rule_fails_where_it_should(tmp_path, monkeypatch):
@@ -96,10 +84,9 @@ def test_each_rule_fails_where_it_should(tmp_path, monkeypatch):
              "src/gpdp/assets/Walker2d-v5/gpdp/agent.msgpack": 9_000_000,
              "results/x/runs/gpdp-seed0/state.msgpack": 7_800_000, "results/old/results.json": 11_000_000}
     files = sorted(sizes)
-    bad = oversized(files, sizes, {"results/old/results.json"})
-    assert [b.split(":")[0] for b in bad] == ["results/x/fig.png", "results/x/results.json"]
-    assert "traces file" in bad[1]
+    bad = oversized(files, sizes)
+    assert [b.split(":")[0] for b in bad] == ["results/old/results.json", "results/x/fig.png", "results/x/results.json"]
+    assert "traces file" in bad[2]
     (run / "loop.json").write_text(json.dumps({"step": 2_000_000}))  # finished: its state is bulk now
-    assert "results/x/runs/gpdp-seed0/state.msgpack" in " ".join(oversized(files, sizes, set()))
-    assert tree_mib([*files, "big"], {**sizes, "big": 201 * 2**20}, set()) > TREE_BUDGET_MIB
-    assert tree_mib(files, sizes, {"results/old/results.json"}) < tree_mib(files, sizes, set())
+    assert "results/x/runs/gpdp-seed0/state.msgpack" in " ".join(oversized(files, sizes))
+    assert tree_mib([*files, "big"], {**sizes, "big": 201 * 2**20}) > TREE_BUDGET_MIB
