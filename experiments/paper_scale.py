@@ -24,6 +24,8 @@ From the records (the snapshots themselves are not needed) it writes beside the 
   the latest snapshot and at each selection; whether the unguided networks' shifted return falls with training
   and whether GPDP's holds; and the free check of the issue: the 100k snapshot against the recipe campaign's 100k
   agent (parameters, guidance, evaluations);
+- `TASK/selected/step-N/`: the snapshots selections (b) and (c) pick, copied from the run's snapshots byte for
+  byte as evaluated (tracked in git, unlike the snapshots; a copy no selection picks any more is removed);
 - `fig_TASK.png`: normal and shifted return against updates (log x), GPDP and unguided, the recipe campaign's
   SAC-S, SAC-D and D-QL as flat lines, and the shifted episodes that walk again.
 
@@ -38,6 +40,7 @@ import argparse
 import datetime as _dt
 import hashlib
 import io
+import shutil
 import signal
 import sys
 import time
@@ -66,6 +69,8 @@ BASELINES = ("SAC-S", "SAC-D", "D-QL")
 SELECT = 10  # (c) selects on the protocol's first 10 episodes and reports the others
 FREE_CHECK_UPDATES = 100_000  # the recipe campaign's GPDP was trained for this many updates
 MIN_TREND = 3  # snapshots needed before the sentence on training length says anything
+SELECTED = "selected"  # TASK/selected/step-N/: the snapshots selections (b) and (c) pick, tracked in git
+KEPT_FILES = ("agent.json", "agent.msgpack", "guidance.npz")  # what `gpdp evaluate --policy gpdp:DIR` loads
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -408,6 +413,57 @@ def selections(points: list[dict], base: dict | None, episodes: int) -> dict:
     return out
 
 
+def _sha256(path: Path) -> str | None:
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+
+
+def keep_selected(folder: Path, points: list[dict], sel: dict) -> dict:
+    """Keep in `TASK/selected/step-N/` the snapshot each of selections (b) and (c) picks, the files byte for byte
+    those its GPDP record was evaluated on (their SHA-256 in the record's `evaluated_on`), and remove the copies no
+    selection picks any more: snapshots are not tracked, and the selected ones must outlast the machine. The final
+    agent stays where training wrote it. A selected snapshot that is no longer on this machine (and not kept yet)
+    is named with the command that trains it again; per point: the kept folder, or why not."""
+    picked = sorted({s["point"] for k, s in sel.items() if isinstance(s, dict) and s.get("point")
+                     and s["point"] != "final"})
+    records = {p["point"]: p["records"].get("gpdp") for p in points}
+    root = folder / SELECTED
+    out = {}
+    for name in picked:
+        want = ((records.get(name) or {}).get("evaluated_on") or {}).get("agent_files") or {}
+        dst, src = root / name, folder / RUN / "snapshots" / name
+        updates = int(name[5:])
+
+        def exact(d: Path) -> bool:
+            return all(f in want and _sha256(d / f) == want[f] for f in KEPT_FILES)
+
+        if exact(dst):
+            out[name] = {"kept": str(dst)}
+        elif exact(src):
+            tmp = root / f".{name}.partial"
+            with whole(f"keeping {src} in {dst}"):
+                shutil.rmtree(tmp, ignore_errors=True)
+                tmp.mkdir(parents=True)
+                for f in KEPT_FILES:
+                    shutil.copy2(src / f, tmp / f)
+                shutil.rmtree(dst, ignore_errors=True)
+                tmp.rename(dst)
+            out[name] = {"kept": str(dst)}
+        else:
+            why = ("its snapshot is not on this machine" if not src.exists() else
+                   "its snapshot's files are not the ones its record was evaluated on")
+            if dst.exists():  # a copy that is not the evaluated agent would pass for it
+                with whole(f"removing {dst}"):
+                    shutil.rmtree(dst)
+            out[name] = {"kept": None, "why": why,
+                         "remake": f"gpdp train gpdp --dataset {folder}/dataset.npz --out {dst} --seed 0 --steps "
+                                   f"{updates} --updates-per-dispatch 500 --profile {PROFILE}"}
+    for old in sorted(root.glob("step-*")) if root.is_dir() else ():
+        if old.name not in picked:
+            with whole(f"removing {old}"):
+                shutil.rmtree(old)
+    return out
+
+
 def free_check(points: list[dict], base: dict | None, recipes: Path, label: str) -> dict:
     """The 100k snapshot against the recipe campaign's 100k agent: parameters, dataset, guidance, evaluations."""
     p = next((x for x in points if x["updates"] == FREE_CHECK_UPDATES and not x["final"]), None)
@@ -468,6 +524,7 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
     algos = (base or {}).get("algorithms", {})
     base_avg = {a: algos[a]["shifted"]["average"] for a in BASELINES} if all(a in algos for a in BASELINES) else {}
     sel = selections(curve, base, episodes)
+    kept = keep_selected(task["folder"], points, sel)
     if final is not None:
         sel_final = {"point": "final", "updates": final["updates"], "normal": final["gpdp"]["normal"]["average"],
                      "normal_ci95": final["gpdp"]["normal"]["ci95"], "shifted": final["gpdp"]["shifted"]["average"],
@@ -502,7 +559,7 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
                                    "algorithms": {a: {c: {k: v for k, v in s[c].items()
                                                           if k in ("average", "ci95", "walks_again", "episodes")}
                                                       for c in s} for a, s in base["algorithms"].items()}},
-            "selections": {"final": sel_final, **sel}, "claims": claims, "training_length": trend_numbers,
+            "selections": {"final": sel_final, **sel}, "kept": kept, "claims": claims, "training_length": trend_numbers,
             "sentence": text, "free_check": free_check(points, base, recipes, task["label"]),
             "evaluation_seconds": {"per_policy_mean": float(np.mean(seconds)) if seconds else None,
                                    "evaluations": len(seconds),
@@ -581,6 +638,10 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
                   f"(episodes {SELECT}-{SELECT + n - 1}, disjoint from the selection): {c['reported_on_other']:.1f} "
                   f"{_ci(c['reported_on_other_ci95'])}; the paper's practice (selected and reported on the same "
                   f"episodes): {c['same_episodes_paper_practice']:.1f} on episodes 0-{SELECT - 1}")
+    for name, k in t.get("kept", {}).items():
+        md.append(f"- kept in git: `{k['kept']}`" if k["kept"] else
+                  f"- {name} is not kept: {k['why']}; training a copy to it again (the run's first updates; not "
+                  f"checked bit for bit): `{k['remake']}`")
     md += ["", "Claim (1), GPDP's shifted average above SAC-S, SAC-D and D-QL's (the recipe campaign's, on the same "
            "episodes as GPDP's number):", ""]
     md += [f"- {_verdict(c)}, {c['where']}: {c['detail']}" for c in t["claims"]] or ["- no point evaluated"]

@@ -280,6 +280,53 @@ def test_the_final_agent_is_selection_a_and_its_claim(tmp_path):
     assert "(a) the final agent (2,000,000 updates): normal 4200.0" in (sweep.parent / "table.md").read_text()
 
 
+def _snapshot_files(folder: Path, updates: int, tag: bytes) -> dict:
+    """A made-up snapshot on disk, its record pointing at its files' SHA-256 as a real evaluation's does."""
+    import hashlib
+
+    snap = folder / "runs" / "gpdp-seed0" / "snapshots" / f"step-{updates:07d}"
+    snap.mkdir(parents=True, exist_ok=True)
+    for name in paper_scale.KEPT_FILES:
+        (snap / name).write_bytes(tag + name.encode())
+    digests = {n: hashlib.sha256((snap / n).read_bytes()).hexdigest() for n in paper_scale.KEPT_FILES}
+    f = folder / "curve" / f"step-{updates:07d}-gpdp.json"
+    rec = json.loads(f.read_text())
+    rec["evaluated_on"] = {"agent_files": digests}
+    f.write_text(json.dumps(rec))
+    return digests
+
+
+def test_the_selected_snapshots_are_kept_and_a_superseded_one_goes(tmp_path):
+    folder, sweep = made_up(tmp_path)  # (b) picks 300k, (c) picks 200k
+    for n, tag in ((100_000, b"a"), (200_000, b"b"), (300_000, b"c")):
+        _snapshot_files(folder, n, tag)
+    t = summary(tmp_path, folder, sweep)
+    kept = folder / "selected"
+    assert sorted(x.name for x in kept.iterdir()) == ["step-0200000", "step-0300000"]
+    assert (kept / "step-0300000" / "agent.msgpack").read_bytes() == b"cagent.msgpack"
+    assert t["kept"] == {"step-0200000": {"kept": str(kept / "step-0200000")},
+                         "step-0300000": {"kept": str(kept / "step-0300000")}}
+    assert f"- kept in git: `{kept / 'step-0200000'}`" in (sweep.parent / "table.md").read_text()
+    # the snapshots are gone (a fresh machine): the copies are what is kept, and still the evaluated files
+    import shutil
+    shutil.rmtree(folder / "runs" / "gpdp-seed0" / "snapshots")
+    assert summary(tmp_path, folder, sweep)["kept"] == t["kept"]
+    # a 400k snapshot now has the best normal average: it is kept and 300k's copy goes; a copy whose bytes
+    # are not the evaluated ones is never kept
+    point(folder, 400_000, "gpdp", 4800.0, (1000.0, 1000.0))
+    point(folder, 400_000, "diffusion", 4000.0, (900.0, 900.0))
+    _snapshot_files(folder, 400_000, b"d")
+    t = summary(tmp_path, folder, sweep)
+    assert sorted(x.name for x in kept.iterdir()) == ["step-0200000", "step-0400000"]
+    (kept / "step-0400000" / "agent.msgpack").write_bytes(b"changed")
+    shutil.rmtree(folder / "runs" / "gpdp-seed0" / "snapshots")
+    k = summary(tmp_path, folder, sweep)["kept"]["step-0400000"]
+    assert k["kept"] is None and k["why"] == "its snapshot is not on this machine"
+    assert k["remake"].startswith("gpdp train gpdp --dataset ") and "--steps 400000" in k["remake"]
+    assert not (kept / "step-0400000").exists()  # the changed copy is not left to pass for the agent
+    assert "step-0400000 is not kept: its snapshot is not on this machine" in (sweep.parent / "table.md").read_text()
+
+
 def test_a_missing_task_folder_is_one_line_and_a_non_zero_exit(tmp_path, capsys):
     sweep = sweep_file(tmp_path, {"gone-sac0": tmp_path / "gone-sac0"}, 200)
     assert paper_scale.main(["--sweep", str(sweep), "--summary-only"]) == 2
