@@ -640,8 +640,8 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
                   f"episodes): {c['same_episodes_paper_practice']:.1f} on episodes 0-{SELECT - 1}")
     for name, k in t.get("kept", {}).items():
         md.append(f"- kept in git: `{k['kept']}`" if k["kept"] else
-                  f"- {name} is not kept: {k['why']}; training a copy to it again (the run's first updates; not "
-                  f"checked bit for bit): `{k['remake']}`")
+                  f"- {name} is not kept: {k['why']}; a run trained to its updates is that snapshot (the same "
+                  f"parameters and guidance on the same CPU type; tests/test_gpdp.py): `{k['remake']}`")
     md += ["", "Claim (1), GPDP's shifted average above SAC-S, SAC-D and D-QL's (the recipe campaign's, on the same "
            "episodes as GPDP's number):", ""]
     md += [f"- {_verdict(c)}, {c['where']}: {c['detail']}" for c in t["claims"]] or ["- no point evaluated"]

@@ -233,8 +233,19 @@ def test_snapshots_survive_resume_and_load_as_agents(tmp_path):
     _, final = load_params(tmp_path / "a", "agent", kind="gpdp")
     assert final["params_hash"] == ma["params_hash"]
     snap = tmp_path / "a" / "snapshots" / "step-0000100"
-    refit_guidance(snap, ds, TINY)
+    refit_guidance(snap, dataset=ds, overrides={})  # as experiments/paper_scale.py fits a snapshot's guidance
     GPDPPolicy.load(snap).act(np.zeros((2, 17), np.float32))
+    # a run trained only to a snapshot's updates is that snapshot, its guidance fitted at its end included: a
+    # selected snapshot that was not kept is remade this way (experiments/paper_scale.py names the command)
+    train_gpdp(TINY, ds, tmp_path / "c", **{**kw, "steps": 100})
+    _, mc = load_params(tmp_path / "c", "agent", kind="gpdp")
+    _, m100 = load_params(snap, "agent", kind="gpdp")
+    assert mc["params_hash"] == m100["params_hash"]
+    with np.load(snap / "guidance.npz") as a, np.load(tmp_path / "c" / "guidance.npz") as c:
+        assert sorted(a.files) == sorted(c.files)
+        for k in a.files:
+            if k != "fit_seconds":
+                np.testing.assert_array_equal(a[k], c[k], err_msg=k)
 
 
 @pytest.mark.parametrize("noise", ["beta", "posterior"])
