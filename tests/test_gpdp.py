@@ -211,6 +211,30 @@ def test_resume_gives_identical_parameters(tmp_path):
     assert json.loads((tmp_path / "a" / "agent.json").read_text())["run_history"]["resumed"] == []
 
 
+def test_a_run_killed_after_logging_past_its_checkpoint_resumes_with_each_row_once(tmp_path):
+    """A process killed without SIGTERM may have logged steps after its last checkpoint: the resume logs them
+    again, so the log must drop the stale rows, and the rows it ends with are the uninterrupted run's."""
+    import csv
+
+    ds = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    kw = dict(steps=300, updates_per_dispatch=50, log_every=50, checkpoint_every=100, progress=False)
+    train_gpdp(TINY, ds, tmp_path / "a", **kw)
+    # stop_after without a signal stops like a kill: no checkpoint at 250, the last one is at 200, row 250 logged
+    assert not train_gpdp(TINY, ds, tmp_path / "b", stop_after=250, **kw)["done"]
+    assert json.loads((tmp_path / "b" / "loop.json").read_text())["step"] == 200
+
+    def rows(run):
+        with open(tmp_path / run / "progress.csv", newline="") as f:
+            return list(csv.DictReader(f))
+
+    assert [r["step"] for r in rows("b")] == ["50", "100", "150", "200", "250"]
+    train_gpdp(TINY, ds, tmp_path / "b", resume=True, **kw)
+    a, b = rows("a"), rows("b")
+    assert [r["step"] for r in b] == ["50", "100", "150", "200", "250", "300"]
+    losses = [k for k in a[0] if k.endswith("loss")]
+    assert losses and [[r[k] for k in losses] for r in a] == [[r[k] for k in losses] for r in b]
+
+
 def test_snapshots_survive_resume_and_load_as_agents(tmp_path):
     """Learning-curve snapshots: one per snapshot_every updates, the same with or without an interruption,
     the last one holding the final agent's parameters, each loadable once its guidance is refitted."""

@@ -256,6 +256,30 @@ def record_run_start(out: Path | str, resumed: bool, settings: dict[str, Any] | 
     return history
 
 
+def drop_log_rows_after(path: Path | str, step: int) -> int:
+    """Drop the rows of a run's `progress.csv` logged after its last checkpoint (at update or env step `step`).
+
+    A process killed without SIGTERM (power loss, kill -9) may have logged rows after the checkpoint it resumes
+    from; the resume logs those steps again, so without this the log would hold them twice. The header is kept
+    as it is (a run started before a column existed keeps its header). Returns the number of rows dropped.
+    """
+    import csv
+    import io
+
+    path = Path(path)
+    if not path.exists() or path.stat().st_size == 0:
+        return 0
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], [r for r in rows[1:] if r]
+    kept = [r for r in body if r[0].isdigit() and int(r[0]) <= step]
+    if len(kept) != len(body):
+        text = io.StringIO()
+        csv.writer(text).writerows([header, *kept])
+        atomic_write_bytes(path, text.getvalue().encode())
+    return len(body) - len(kept)
+
+
 # ---------------------------------------------------------------------------------------------------
 # Parameter checkpoints: a msgpack file of a pytree of arrays plus a JSON header.
 

@@ -31,6 +31,7 @@ from flax import serialization
 from gpdp.checkpoint import (
     atomic_write_bytes,
     atomic_write_json,
+    drop_log_rows_after,
     params_hash,
     read_json,
     record_run_start,
@@ -183,6 +184,7 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
             if params_hash(serialization.to_state_dict(state)) != meta["state_hash"]:
                 raise CheckpointError(f"{out}/state.msgpack does not match its loop.json (corrupt checkpoint?)")
             step = int(meta["step"])
+            drop_log_rows_after(out / "progress.csv", step)  # rows a killed process logged past the checkpoint
         else:
             atomic_write_json(out / "config.json", config_dict)
             with open(out / "progress.csv", "w", newline="") as f:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import hashlib
-import io
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -40,6 +39,7 @@ from gpdp.checkpoint import (
     atomic_write,
     atomic_write_bytes,
     atomic_write_json,
+    drop_log_rows_after,
     load_params,
     params_hash,
     provenance,
@@ -602,15 +602,9 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
             with open(progress_path, "w", newline="") as f:
                 csv.writer(f).writerow(fields)
         else:  # a run started before a column existed keeps its header
+            drop_log_rows_after(progress_path, loop.step)
             with open(progress_path, newline="") as f:
-                rows = list(csv.reader(f))
-            fields = rows[0] if rows else fields
-            # rows logged after the checkpoint (a process killed between them) are logged again by the resume
-            kept = [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= loop.step]
-            if len(kept) != len(rows) - 1:
-                text = io.StringIO()
-                csv.writer(text).writerows([fields, *kept])
-                atomic_write_bytes(progress_path, text.getvalue().encode())
+                fields = next(csv.reader(f), fields)
 
         stop = GracefulStop("SAC training").__enter__()
 
