@@ -433,7 +433,7 @@ def keep_selected(folder: Path, points: list[dict], sel: dict) -> dict:
         dst, src = root / name, folder / RUN / "snapshots" / name
         updates = int(name[5:])
 
-        def exact(d: Path) -> bool:
+        def exact(d: Path, want: dict = want) -> bool:
             return all(f in want and _sha256(d / f) == want[f] for f in KEPT_FILES)
 
         if exact(dst):
