@@ -369,3 +369,28 @@ def test_sparse_multi_episode_guidance_refit_saves_loads_and_acts(trained, tmp_p
     assert a.shape == (5, 6) and np.all(np.abs(a) <= 1)
     with pytest.raises(GPDPError, match="more than the dataset's 6 episodes"):
         refit_guidance(run, ds, {"gp_episodes": 7})
+
+
+def test_a_resume_on_another_dataset_after_another_cpu_type_says_where_the_run_can_continue(tmp_path, monkeypatch):
+    """A dataset rolled out again on another CPU type has come out different (results/walker2d-v5-paper-scale):
+    the refused resume names the machine the run last ran on and this one, and says where it can continue; on
+    the same CPU type it says only what differs."""
+    import gpdp.checkpoint as ckpt
+
+    ds = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    other = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5", seed=1)
+    kw = dict(steps=200, updates_per_dispatch=50, log_every=100, checkpoint_every=100, progress=False)
+    assert not train_gpdp(TINY, ds, tmp_path / "r", stop_after=100, **kw)["done"]
+    with pytest.raises(CheckpointError, match="dataset_hash") as same:
+        train_gpdp(TINY, other, tmp_path / "r", resume=True, **kw)
+    assert "another CPU type" not in str(same.value)
+    here = ckpt.machine()
+    monkeypatch.setattr(ckpt, "machine", lambda: {**here, "instruction_set": "AVX-512, float32",
+                                                    "cpu_id": "AuthenticAMD family 25 model 17 stepping 1"})
+    history = json.loads((tmp_path / "r" / "history.json").read_text())
+    history["started"]["machine"] = {**here, "instruction_set": "AVX2 + FMA, float32 (no AVX-512, no AMX)"}
+    (tmp_path / "r" / "history.json").write_text(json.dumps(history))
+    with pytest.raises(CheckpointError, match=r"last ran on another CPU type \(.*AVX2 \+ FMA.*this machine: "
+                                              r".*family 25 model 17.*AVX-512.*continue the run on the CPU type"):
+        train_gpdp(TINY, other, tmp_path / "r", resume=True, **kw)
+    assert train_gpdp(TINY, ds, tmp_path / "r", resume=True, **kw)["done"]  # its own dataset still resumes it

@@ -4,6 +4,7 @@
 import json
 
 import pytest
+from conftest import make_dataset
 
 import gpdp.sweep.local as sweep_local
 from gpdp.cli import main
@@ -54,3 +55,33 @@ def test_jobs_start_the_longest_remaining_chain_first(tmp_path, capsys, monkeypa
                         lambda job: ("done", {"name": job.step.name, "skipped": False, "seconds": 0.0}))
     sweep_local.run_parallel(sweep, 1, log=lambda *a: None, poll_s=0)
     assert started == order  # each step is ready by its turn here: its behaviour agent or dataset has ended
+
+
+def test_dry_run_warns_before_remaking_the_dataset_of_a_run_that_last_ran_on_another_cpu_type(tmp_path, capsys,
+                                                                                             monkeypatch):
+    """A run whose dataset is gone (a fresh clone) and whose history names another CPU type than this one: the
+    sweep would spend minutes making its dataset again before the resume could refuse it, so `--dry-run` names
+    it, and a run last on this CPU type or without a checkpoint is not named."""
+    import gpdp.checkpoint as ckpt
+
+    out = tmp_path / "o"
+    f = tmp_path / "s.toml"
+    f.write_text(f'out = "{out}"\ntasks = ["a", "b"]\n[task.a]\nenv = "Walker2d-v5"\nbehaviour = {{ agent = '
+                 f'"Walker2d-v5" }}\n[task.b]\nenv = "Walker2d-v5"\nbehaviour = {{ agent = "Walker2d-v5" }}\n'
+                 '[[runs]]\nalgorithms = ["gpdp"]\nseeds = [0]\nsteps = 1000\n')
+    here = {"cpus": 2, "processor": "x86_64", "cpu_model": "AMD EPYC", "cpu_id": "AuthenticAMD family 25 model 17",
+            "instruction_set": "AVX-512, float32"}
+    monkeypatch.setattr(ckpt, "machine", lambda: here)
+    for task, isa in (("a", "AVX2 + FMA, float32 (no AVX-512, no AMX)"), ("b", here["instruction_set"])):
+        run = out / task / "runs" / "gpdp-seed0"
+        run.mkdir(parents=True)
+        (run / "loop.json").write_text(json.dumps({"step": 500}))
+        machine = {k: v for k, v in here.items() if k != "cpu_id"} | {"instruction_set": isa}  # an older record
+        (run / "history.json").write_text(json.dumps({"started": {"machine": machine}, "resumed": []}))
+    assert main(["sweep", str(f), "--dry-run"]) == 0
+    warnings = [line for line in capsys.readouterr().out.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and warnings[0].startswith("warning: a gpdp-seed0 last ran on AMD EPYC (AVX2 + FMA")
+    assert "continue it on the CPU type that made its dataset" in warnings[0]
+    make_dataset(env_id="Walker2d-v5").save(out / "a" / "dataset.npz")  # here: nothing is remade, resume decides
+    assert main(["sweep", str(f), "--dry-run"]) == 0
+    assert "warning:" not in capsys.readouterr().out

@@ -210,10 +210,54 @@ def instruction_set_path() -> str:
     return f"{platform.machine()}, float32"
 
 
+def cpu_id() -> str:
+    """The CPU's vendor, family, model and stepping (Linux /proc/cpuinfo), "" where they are not given.
+
+    Virtual machines often show a model name as bare as "AMD EPYC" for several generations of chip; these
+    numbers tell them apart (family 25 model 1 is an AVX2 Milan, family 25 model 17 an AVX-512 Genoa)."""
+    info = _cpuinfo()
+    parts = [info.get("vendor_id", "")] + [f"{k} {info[k]}" for k in ("cpu family", "model", "stepping")
+                                           if info.get(k)]
+    return " ".join(p for p in parts if p).replace("cpu family", "family")
+
+
 def machine() -> dict[str, Any]:
     """The machine a number was made on: what `gpdp bench` and every record name."""
     return {"cpus": os.cpu_count(), "processor": platform.machine(), "cpu_model": cpu_model(),
-            "instruction_set": instruction_set_path()}
+            "cpu_id": cpu_id(), "instruction_set": instruction_set_path()}
+
+
+def last_machine(out: Path | str) -> dict[str, Any] | None:
+    """The machine that last started or resumed the run in `out` (its history.json), None without one."""
+    try:
+        history = json.loads((Path(out) / "history.json").read_text())
+        calls = [history.get("started") or {}, *(history.get("resumed") or [])]
+        return next((c["machine"] for c in reversed(calls) if c.get("machine")), None)
+    except (OSError, ValueError, AttributeError, TypeError):
+        return None
+
+
+def other_cpu_hint(out: Path | str, diff: dict[str, Any]) -> str:
+    """What to add to a refused resume whose dataset differs and whose run last ran on another CPU type: a
+    dataset rolled out again there is another dataset (results/walker2d-v5-paper-scale/README.md), so the run can
+    only continue where it started."""
+    then = last_machine(out)
+    if "dataset_hash" not in diff or then is None or same_cpu_type(then, now := machine()):
+        return ""
+
+    def show(m: dict[str, Any]) -> str:
+        return f"{m.get('cpu_model', '?')}{' ' + m['cpu_id'] if m.get('cpu_id') else ''}, {m.get('instruction_set')}"
+
+    return (f". The run last ran on another CPU type ({show(then)}; this machine: {show(now)}), and a dataset "
+            "made again by `gpdp collect dataset` on another CPU type can differ in its last bits and then in "
+            "its trajectories: continue the run on the CPU type that made its dataset, or start a new one")
+
+
+def same_cpu_type(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether two records' machines share a matmul route and, where both name it, a CPU id."""
+    if a.get("instruction_set") != b.get("instruction_set"):
+        return False
+    return not (a.get("cpu_id") and b.get("cpu_id")) or a["cpu_id"] == b["cpu_id"]
 
 
 def provenance() -> dict[str, Any]:

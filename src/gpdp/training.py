@@ -32,6 +32,7 @@ from gpdp.checkpoint import (
     atomic_write_bytes,
     atomic_write_json,
     drop_log_rows_after,
+    other_cpu_hint,
     params_hash,
     read_json,
     record_run_start,
@@ -174,7 +175,8 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
             diff = {k: (saved.get(k), v) for k, v in config_dict.items()
                     if k not in ("total_steps", "steps", *resume_ignore) and saved.get(k, defaults.get(k)) != v}
             if diff:
-                raise CheckpointError(f"cannot resume {out}: configuration differs (saved, requested): {diff}")
+                raise CheckpointError(f"cannot resume {out}: configuration differs (saved, requested): {diff}"
+                                      + other_cpu_hint(out, diff))
             meta = read_json(loop_file, "loop state")
             restored = tree_from_bytes((out / "state.msgpack").read_bytes(), out / "state.msgpack")
             try:

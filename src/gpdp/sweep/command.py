@@ -4,6 +4,7 @@ executor the options choose, then writes the tables."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from gpdp.errors import GPDPError
@@ -17,6 +18,7 @@ from gpdp.sweep.plan import (
     chain_seconds,
     check_inputs,
     is_finished,
+    other_cpu_runs,
     remaining_seconds,
     start_order,
     step_argv,
@@ -53,6 +55,7 @@ def describe(sweep: Sweep) -> str:
                      f"{sum(own.values()) / 3600:.1f} h in all):")
         lines += [f"    {s.name}: {own[s.name] / 3600:.1f} h, chain {chain[s.name] / 3600:.1f} h"
                   for s in start_order(unfinished, chain)]
+    lines += [f"warning: {line}" for line in other_cpu_runs(sweep)]
     return "\n".join(lines)
 
 
@@ -86,6 +89,8 @@ def sweep_main(path: str | Path, runner: Runner, ray_address: str | None = None,
     else:
         job_slots(jobs)  # a bad --jobs is an error before anything runs
     check_inputs(sweep)
+    for line in other_cpu_runs(sweep):
+        print(f"gpdp: warning: {line}", file=sys.stderr)
     if ray_address is not None:
         records = run_ray(sweep, ray_address, runner, log)
     elif jobs > 1:

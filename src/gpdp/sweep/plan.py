@@ -186,6 +186,26 @@ def check_inputs(sweep: Sweep) -> None:
         is_finished(step)
 
 
+def other_cpu_runs(sweep: Sweep) -> list[str]:
+    """Unfinished runs that last ran on another CPU type than this machine's and whose dataset is not on disk:
+    the sweep would make their dataset again here, and a dataset rolled out on another CPU type has differed in
+    its last bits (results/walker2d-v5-paper-scale/README.md), which makes the resume refuse it. One line each."""
+    from gpdp.checkpoint import last_machine, machine, same_cpu_type
+
+    here = machine()
+    lines = []
+    for step in sweep.steps:
+        if not isinstance(step, RunStep) or step.dataset.exists() or not (step.out / "loop.json").exists():
+            continue
+        then = last_machine(step.out)
+        if then is not None and not same_cpu_type(then, here):
+            lines.append(f"{step.name} last ran on {then.get('cpu_model')} ({then.get('instruction_set')}), this "
+                         f"machine is {here['cpu_model']} ({here['instruction_set']}): its dataset "
+                         f"{_show(step.dataset)} is made again here first, and if it comes out different the "
+                         "resume is refused; continue it on the CPU type that made its dataset")
+    return lines
+
+
 # Rough seconds per unit of work on one core, only to rank the steps `--jobs` may start (never a promise of
 # time): an environment step of a SAC behaviour agent (with its update), a transition of a dataset, a gradient
 # update of each offline algorithm, at the shipped sizes: speeds seen (not timed) with one step per core of the
