@@ -409,3 +409,30 @@ def test_a_signal_while_a_record_is_written_finishes_the_write(tmp_path, monkeyp
     assert paper_scale.main(["--sweep", str(sweep), "--recipes", str(tmp_path)]) == 128 + signal.SIGTERM
     assert [p.name for p in (folder / "curve").iterdir()] == ["step-0000100-gpdp.json"]  # whole, and no .tmp
     assert json.loads((folder / "curve" / "step-0000100-gpdp.json").read_text())["updates"] == 100
+
+
+def test_free_check_names_the_cpu_and_finds_where_two_trainings_part(tmp_path, capsys):
+    """experiments/free_check.py: a folder per CPU type, the logged losses compared step by step (equal rows, the
+    first different one and its relative size), and a run without its 100k snapshot is one line and exit 2."""
+    import free_check
+
+    assert free_check.cpu_slug({"cpu_id": "AuthenticAMD family 25 model 17 stepping 1",
+                                "instruction_set": "AVX-512, float32"}) == "amd-25-17-avx-512"
+    assert free_check.cpu_slug({"cpu_model": "AMD EPYC",
+                                "instruction_set": "AVX2 + FMA, float32 (no AVX-512, no AMX)"}) == "amd-avx2-fma"
+    head = "step,eps_loss,q_loss,q_mean,v_loss,v_mean,updates_per_s\n"
+    ours, theirs = tmp_path / "ours", tmp_path / "theirs"
+    for d, rows in ((ours, ["5000,0.5,2.0,10,1.0,9,70", "10000,0.25,3.0,11,1.5,10,71", "200000,1,1,1,1,1,1"]),
+                    (theirs, ["5000,0.5,2.0,10,1.0,9,60", "10000,0.25,3.3,11,1.5,10,61", "200000,2,2,2,2,2,2"])):
+        d.mkdir()
+        (d / "progress.csv").write_text(head + "\n".join(rows) + "\n")
+    drift = free_check.loss_drift(ours, theirs, 100_000)
+    assert [d["step"] for d in drift] == [5000, 10000]  # the speed column is not compared; past 100k not either
+    assert drift[0] == {"step": 5000, "max_relative_difference": 0.0, "identical": True}
+    assert not drift[1]["identical"] and drift[1]["max_relative_difference"] == pytest.approx(0.3 / 3.3)
+    (ours / "snapshots").mkdir()
+    rc = free_check.main(["--task", "authors-sac0", "--run", str(ours), "--dataset", str(tmp_path / "d.npz"),
+                          "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "has no 100,000-update snapshot" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()

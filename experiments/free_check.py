@@ -1,0 +1,173 @@
+"""The free check of the paper-scale campaign on one CPU type: a 2e6-update GPDP run's first 100k updates against
+the recipe campaign's 100k run on the same dataset (issue 46, item 1).
+
+The learning rate is constant, so the first 100k updates of `gpdp train gpdp --steps 2000000` on a recipe task's
+dataset are, by construction, the recipe campaign's 100k run (results/walker2d-v5-recipes/TASK/runs/gpdp-seed0):
+on the CPU type that made that run they should give its parameters bit for bit, and on any other they give how
+far two machines' training drifts apart. The paper-scale runs themselves cannot answer this where their datasets
+differ from the recipe campaign's (results/walker2d-v5-paper-scale/README.md); this script answers it for a run
+made here, with the dataset `gpdp collect dataset` makes here:
+
+    gpdp collect dataset --policy src/gpdp/assets/Walker2d-v5/sac-authors --env Walker2d-v5 --size 1000000 \\
+        --seed 0 --reset-seeds protocol --num-envs 16 --out D.npz          # as the sweeps make authors-sac0's
+    gpdp train gpdp --dataset D.npz --out R --seed 0 --steps 2000000 --updates-per-dispatch 500 \\
+        --checkpoint-every 25000 --log-every 5000 --profile recommended --snapshot-every 100000
+    # stop it (SIGTERM) once R/snapshots/step-0100000 is there
+    python experiments/free_check.py --task authors-sac0 --run R --dataset D.npz
+
+It evaluates the 100k snapshot with the protocol as experiments/paper_scale.py does (GPDP guided, its guidance
+fitted first, and unguided; 30 episodes per condition), into `OUT/TASK/curve/step-0100000-{gpdp,diffusion}.json`,
+and writes `OUT/TASK/check.json` and `OUT/README.md`: whether the dataset, the parameters, the guidance and each
+episode equal the recipe campaign's, the averages side by side, and the training losses logged every 5000 updates
+against the recipe run's (the largest relative difference per logged step: where two machines' float32 training
+parts, and how fast it grows). OUT defaults to `results/walker2d-v5-paper-scale/free-check/CPU` where CPU names
+this machine's CPU id and matmul route.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import sys
+from pathlib import Path
+
+import paper_scale as ps
+from _steps import Stopped, failed
+
+from gpdp.checkpoint import atomic_write, atomic_write_json, machine, provenance
+from gpdp.errors import GPDPError
+from gpdp.interrupt import Interrupted
+
+LOSSES = ("eps_loss", "q_loss", "v_loss", "q_mean", "v_mean")
+
+
+def cpu_slug(m: dict) -> str:
+    """A folder name for this machine's CPU: vendor family/model and matmul route, e.g. amd-25-17-avx-512."""
+    ident = m.get("cpu_id") or m.get("cpu_model") or "cpu"
+    nums = re.findall(r"(?:family|model) (\d+)", ident)
+    vendor = "amd" if "AMD" in ident else "intel" if "Intel" in ident else re.sub(r"\W+", "-", ident.lower())
+    route = re.sub(r"[^a-z0-9]+", "-", m.get("instruction_set", "").split(",")[0].lower()).strip("-")
+    return "-".join([vendor, *nums, route]).strip("-")
+
+
+def read_log(path: Path) -> dict[int, dict[str, float]]:
+    if not path.exists():
+        return {}
+    with open(path, newline="") as f:
+        return {int(r["step"]): {k: float(r[k]) for k in LOSSES if r.get(k)} for r in csv.DictReader(f)}
+
+
+def loss_drift(run: Path, recipe: Path, upto: int) -> list[dict]:
+    """Per step both logs have (up to `upto`): the largest relative difference over the logged losses and means,
+    and whether every one is equal."""
+    ours, theirs = read_log(run / "progress.csv"), read_log(recipe / "progress.csv")
+    out = []
+    for step in sorted(set(ours) & set(theirs)):
+        if step > upto:
+            break
+        a, b = ours[step], theirs[step]
+        keys = sorted(set(a) & set(b))
+        rel = max((abs(a[k] - b[k]) / max(abs(b[k]), 1e-30) for k in keys), default=None)
+        out.append({"step": step, "max_relative_difference": rel, "identical": all(a[k] == b[k] for k in keys)})
+    return out
+
+
+def check_task(label: str, run: Path, dataset: Path, out: Path, recipes: Path, episodes: int) -> dict:
+    snap = run / "snapshots" / f"step-{ps.FREE_CHECK_UPDATES:07d}"
+    if not (snap / "agent.json").exists():
+        raise GPDPError(f"{run} has no {ps.FREE_CHECK_UPDATES:,}-update snapshot ({snap}): train it with "
+                        "--snapshot-every 100000 until the snapshot is there")
+    if not (recipes / label / ps.RUN / "agent.json").exists():
+        raise GPDPError(f"no recipe run {recipes / label / ps.RUN} to check {label} against")
+    task = {"label": label, "folder": out / label, "env": "Walker2d-v5"}
+    if not (snap / "guidance.npz").exists():
+        from gpdp.data import OfflineDataset
+
+        if not dataset.exists():
+            raise GPDPError(f"no dataset {dataset}: the snapshot's guidance is fitted on it")
+        ps._DATASETS.clear()
+        ps._DATASETS[task["folder"] / "dataset.npz"] = OfflineDataset.load(dataset)  # where evaluate_point looks
+    with ps.stop_at_once():
+        for policy in ps.POLICIES:
+            ps.evaluate_point(task, snap.name, ps.FREE_CHECK_UPDATES, snap, policy, episodes,
+                              log=lambda s: print(s, flush=True))
+    points = ps.load_points(task["folder"])
+    base = ps.baselines(recipes, label)
+    check = ps.free_check(points, base, recipes, label)
+    check["losses"] = loss_drift(run, recipes / label / ps.RUN, ps.FREE_CHECK_UPDATES)
+    check["task"] = label
+    atomic_write_json(task["folder"] / "check.json", check)
+    return check
+
+
+def markdown(checks: list[dict], prov: dict, command: str) -> str:
+    m = prov["machine"]
+    md = [f"# The free check on {m.get('cpu_model')} ({m.get('cpu_id') or 'CPU id not read'}, "
+          f"{m.get('instruction_set')})", "",
+          "A 2e6-update GPDP run's first 100k updates (recommended profile, training seed 0) against the recipe "
+          "campaign's 100k run on the same task (experiments/free_check.py). Written by", "", f"    {command}", "",
+          f"at commit {prov['git_commit'][:7]} on {ps._cpu(m)}.", ""]
+    for c in checks:
+        md += [f"## {c['task']}", ""]
+        rec_m = (c.get("machines") or {}).get("recipe") or {}
+        md += [f"- Recipe run: `{c['recipe_agent']}`, trained on {ps._cpu(rec_m)}; this run's snapshot: "
+               f"`{c['snapshot']}`.",
+               f"- Dataset identical: {c['dataset_hash']['identical']} (`{c['dataset_hash']['snapshot'][:8]}`, "
+               f"recipe `{c['dataset_hash']['recipe'][:8]}`).",
+               f"- Parameters identical: {c['params_hash']['identical']}; guidance arrays identical: "
+               f"{c['guidance_arrays_sha256']['identical']}."]
+        drift = c["losses"]
+        first = next((d for d in drift if not d["identical"]), None)
+        if drift:
+            md.append(f"- Logged losses: identical at {sum(d['identical'] for d in drift)} of {len(drift)} steps; "
+                      + ("" if first is None else
+                         f"first different at {first['step']:,} updates; largest relative difference "
+                         + ", ".join(f"{d['max_relative_difference']:.1e} at {d['step']:,}"
+                                     for d in drift if d["step"] in (first["step"], 25_000, 50_000, 100_000)))
+                      + ".")
+        md += ["", "| policy | condition | this run | recipe run | difference | identical episodes |",
+               "|---|---|---:|---:|---:|---:|"]
+        for algo, e in c["evaluations"].items():
+            for cond in ("normal", "shifted"):
+                x = e[cond]
+                md.append(f"| {algo} | {cond} | {x['snapshot']:.1f} | {x['recipe']:.1f} | {x['difference']:+.1f} | "
+                          f"{x['identical_episodes']}/{x['episodes']} |")
+            w = e["walks_again"]
+            md.append(f"| {algo} | walks again | {w['snapshot']} | {w['recipe']} | | |")
+        md.append("")
+    return "\n".join(md)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", action="append", required=True, metavar="LABEL",
+                   help="the recipe task (authors-sac0, ours-sac0); repeat with one --run and --dataset each")
+    p.add_argument("--run", action="append", required=True, type=Path, help="the run folder (with snapshots/)")
+    p.add_argument("--dataset", action="append", required=True, type=Path,
+                   help="the dataset it was trained on (its guidance is fitted on it)")
+    p.add_argument("--recipes", type=Path, default=ps.RECIPES, help="the recipe campaign (default: %(default)s)")
+    p.add_argument("--out", type=Path, help="where to write (default: results/walker2d-v5-paper-scale/free-check/CPU)")
+    p.add_argument("--episodes", type=int, default=30, help="protocol episodes per condition (default: 30)")
+    args = p.parse_args(argv)
+    if not len(args.task) == len(args.run) == len(args.dataset):
+        p.error("give one --run and one --dataset per --task")
+    if args.episodes < 1:
+        p.error("--episodes must be positive")
+    out = args.out or ps.SWEEP.parent / "free-check" / cpu_slug(machine())
+    command = "python experiments/free_check.py" + "".join(
+        f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
+    try:
+        checks = [check_task(t, r, d, out, args.recipes, args.episodes)
+                  for t, r, d in zip(args.task, args.run, args.dataset, strict=True)]
+        with ps.whole(f"writing {out / 'README.md'}"):
+            text = markdown(checks, provenance(), command) + "\n"
+            atomic_write(out / "README.md", lambda fh: fh.write(text), mode="w")
+        print(f"free_check: wrote {out / 'README.md'}")
+    except (Interrupted, Stopped, GPDPError) as exc:
+        return failed("free_check", exc)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
