@@ -22,6 +22,15 @@ episode equal the recipe campaign's, the averages side by side, and the training
 against the recipe run's (the largest relative difference per logged step: where two machines' float32 training
 parts, and how fast it grows). OUT defaults to `results/walker2d-v5-paper-scale/free-check/CPU` where CPU names
 this machine's CPU id and matmul route.
+
+With `--selected` it also evaluates, here, the snapshots the campaign's selections keep in git
+(`TASK/selected/step-N/`, trained and first evaluated on the CPU type of the campaign's runs), with the same
+agent files, episodes and settings, into `OUT/selected/TASK/curve/`, and sets each beside its committed record:
+the averages, selection (c)'s two halves (episodes 0-9 and 10-29) and the episodes with the same return. Where
+the two machines differ only in their CPU, the difference is what another CPU type does to one agent's
+evaluation.
+
+    python experiments/free_check.py --selected                    # only the re-evaluation
 """
 
 from __future__ import annotations
@@ -35,7 +44,7 @@ from pathlib import Path
 import paper_scale as ps
 from _steps import Stopped, failed
 
-from gpdp.checkpoint import atomic_write, atomic_write_json, machine, provenance
+from gpdp.checkpoint import atomic_write, atomic_write_json, machine, provenance, read_json
 from gpdp.errors import GPDPError
 from gpdp.interrupt import Interrupted
 
@@ -73,7 +82,7 @@ def loss_drift(run: Path, recipe: Path, upto: int) -> list[dict]:
     return out
 
 
-def check_task(label: str, run: Path, dataset: Path, out: Path, recipes: Path, episodes: int) -> dict:
+def check_task(label: str, run: Path, dataset: Path, out: Path, recipes: Path, episodes: int, command: str) -> dict:
     snap = run / "snapshots" / f"step-{ps.FREE_CHECK_UPDATES:07d}"
     if not (snap / "agent.json").exists():
         raise GPDPError(f"{run} has no {ps.FREE_CHECK_UPDATES:,}-update snapshot ({snap}): train it with "
@@ -97,19 +106,83 @@ def check_task(label: str, run: Path, dataset: Path, out: Path, recipes: Path, e
     check = ps.free_check(points, base, recipes, label)
     check["losses"] = loss_drift(run, recipes / label / ps.RUN, ps.FREE_CHECK_UPDATES)
     check["task"] = label
+    check["command"] = command
     atomic_write_json(task["folder"] / "check.json", check)
     return check
 
 
-def markdown(checks: list[dict], prov: dict, command: str) -> str:
+def reevaluate_selected(sweep: Path, out: Path, episodes: int, command: str) -> dict:
+    """Every committed selected snapshot of the campaign evaluated here, beside its committed record."""
+    tasks, _ = ps.read_sweep(sweep)
+    rows = []
+    first, rest = ps.selection_seeds(episodes)
+    for t in tasks:
+        for snap in sorted((t["folder"] / ps.SELECTED).glob("step-*")):
+            updates = int(snap.name[5:])
+            here = {"label": t["label"], "folder": out / "selected" / t["label"], "env": t["env"]}
+            with ps.stop_at_once():
+                for policy in ps.POLICIES:
+                    ps.evaluate_point(here, snap.name, updates, snap, policy, episodes,
+                                      log=lambda s: print(s, flush=True))
+            for policy, algo in ps.POLICIES.items():
+                then_f, now_f = ps.record_path(t["folder"], snap.name, policy), ps.record_path(here["folder"],
+                                                                                             snap.name, policy)
+                if not then_f.exists():
+                    continue
+                then, now = ps.read_record(then_f, traces=False), ps.read_record(now_f, traces=False)
+                if then.get("evaluated_on") != now.get("evaluated_on"):
+                    raise GPDPError(f"{now_f} and {then_f} were evaluated on other agent files or settings")
+                a, b = ps.side(then), ps.side(now)
+                row = {"task": t["label"], "point": snap.name, "updates": updates, "algorithm": algo,
+                       "then_machine": then["evaluated"]["machine"], "now_machine": now["evaluated"]["machine"]}
+                for c in ("normal", "shifted"):
+                    same = sum(x == y for x, y in zip(a[c]["returns"], b[c]["returns"], strict=True))
+                    row[c] = {"then": a[c]["average"], "now": b[c]["average"], "identical_episodes": same,
+                              "episodes": a[c]["episodes"]}
+                row["shifted"]["first_10"] = {"then": ps.subset_mean(a["shifted"], first),
+                                              "now": ps.subset_mean(b["shifted"], first)}
+                row["shifted"]["other_20"] = {"then": ps.subset_mean(a["shifted"], rest),
+                                              "now": ps.subset_mean(b["shifted"], rest)}
+                row["walks_again"] = {"then": a["shifted"]["walks_again"], "now": b["shifted"]["walks_again"]}
+                rows.append(row)
+    doc = {"command": command, "rows": rows}
+    atomic_write_json(out / "selected" / "comparison.json", doc)
+    return doc
+
+
+def selected_markdown(doc: dict | None) -> list[str]:
+    rows = (doc or {}).get("rows")
+    if not rows:
+        return []
+    then, now = ps._cpu(rows[0]["then_machine"]), ps._cpu(rows[0]["now_machine"])
+    md = ["## The selected snapshots evaluated again on this CPU type", "",
+          f"The same agent files, episodes and settings: first evaluated on {then}, now on {now} "
+          "(records in `selected/`). Shifted 0-9 and 10-29: selection (c)'s halves. Written by", "",
+          f"    {doc['command']}", "",
+          "| task | snapshot | policy | normal then / now | shifted then / now | shifted 0-9 then / now | "
+          "shifted 10-29 then / now | walks again then / now | identical episodes (normal, shifted) |",
+          "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        n, s = r["normal"], r["shifted"]
+        md.append(f"| {r['task']} | {r['updates']:,} | {r['algorithm']} | {n['then']:.1f} / {n['now']:.1f} | "
+                  f"{s['then']:.1f} / {s['now']:.1f} | {s['first_10']['then']:.1f} / {s['first_10']['now']:.1f} | "
+                  f"{s['other_20']['then']:.1f} / {s['other_20']['now']:.1f} | {r['walks_again']['then']} / "
+                  f"{r['walks_again']['now']} | {n['identical_episodes']}/{n['episodes']}, "
+                  f"{s['identical_episodes']}/{s['episodes']} |")
+    return [*md, ""]
+
+
+def markdown(checks: list[dict], prov: dict, selected: dict | None = None) -> str:
     m = prov["machine"]
     md = [f"# The free check on {m.get('cpu_model')} ({m.get('cpu_id') or 'CPU id not read'}, "
           f"{m.get('instruction_set')})", "",
           "A 2e6-update GPDP run's first 100k updates (recommended profile, training seed 0) against the recipe "
-          "campaign's 100k run on the same task (experiments/free_check.py). Written by", "", f"    {command}", "",
-          f"at commit {prov['git_commit'][:7]} on {ps._cpu(m)}.", ""]
+          "campaign's 100k run on the same task (experiments/free_check.py), and what another CPU type does to "
+          f"one agent's evaluation. README written at commit {prov['git_commit'][:7]} on {ps._cpu(m)}. The runs "
+          "checked were trained here as the script's docstring shows, in local folders that git does not keep; "
+          "their snapshots' evaluations are the records in `TASK/curve/`.", ""]
     for c in checks:
-        md += [f"## {c['task']}", ""]
+        md += [f"## {c['task']}", "", "Written by", "", f"    {c.get('command', '?')}", ""]
         rec_m = (c.get("machines") or {}).get("recipe") or {}
         md += [f"- Recipe run: `{c['recipe_agent']}`, trained on {ps._cpu(rec_m)}; this run's snapshot: "
                f"`{c['snapshot']}`.",
@@ -136,32 +209,43 @@ def markdown(checks: list[dict], prov: dict, command: str) -> str:
             w = e["walks_again"]
             md.append(f"| {algo} | walks again | {w['snapshot']} | {w['recipe']} | | |")
         md.append("")
+    md += selected_markdown(selected)
     return "\n".join(md)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", action="append", required=True, metavar="LABEL",
+    p.add_argument("--task", action="append", default=[], metavar="LABEL",
                    help="the recipe task (authors-sac0, ours-sac0); repeat with one --run and --dataset each")
-    p.add_argument("--run", action="append", required=True, type=Path, help="the run folder (with snapshots/)")
-    p.add_argument("--dataset", action="append", required=True, type=Path,
+    p.add_argument("--run", action="append", default=[], type=Path, help="the run folder (with snapshots/)")
+    p.add_argument("--dataset", action="append", default=[], type=Path,
                    help="the dataset it was trained on (its guidance is fitted on it)")
+    p.add_argument("--selected", action="store_true",
+                   help="also evaluate the campaign's committed selected snapshots here, beside their records")
+    p.add_argument("--sweep", type=Path, default=ps.SWEEP, help="the campaign's sweep file (default: %(default)s)")
     p.add_argument("--recipes", type=Path, default=ps.RECIPES, help="the recipe campaign (default: %(default)s)")
     p.add_argument("--out", type=Path, help="where to write (default: results/walker2d-v5-paper-scale/free-check/CPU)")
     p.add_argument("--episodes", type=int, default=30, help="protocol episodes per condition (default: 30)")
     args = p.parse_args(argv)
     if not len(args.task) == len(args.run) == len(args.dataset):
         p.error("give one --run and one --dataset per --task")
+    if not args.task and not args.selected:
+        p.error("give --task/--run/--dataset, --selected, or both")
     if args.episodes < 1:
         p.error("--episodes must be positive")
     out = args.out or ps.SWEEP.parent / "free-check" / cpu_slug(machine())
     command = "python experiments/free_check.py" + "".join(
         f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
     try:
-        checks = [check_task(t, r, d, out, args.recipes, args.episodes)
+        checks = [check_task(t, r, d, out, args.recipes, args.episodes, command)
                   for t, r, d in zip(args.task, args.run, args.dataset, strict=True)]
+        if not checks:  # the checks written before stay in the README
+            checks = [read_json(f, "check") for f in sorted(out.glob("*/check.json"))]
+        selected = reevaluate_selected(args.sweep, out, args.episodes, command) if args.selected else None
+        if selected is None and (out / "selected" / "comparison.json").exists():
+            selected = read_json(out / "selected" / "comparison.json", "comparison")
         with ps.whole(f"writing {out / 'README.md'}"):
-            text = markdown(checks, provenance(), command) + "\n"
+            text = markdown(checks, provenance(), selected) + "\n"
             atomic_write(out / "README.md", lambda fh: fh.write(text), mode="w")
         print(f"free_check: wrote {out / 'README.md'}")
     except (Interrupted, Stopped, GPDPError) as exc:
