@@ -131,18 +131,45 @@ def test_shipped_diffusion_is_the_gpdp_networks_without_guidance():
 
 
 # Where the committed evaluations of the shipped Walker2d agents were made, and so where they repeat bit for bit:
-# results/walker2d-v5-shipped-avx2 on an AMD EPYC with AVX2 only and results/walker2d-v5-shipped-avx512 on an
-# AMD EPYC with AVX-512 (both float32), with requirements/lock.txt (MuJoCo 4.0.1, JAX 0.10.2). The agents'
-# shipped.json records were made on a 2-core Intel Xeon with AMX-BF16 before the row rule of gpdp.rows, when an
-# episode depended on the number of episodes beside it: no evaluation at this commit repeats them, on any CPU,
-# and the test says so in its skip reason until an AMX Xeon makes a new one.
+# results/walker2d-v5-shipped-avx2 on an AMD EPYC with AVX2 only, results/walker2d-v5-shipped-avx512 on an AMD
+# EPYC with AVX-512 and results/walker2d-v5-shipped-amd-25-17-avx512 on another one, family 25 model 17, whose
+# evaluations differ from the first AVX-512 one's (all float32), with requirements/lock.txt (MuJoCo 4.0.1, JAX
+# 0.10.2). The first two were made before records named the CPU's family and model (`cpu_id`), so they match
+# by model name and route only, and only where no record names this CPU's id. The agents' shipped.json records
+# were made on a 2-core Intel Xeon with AMX-BF16 before the row rule of gpdp.rows, when an episode depended on
+# the number of episodes beside it: no evaluation at this commit repeats them, on any CPU, and the test says so
+# in its skip reason until an AMX Xeon makes a new one.
 CPU_RECORDS = (REPO / "results/walker2d-v5-shipped-avx2/results.json",
-               REPO / "results/walker2d-v5-shipped-avx512/results.json")
+               REPO / "results/walker2d-v5-shipped-avx512/results.json",
+               REPO / "results/walker2d-v5-shipped-amd-25-17-avx512/results.json")
+
+
+def same_cpu_records(records: list[dict], route: str, model: str, cpu: str, versions: tuple) -> list[dict]:
+    """The records made on this CPU with these versions: those naming this CPU id, else those made before records
+    named one (`cpu_id`) on the same model name and route, never a record naming another id."""
+    same = [r for r in records if (r["machine"]["instruction_set"], r["machine"]["cpu_model"]) == (route, model)
+            and (r["versions"]["jax"], r["versions"]["mujoco"], r["versions"]["gymnasium"]) == versions]
+    exact = [r for r in same if r["machine"].get("cpu_id") and r["machine"]["cpu_id"] == cpu]
+    return exact or [r for r in same if not r["machine"].get("cpu_id")]
+
+
+def test_a_record_naming_this_cpu_id_wins_and_one_naming_another_never_matches():
+    def rec(cpu_id=None, route="AVX-512, float32"):
+        m = {"instruction_set": route, "cpu_model": "AMD EPYC", **({"cpu_id": cpu_id} if cpu_id else {})}
+        return {"machine": m, "versions": {"jax": "j", "mujoco": "m", "gymnasium": "g"}}
+
+    old, genoa, other, avx2 = rec(), rec("AMD family 25 model 17"), rec("AMD family 26 model 2"), rec(route="AVX2")
+    v = ("j", "m", "g")
+    assert same_cpu_records([old, genoa, other, avx2], "AVX-512, float32", "AMD EPYC", "AMD family 25 model 17",
+                            v) == [genoa]
+    assert same_cpu_records([old, genoa, avx2], "AVX-512, float32", "AMD EPYC", "AMD family 25 model 1", v) == [old]
+    assert same_cpu_records([genoa], "AVX-512, float32", "AMD EPYC", "AMD family 26 model 2", v) == []
+    assert same_cpu_records([old], "AVX-512, float32", "AMD EPYC", "", ("j2", "m", "g")) == []
 
 
 def _committed_numbers() -> tuple[dict | None, str]:
     """{algorithm: {condition: average}} committed for this CPU route and these versions, or None and why not."""
-    from gpdp.checkpoint import cpu_model, instruction_set_path
+    from gpdp.checkpoint import cpu_id, cpu_model, instruction_set_path
 
     route = instruction_set_path()
     here = (jax.__version__, mujoco.__version__, gymnasium.__version__)
@@ -163,11 +190,12 @@ def _committed_numbers() -> tuple[dict | None, str]:
         if any(r[0]["conditions"]["normal"].get("policy_rows") != POLICY_ROWS for r in rec["records"].values()):
             return None, f"{f} was evaluated before the row rule of gpdp.rows"
     model = cpu_model()  # "AVX-512, float32" is also an Intel without AMX: other kernels
-    same = [rec for _, rec in records if (rec["machine"]["instruction_set"], rec["machine"]["cpu_model"]) == (
-        route, model) and (rec["versions"]["jax"], rec["versions"]["mujoco"], rec["versions"]["gymnasium"]) == here]
+    same = same_cpu_records([rec for _, rec in records], route, model, cpu_id(), here)
     if not same:
-        routes = ", ".join(f"{rec['machine']['cpu_model']} ({rec['machine']['instruction_set']})" for _, rec in records)
-        return None, (f"no committed record for this CPU ({model}, {route}) with JAX/MuJoCo/Gymnasium {'/'.join(here)} "
+        routes = ", ".join(f"{rec['machine']['cpu_model']} {rec['machine'].get('cpu_id', '')} "
+                           f"({rec['machine']['instruction_set']})" for _, rec in records)
+        return None, (f"no committed record for this CPU ({model} {cpu_id()}, {route}) with JAX/MuJoCo/Gymnasium "
+                      f"{'/'.join(here)} "
                       f"(records: {routes}; install with -c requirements/lock.txt on one of those CPUs)")
     rec = same[0]
     return {a: {c: recs[0]["conditions"][c]["average"] for c in ("normal", "shifted")}
