@@ -90,17 +90,10 @@ def check_task(label: str, run: Path, dataset: Path, out: Path, recipes: Path, e
     if not (recipes / label / ps.RUN / "agent.json").exists():
         raise GPDPError(f"no recipe run {recipes / label / ps.RUN} to check {label} against")
     task = {"label": label, "folder": out / label, "env": "Walker2d-v5"}
-    if not (snap / "guidance.npz").exists():
-        from gpdp.data import OfflineDataset
-
-        if not dataset.exists():
-            raise GPDPError(f"no dataset {dataset}: the snapshot's guidance is fitted on it")
-        ps._DATASETS.clear()
-        ps._DATASETS[task["folder"] / "dataset.npz"] = OfflineDataset.load(dataset)  # where evaluate_point looks
     with ps.stop_at_once():
         for policy in ps.POLICIES:
             ps.evaluate_point(task, snap.name, ps.FREE_CHECK_UPDATES, snap, policy, episodes,
-                              log=lambda s: print(s, flush=True))
+                              log=lambda s: print(s, flush=True), dataset=dataset)
     points = ps.load_points(task["folder"])
     base = ps.baselines(recipes, label)
     check = ps.free_check(points, base, recipes, label)

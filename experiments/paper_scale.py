@@ -175,9 +175,10 @@ _PROVENANCE: dict = {}
 
 
 def evaluate_point(task: dict, point: str, updates: int, src: Path, policy: str, episodes: int, log=print,
-                   progress: bool | None = None) -> bool:
+                   progress: bool | None = None, dataset: Path | None = None) -> bool:
     """Evaluate one policy of one point unless its record exists and was evaluated on the same agent files,
-    episodes and settings; whether it wrote a record."""
+    episodes and settings; whether it wrote a record. A snapshot without guidance has it fitted on `dataset`
+    (default: the task folder's dataset.npz)."""
     from gpdp.agents.gpdp import GPDPConfig
     from gpdp.data import OfflineDataset
     from gpdp.profiles import sampler_options
@@ -193,7 +194,7 @@ def evaluate_point(task: dict, point: str, updates: int, src: Path, policy: str,
     if algo == "GPDP" and not (src / "guidance.npz").exists():
         if point == "final":
             raise GPDPError(f"{src} has {updates} updates but no guidance: the training is still writing it")
-        ds_path = folder / "dataset.npz"
+        ds_path = dataset or folder / "dataset.npz"
         if ds_path not in _DATASETS:
             if not ds_path.exists():
                 raise GPDPError(f"{src} needs its guidance fitted on {ds_path}, which is not there (`gpdp sweep` "
