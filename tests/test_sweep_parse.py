@@ -172,3 +172,27 @@ def test_bad_values_at_dry_run_are_one_error_line_and_write_nothing(tmp_path, ca
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("gpdp: error: ") and said in err[0], err
     assert not out.exists()
+
+
+def test_the_two_paper_scale_sweeps_differ_only_in_their_folders(capsys, monkeypatch):
+    """Both pairs of 2e6 runs (one per CPU type's datasets) have the same datasets' recipe and the same runs."""
+    from dataclasses import asdict
+    root = Path(__file__).parents[1]
+    monkeypatch.chdir(root)
+    first, second = "results/walker2d-v5-paper-scale", "results/walker2d-v5-paper-scale/avx512"
+    for folder in (first, second):
+        assert main(["sweep", f"{folder}/sweep.toml", "--dry-run"]) == 0
+        text = capsys.readouterr().out
+        trains = [line.strip() for line in text.splitlines() if line.strip().startswith("gpdp train gpdp ")]
+        assert [t.split("--out ")[1].split()[0] for t in trains] == [
+            f"{folder}/authors-sac0/runs/gpdp-seed0", f"{folder}/ours-sac0/runs/gpdp-seed0"]
+        assert all("--steps 2000000 " in t and "--snapshot-every 100000" in t and "--resume" in t for t in trains)
+
+    def settings(folder: str) -> list[dict]:
+        steps = load_sweep(root / folder / "sweep.toml").steps
+        return [{k: str(v).replace(f"{root}/", "").replace(f"{folder}/", "") for k, v in asdict(s).items()}
+                for s in steps]
+
+    a, b = settings(first), settings(second)
+    assert a == b and len(a) >= 4
+    assert {s["policy"] for s in a if "policy" in s} == {"src/gpdp/assets/Walker2d-v5/sac-authors", "Walker2d-v5"}
