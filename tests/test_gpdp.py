@@ -207,7 +207,8 @@ def test_resume_gives_identical_parameters(tmp_path):
     # the agent says which code started its training and each resume, not only the code that saved it
     history = json.loads((tmp_path / "b" / "agent.json").read_text())["run_history"]
     assert set(history["started"]) >= {"created", "git_commit", "versions"}
-    assert len(history["resumed"]) == 1
+    assert len(history["resumed"]) == 1 and history["resumed"][0]["from_step"] == 200  # its last checkpoint
+    assert "from_step" not in history["started"]
     assert json.loads((tmp_path / "a" / "agent.json").read_text())["run_history"]["resumed"] == []
 
 

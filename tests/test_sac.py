@@ -101,6 +101,7 @@ def test_resume_is_bit_identical(tmp_path):
     np.testing.assert_array_equal(ra.observations[:900], rb.observations[:900])
     history = json.loads((tmp_path / "b" / "policy.json").read_text())["run_history"]
     assert "git_commit" in history["started"] and len(history["resumed"]) == 1
+    assert history["resumed"][0]["from_step"] == 900 - rest["steps_this_call"]
 
 
 def test_resume_refuses_other_config(tmp_path):

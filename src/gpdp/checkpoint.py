@@ -277,10 +277,13 @@ def _bf16_matmul_status() -> str:
     return status()
 
 
-def record_run_start(out: Path | str, resumed: bool, settings: dict[str, Any] | None = None) -> dict[str, Any]:
+def record_run_start(out: Path | str, resumed: bool, settings: dict[str, Any] | None = None,
+                     step: int | None = None) -> dict[str, Any]:
     """Append this call's provenance to `out/history.json` ({"started": ..., "resumed": [...]}) and return it.
 
     `settings` (the run's named choices, a profile's name among them) are kept with the call that made them.
+    A resume keeps the step it resumed from (`from_step`), so the history says which machine and code trained which
+    stretch of a run that continued over several machines.
 
     A long run is saved hours (and often several commits) after it started, so the agent's own
     `provenance` (taken at save time) does not say which code trained it; this history does.
@@ -292,6 +295,8 @@ def record_run_start(out: Path | str, resumed: bool, settings: dict[str, Any] | 
     entry = provenance()
     if settings:
         entry["settings"] = settings
+    if resumed and step is not None:
+        entry["from_step"] = int(step)
     if "started" not in history:
         history = {"started": entry, "resumed": []}
     else:

@@ -191,7 +191,7 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
             atomic_write_json(out / "config.json", config_dict)
             with open(out / "progress.csv", "w", newline="") as f:
                 f.write("")
-        history = record_run_start(out, resumed=step > 0)
+        history = record_run_start(out, resumed=step > 0, step=step)
 
         def checkpoint(state, step):
             sd = serialization.to_state_dict(jax.device_get(state))

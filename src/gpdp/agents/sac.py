@@ -578,7 +578,7 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
         history = record_run_start(out, resumed=loop.step > 0,
                                    settings={"alpha": "auto" if config.alpha is None else config.alpha,
                                              "reset_seeds": config.reset_seeds, "warmup_steps": config.warmup_steps,
-                                             "profile": profile})
+                                             "profile": profile}, step=loop.step)
 
         def checkpoint():
             sd = serialization.to_state_dict(state)
