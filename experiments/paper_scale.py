@@ -37,6 +37,7 @@ From the records (the snapshots themselves are not needed) it writes beside the 
 from __future__ import annotations
 
 import argparse
+import csv
 import datetime as _dt
 import hashlib
 import io
@@ -282,6 +283,36 @@ def load_points(folder: Path) -> list[dict]:
         p[rec["policy"]] = side(rec)
         p["records"][rec["policy"]] = rec
     return sorted(points.values(), key=lambda p: (p["updates"], p["final"]))
+
+
+def training_record(run: Path) -> dict:
+    """How a run was trained so far, from its own files: each call that started or resumed it (history.json: when,
+    which commit, which machine, and the step it resumed from where the history keeps it) and the hours it trained
+    (progress.csv: the sum over calls of each call's last logged `elapsed_s`, which restarts with every call; the
+    minutes a killed call trained past its last logged row are not counted)."""
+    calls = []
+    try:
+        history = read_json(run / "history.json", "run history")
+    except GPDPError:
+        history = {}
+    for i, c in enumerate([history.get("started"), *(history.get("resumed") or [])]):
+        if c:
+            m = c.get("machine") or {}
+            calls.append({"created": c.get("created"), "git_commit": c.get("git_commit"), "machine": _cpu(m),
+                          "cpu_id": m.get("cpu_id"), "from_step": 0 if i == 0 else c.get("from_step")})
+    seconds, last, step, segments = 0.0, None, None, 0
+    try:
+        with open(run / "progress.csv", newline="") as fh:
+            for row in csv.DictReader(fh):
+                t = float(row["elapsed_s"])
+                if last is not None and t < last:  # a new call
+                    seconds, segments = seconds + last, segments + 1
+                last, step = t, int(float(row["step"]))
+    except (OSError, KeyError, ValueError):
+        pass
+    if last is not None:
+        seconds, segments = seconds + last, segments + 1
+    return {"calls": calls, "logged_calls": segments, "hours": round(seconds / 3600, 2), "logged_step": step}
 
 
 def curve_points(points: list[dict]) -> list[dict]:
@@ -560,6 +591,7 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
                                    "algorithms": {a: {c: {k: v for k, v in s[c].items()
                                                           if k in ("average", "ci95", "walks_again", "episodes")}
                                                       for c in s} for a, s in base["algorithms"].items()}},
+            "training": training_record(task["folder"] / RUN),
             "selections": {"final": sel_final, **sel}, "kept": kept, "claims": claims, "training_length": trend_numbers,
             "sentence": text, "free_check": free_check(points, base, recipes, task["label"]),
             "evaluation_seconds": {"per_policy_mean": float(np.mean(seconds)) if seconds else None,
@@ -602,6 +634,14 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
         md.append(f"| {p['updates']:,}{' (final agent)' if p['final'] else ''} | {_cell(p['gpdp'], 'normal')} | "
                   f"{_cell(p['gpdp'], 'shifted')} | {_cell(p['diffusion'], 'normal')} | "
                   f"{_cell(p['diffusion'], 'shifted')} | {walks} |")
+    tr = t.get("training") or {}
+    if tr.get("calls"):
+        machines = sorted({c["machine"] + (f" {c['cpu_id']}" if c["cpu_id"] else "") for c in tr["calls"]})
+        resumed = [f"{c['from_step']:,} ({(c['created'] or '?')[:10]})" for c in tr["calls"][1:]
+                   if c["from_step"] is not None]
+        md += ["", f"Trained so far: {tr['logged_step'] or 0:,} updates logged in {tr['hours']:.1f} h over "
+               f"{len(tr['calls'])} call(s) (`{RUN}/history.json`, `progress.csv`), on " + "; ".join(machines)
+               + (f"; resumed from {', '.join(resumed)}" if resumed else "") + "."]
     b = t["baselines"]
     if b:
         md += ["", f"Baselines (flat lines in `fig_{t['label']}.png`), from the recipe campaign's record "

@@ -436,3 +436,26 @@ def test_free_check_names_the_cpu_and_finds_where_two_trainings_part(tmp_path, c
     err = capsys.readouterr().err
     assert rc == 2 and "has no 100,000-update snapshot" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out").exists()
+
+
+def test_the_training_record_counts_each_calls_hours_and_names_its_machines(tmp_path):
+    """Hours from progress.csv, whose elapsed_s restarts with every call; machines and resume steps from history."""
+    run = tmp_path / "runs" / "gpdp-seed0"
+    run.mkdir(parents=True)
+    avx2 = {"cpus": 2, "cpu_model": "AMD EPYC", "instruction_set": "AVX2 + FMA, float32"}
+    avx512 = {"cpus": 2, "cpu_model": "AMD EPYC", "instruction_set": "AVX-512, float32",
+              "cpu_id": "AuthenticAMD family 25 model 17 stepping 1"}
+    (run / "history.json").write_text(json.dumps({
+        "started": {"created": "2026-12-23T10:00:00+00:00", "git_commit": "a", "machine": avx2},
+        "resumed": [{"created": "2026-12-24T08:00:00+00:00", "git_commit": "b", "machine": avx2},
+                    {"created": "2026-12-25T08:00:00+00:00", "git_commit": "c", "machine": avx512,
+                     "from_step": 20}]}))
+    rows = [(5, 100.0), (10, 200.0), (15, 50.0), (20, 1900.0), (25, 30.0), (30, 1700.0)]  # three calls
+    (run / "progress.csv").write_text("step,eps_loss,elapsed_s\n" + "".join(f"{s},0.1,{t}\n" for s, t in rows))
+    t = paper_scale.training_record(run)
+    assert t["hours"] == round((200 + 1900 + 1700) / 3600, 2) and t["logged_calls"] == 3 and t["logged_step"] == 30
+    assert [c["from_step"] for c in t["calls"]] == [0, None, 20]  # the second call's history did not keep it
+    assert [c["git_commit"] for c in t["calls"]] == ["a", "b", "c"]
+    assert "AVX2 + FMA" in t["calls"][0]["machine"] and t["calls"][2]["cpu_id"].endswith("model 17 stepping 1")
+    nothing = paper_scale.training_record(tmp_path / "none")
+    assert nothing == {"calls": [], "logged_calls": 0, "hours": 0.0, "logged_step": None}
