@@ -364,6 +364,34 @@ def trend(points: list[dict], policy: str) -> dict | None:
             "verdict": verdict}
 
 
+def paired(a: dict, b: dict) -> dict | None:
+    """The paired difference a - b of two shifted sides over the episode seeds both have, with its bootstrap
+    interval; None where they share none."""
+    by_seed = dict(zip(b["seeds"], b["returns"], strict=True))
+    diffs = [r - by_seed[s] for s, r in zip(a["seeds"], a["returns"], strict=True) if s in by_seed]
+    if not diffs:
+        return None
+    lo, hi = bootstrap_ci(diffs)
+    return {"difference": float(np.mean(diffs)), "ci95": [lo, hi], "episodes": len(diffs)}
+
+
+def paired_rows(points: list[dict], base: dict | None) -> list[dict]:
+    """Per point GPDP's shifted return against each baseline and against its own unguided networks, paired over
+    the same episodes: a claim (1) verdict on averages says nothing of whether the episode noise could reverse it."""
+    algos = (base or {}).get("algorithms", {})
+    rows = []
+    for p in points:
+        if p["gpdp"] is None:
+            continue
+        g = p["gpdp"]["shifted"]
+        others = {a: algos[a]["shifted"] for a in BASELINES if a in algos}
+        if p["diffusion"] is not None:
+            others["unguided"] = p["diffusion"]["shifted"]
+        rows.append({"updates": p["updates"], "final": p["final"],
+                     "gpdp_minus": {k: paired(g, v) for k, v in others.items()}})
+    return rows
+
+
 def _ci(x: list[float]) -> str:
     return f"[{x[0]:.0f}, {x[1]:.0f}]"
 
@@ -591,7 +619,7 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
                                    "algorithms": {a: {c: {k: v for k, v in s[c].items()
                                                           if k in ("average", "ci95", "walks_again", "episodes")}
                                                       for c in s} for a, s in base["algorithms"].items()}},
-            "training": training_record(task["folder"] / RUN),
+            "training": training_record(task["folder"] / RUN), "paired_shifted": paired_rows(curve, base),
             "selections": {"final": sel_final, **sel}, "kept": kept, "claims": claims, "training_length": trend_numbers,
             "sentence": text, "free_check": free_check(points, base, recipes, task["label"]),
             "evaluation_seconds": {"per_policy_mean": float(np.mean(seconds)) if seconds else None,
@@ -686,6 +714,16 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
     md += ["", "Claim (1), GPDP's shifted average above SAC-S, SAC-D and D-QL's (the recipe campaign's, on the same "
            "episodes as GPDP's number):", ""]
     md += [f"- {_verdict(c)}, {c['where']}: {c['detail']}" for c in t["claims"]] or ["- no point evaluated"]
+    rows = t.get("paired_shifted") or []
+    cols = [k for k in (*BASELINES, "unguided") if any(r["gpdp_minus"].get(k) for r in rows)]
+    if cols:
+        md += ["", "GPDP's shifted return minus each baseline's and its unguided networks', paired over the same "
+               "episodes (mean [95 % bootstrap interval]; an interval that holds 0 is within the episode noise):", "",
+               "| updates | " + " | ".join(f"GPDP - {c}" for c in cols) + " |", "|---:|" + "---:|" * len(cols)]
+        for r in rows:
+            ds = [r["gpdp_minus"].get(c) for c in cols]
+            cells = ["—" if d is None else f"{d['difference']:+.0f} {_ci(d['ci95'])}" for d in ds]
+            md.append(f"| {r['updates']:,}{' (final agent)' if r['final'] else ''} | " + " | ".join(cells) + " |")
     md += ["", "Training length: " + t["sentence"], ""]
     fc = t["free_check"]
     md += [f"Free check (the {FREE_CHECK_UPDATES:,}-update snapshot against the recipe campaign's "

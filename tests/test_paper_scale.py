@@ -459,3 +459,21 @@ def test_the_training_record_counts_each_calls_hours_and_names_its_machines(tmp_
     assert "AVX2 + FMA" in t["calls"][0]["machine"] and t["calls"][2]["cpu_id"].endswith("model 17 stepping 1")
     nothing = paper_scale.training_record(tmp_path / "none")
     assert nothing == {"calls": [], "logged_calls": 0, "hours": 0.0, "logged_step": None}
+
+
+def test_the_paired_differences_are_over_the_same_episodes(tmp_path):
+    """200k: GPDP (3000 on episodes 0-9, 1000 on 10-29) against SAC-D (2500, 1000), D-QL (1400) and its unguided
+    networks (1500): per-episode differences, not differences of averages over other episodes."""
+    folder, sweep = made_up(tmp_path)
+    rows = {r["updates"]: r["gpdp_minus"] for r in summary(tmp_path, folder, sweep)["paired_shifted"]}
+    assert sorted(rows) == [100_000, 200_000, 300_000]
+    at = rows[200_000]
+    assert at["SAC-D"]["difference"] == pytest.approx(500 / 3) and at["SAC-D"]["episodes"] == 30
+    assert at["D-QL"]["difference"] == pytest.approx((1600 * 10 - 400 * 20) / 30)
+    assert at["unguided"]["difference"] == pytest.approx((1500 * 10 - 500 * 20) / 30)
+    lo, hi = at["SAC-D"]["ci95"]
+    assert 0 <= lo < 500 / 3 < hi <= 500  # a tenth of the episodes 500 up, the rest level
+    assert rows[100_000]["unguided"]["difference"] == pytest.approx(-1000 / 3)
+    md = (sweep.parent / "table.md").read_text()
+    assert "| updates | GPDP - SAC-S | GPDP - SAC-D | GPDP - D-QL | GPDP - unguided |" in md
+    assert f"| 200,000 | {at['SAC-S']['difference']:+.0f} " in md
