@@ -4,9 +4,9 @@
   has not finished (docs/sweeps.md: a stop commits it so that a fresh clone resumes exactly).
 - No results JSON over 1 MB: a record keeps its per-step rewards in a traces file beside it (gpdp.records).
 - No record in the older one-file form (per-step rewards inline): `experiments/compact_records.py` converts one.
-- The tracked tree under TREE_BUDGET_MIB. It holds the resumable state of both pairs of 2e6 GPDP runs
-  (results/walker2d-v5-paper-scale and its avx512/ pair, 7.8 MB per run) until they finish; without them the tree
-  is under 180 MiB.
+- The tracked tree under TREE_BUDGET_MIB. Until they finish it holds the resumable state of both pairs of 2e6
+  GPDP runs (results/walker2d-v5-paper-scale and its avx512/ pair, 7.8 MB per run) and the snapshots their model
+  selections pick (2.4 MB each, up to 4 per pair): 218 MiB in all, 187 MiB without the runs' state.
 Checked over the tracked files and the new files git does not ignore, so a file is refused before it is committed.
 """
 
@@ -22,7 +22,7 @@ from gpdp.records import has_traces_inline
 REPO = Path(__file__).resolve().parents[1]
 FILE_LIMIT = 5_000_000
 JSON_LIMIT = 1_000_000
-TREE_BUDGET_MIB = 216
+TREE_BUDGET_MIB = 228
 
 
 def _files() -> list[str]:
@@ -91,4 +91,4 @@ def test_each_rule_fails_where_it_should(tmp_path, monkeypatch):
     assert "traces file" in bad[2]
     (run / "loop.json").write_text(json.dumps({"step": 2_000_000}))  # finished: its state is bulk now
     assert "results/x/runs/gpdp-seed0/state.msgpack" in " ".join(oversized(files, sizes))
-    assert tree_mib([*files, "big"], {**sizes, "big": 217 * 2**20}) > TREE_BUDGET_MIB
+    assert tree_mib([*files, "big"], {**sizes, "big": 229 * 2**20}) > TREE_BUDGET_MIB
