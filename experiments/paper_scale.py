@@ -347,23 +347,6 @@ def claim1(gpdp: float | None, base: dict[str, float | None], where: str) -> dic
             "detail": f"GPDP {gpdp:.1f} vs " + ", ".join(f"{a} {v:.1f}" for a, v in base.items())}
 
 
-def trend(points: list[dict], policy: str) -> dict | None:
-    """The first and the latest point's shifted average of a policy, and their paired difference over the same
-    episode seeds with its bootstrap interval: 'falls' or 'rises' when that interval excludes 0."""
-    have = [p for p in points if p[policy] is not None]
-    if len(have) < 2:
-        return None
-    a, b = have[0][policy]["shifted"], have[-1][policy]["shifted"]
-    by_seed = dict(zip(a["seeds"], a["returns"], strict=True))
-    diffs = [r - by_seed[s] for s, r in zip(b["seeds"], b["returns"], strict=True) if s in by_seed]
-    lo, hi = bootstrap_ci(diffs)
-    verdict = "falls" if hi < 0 else "rises" if lo > 0 else "no change"
-    return {"first_updates": have[0]["updates"], "latest_updates": have[-1]["updates"],
-            "first": a["average"], "first_ci95": a["ci95"], "latest": b["average"], "latest_ci95": b["ci95"],
-            "difference": float(np.mean(diffs)), "difference_ci95": [lo, hi], "paired_episodes": len(diffs),
-            "verdict": verdict}
-
-
 def paired(a: dict, b: dict) -> dict | None:
     """The paired difference a - b of two shifted sides over the episode seeds both have, with its bootstrap
     interval; None where they share none."""
@@ -373,6 +356,24 @@ def paired(a: dict, b: dict) -> dict | None:
         return None
     lo, hi = bootstrap_ci(diffs)
     return {"difference": float(np.mean(diffs)), "ci95": [lo, hi], "episodes": len(diffs)}
+
+
+def trend(points: list[dict], policy: str) -> dict | None:
+    """The first and the latest point's shifted average of a policy, and their paired difference over the same
+    episode seeds with its bootstrap interval: 'falls' or 'rises' when that interval excludes 0."""
+    have = [p for p in points if p[policy] is not None]
+    if len(have) < 2:
+        return None
+    a, b = have[0][policy]["shifted"], have[-1][policy]["shifted"]
+    d = paired(b, a)
+    if d is None:
+        return None
+    lo, hi = d["ci95"]
+    verdict = "falls" if hi < 0 else "rises" if lo > 0 else "no change"
+    return {"first_updates": have[0]["updates"], "latest_updates": have[-1]["updates"],
+            "first": a["average"], "first_ci95": a["ci95"], "latest": b["average"], "latest_ci95": b["ci95"],
+            "difference": d["difference"], "difference_ci95": [lo, hi], "paired_episodes": d["episodes"],
+            "verdict": verdict}
 
 
 def paired_rows(points: list[dict], base: dict | None) -> list[dict]:
