@@ -175,7 +175,8 @@ def test_bad_values_at_dry_run_are_one_error_line_and_write_nothing(tmp_path, ca
 
 
 def test_the_two_paper_scale_sweeps_differ_only_in_their_folders(capsys, monkeypatch):
-    """Both pairs of 2e6 runs (one per CPU type's datasets) have the same datasets' recipe and the same runs."""
+    """Both pairs of 2e6 runs (one per CPU type's datasets) have the same datasets' recipe and the same GPDP runs;
+    the second adds D-QL on authors-sac0 (issue 46, item 4), to 2e6 as well, after the GPDP runs."""
     from dataclasses import asdict
     root = Path(__file__).parents[1]
     monkeypatch.chdir(root)
@@ -183,10 +184,12 @@ def test_the_two_paper_scale_sweeps_differ_only_in_their_folders(capsys, monkeyp
     for folder in (first, second):
         assert main(["sweep", f"{folder}/sweep.toml", "--dry-run"]) == 0
         text = capsys.readouterr().out
-        trains = [line.strip() for line in text.splitlines() if line.strip().startswith("gpdp train gpdp ")]
+        trains = [line.strip() for line in text.splitlines() if line.strip().startswith("gpdp train ")]
         assert [t.split("--out ")[1].split()[0] for t in trains] == [
-            f"{folder}/authors-sac0/runs/gpdp-seed0", f"{folder}/ours-sac0/runs/gpdp-seed0"]
+            f"{folder}/authors-sac0/runs/gpdp-seed0", f"{folder}/ours-sac0/runs/gpdp-seed0"] + (
+            [f"{folder}/authors-sac0/runs/dql-seed0"] if folder == second else [])
         assert all("--steps 2000000 " in t and "--snapshot-every 100000" in t and "--resume" in t for t in trains)
+        assert [t.split()[2] for t in trains] == ["gpdp", "gpdp"] + (["dql"] if folder == second else [])
 
     def settings(folder: str) -> list[dict]:
         steps = load_sweep(root / folder / "sweep.toml").steps
@@ -194,5 +197,12 @@ def test_the_two_paper_scale_sweeps_differ_only_in_their_folders(capsys, monkeyp
                 for s in steps]
 
     a, b = settings(first), settings(second)
+    dql = [s for s in b if s.get("algorithm") == "dql"]
+    assert len(dql) == 1 and dql[0]["priority"] == "-1" and dql[0]["task"] == "authors-sac0"
+    recipe_dql = [s for s in load_sweep(root / "results/walker2d-v5-recipes/sweep.toml").steps
+                  if getattr(s, "algorithm", None) == "dql" and s.task == "authors-sac0"]
+    assert len(recipe_dql) == 1 and dql[0]["config"] == str(recipe_dql[0].config)  # its first 100k are that run's
+    assert dql[0]["updates_per_dispatch"] == str(recipe_dql[0].updates_per_dispatch)
+    b = [s for s in b if s.get("algorithm") != "dql"]
     assert a == b and len(a) >= 4
     assert {s["policy"] for s in a if "policy" in s} == {"src/gpdp/assets/Walker2d-v5/sac-authors", "Walker2d-v5"}

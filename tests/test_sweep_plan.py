@@ -8,7 +8,7 @@ from conftest import make_dataset
 
 import gpdp.sweep.local as sweep_local
 from gpdp.cli import main
-from gpdp.sweep import chain_seconds, load_sweep, remaining_seconds, start_order
+from gpdp.sweep import chain_seconds, load_sweep, priorities, remaining_seconds, start_order
 
 
 def test_jobs_start_the_longest_remaining_chain_first(tmp_path, capsys, monkeypatch):
@@ -55,6 +55,49 @@ def test_jobs_start_the_longest_remaining_chain_first(tmp_path, capsys, monkeypa
                         lambda job: ("done", {"name": job.step.name, "skipped": False, "seconds": 0.0}))
     sweep_local.run_parallel(sweep, 1, log=lambda *a: None, poll_s=0)
     assert started == order  # each step is ready by its turn here: its behaviour agent or dataset has ended
+
+
+def test_a_lower_priority_waits_for_the_ready_steps_of_a_higher_one(tmp_path, capsys, monkeypatch):
+    """`[[runs]] priority`: a D-QL run set to -1 starts after the GPDP runs however long its chain, a dataset
+    that only such runs need waits with them, and one that a run of priority 0 needs does not; `--dry-run`
+    lists the order with each priority, and a priority that is not an integer is refused, naming the key."""
+    out = tmp_path / "o"
+    text = f'out = "{out}"\ntasks = ["a", "b", "c"]\n'
+    text += "".join(f'[task.{t}]\nenv = "Walker2d-v5"\nbehaviour = {{ agent = "Walker2d-v5" }}\n' for t in "abc")
+    text += '[[runs]]\nalgorithms = ["gpdp"]\ntasks = ["a", "b"]\nseeds = [0]\nsteps = 1000\n'
+    text += '[[runs]]\nalgorithms = ["dql"]\ntasks = ["a", "c"]\nseeds = [0]\nsteps = 100000\npriority = -1\n'
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    sweep = load_sweep(f)
+    order = [s.name for s in start_order(list(sweep.steps))]
+    assert order == ["a dataset", "b dataset", "a gpdp-seed0", "b gpdp-seed0", "c dataset", "a dql-seed0",
+                     "c dql-seed0"], order
+    assert priorities(list(sweep.steps)) == {"a dataset": 0, "b dataset": 0, "c dataset": -1, "a gpdp-seed0": 0,
+                                             "b gpdp-seed0": 0, "a dql-seed0": -1, "c dql-seed0": -1}
+    plain = [s.name for s in sorted(sweep.steps, key=lambda s: -chain_seconds(list(sweep.steps))[s.name])]
+    assert plain.index("a dql-seed0") < plain.index("a gpdp-seed0")  # without the priority D-QL's chain goes first
+    assert main(["sweep", str(f), "--dry-run"]) == 0
+    listed = capsys.readouterr().out.split("a higher priority before a lower one")[1].splitlines()[1:]
+    assert [line.split(":")[0].strip() for line in listed] == order
+    assert listed[-1].endswith("priority -1") and listed[0].endswith("priority 0")
+    started = []
+
+    class Done:
+        def poll(self):
+            return 0
+
+    def start(sweep_, step, slot, cores):
+        started.append(step.name)
+        return sweep_local._Job(step, slot, Done(), None, None)
+
+    monkeypatch.setattr(sweep_local, "_start_job", start)
+    monkeypatch.setattr(sweep_local, "_job_result",
+                        lambda job: ("done", {"name": job.step.name, "skipped": False, "seconds": 0.0}))
+    sweep_local.run_parallel(sweep, 1, log=lambda *a: None, poll_s=0)
+    assert started == order
+    f.write_text(text.replace("priority = -1", 'priority = "last"'))
+    assert main(["sweep", str(f), "--dry-run"]) == 2
+    assert "s.toml: [runs][1] priority: 'last' is not an integer" in capsys.readouterr().err
 
 
 def test_dry_run_warns_before_remaking_the_dataset_of_a_run_that_last_ran_on_another_cpu_type(tmp_path, capsys,

@@ -54,6 +54,7 @@ from gpdp.sweep.plan import (
     chain_seconds,
     check_inputs,
     is_finished,
+    priorities,
     remaining_seconds,
     start_order,
     step_argv,
@@ -84,7 +85,7 @@ __all__ = [
     "load_sweep", "parse_sweep", "run_stem",
     # plan
     "SECONDS_PER_UNIT", "SettingsDiffer", "behaviour_command", "chain_seconds", "check_inputs", "is_finished",
-    "remaining_seconds", "start_order", "step_argv",
+    "priorities", "remaining_seconds", "start_order", "step_argv",
     # execute
     "execute", "run_step",
     # local

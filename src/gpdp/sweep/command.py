@@ -19,6 +19,7 @@ from gpdp.sweep.plan import (
     check_inputs,
     is_finished,
     other_cpu_runs,
+    priorities,
     remaining_seconds,
     start_order,
     step_argv,
@@ -49,12 +50,13 @@ def describe(sweep: Sweep) -> str:
     unfinished = [s for s, state in zip(sweep.steps, states, strict=True) if state == "to run"]
     if unfinished:
         own = {s.name: remaining_seconds(s) for s in unfinished}  # each loop.json read once
-        chain = chain_seconds(unfinished, own)
-        lines.append(f"--jobs N starts the {len(unfinished)} unfinished step(s) longest remaining chain first (rough "
-                     f"single-core hours left, own work plus the longest chain after it; "
-                     f"{sum(own.values()) / 3600:.1f} h in all):")
+        chain, prio = chain_seconds(unfinished, own), priorities(unfinished)
+        ranked = any(prio.values())
+        lines.append(f"--jobs N starts the {len(unfinished)} unfinished step(s) longest remaining chain first"
+                     f"{', a higher priority before a lower one' if ranked else ''} (rough single-core hours left, own "
+                     f"work plus the longest chain after it; {sum(own.values()) / 3600:.1f} h in all):")
         lines += [f"    {s.name}: {own[s.name] / 3600:.1f} h, chain {chain[s.name] / 3600:.1f} h"
-                  for s in start_order(unfinished, chain)]
+                  + (f", priority {prio[s.name]}" if ranked else "") for s in start_order(unfinished, chain)]
     lines += [f"warning: {line}" for line in other_cpu_runs(sweep)]
     return "\n".join(lines)
 

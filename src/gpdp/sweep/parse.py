@@ -29,7 +29,7 @@ BEHAVIOUR_KEYS = ("agent", "steps", "seed", "profile", "alpha", "reset_seeds", "
 DATASET_KEYS = ("size", "seed", "reset_seeds", "num_envs", "num_cpus", "num_gpus")
 TASK_KEYS = ("out", "env", "behaviour", "dataset")
 RUNS_KEYS = ("algorithms", "seeds", "profiles", "steps", "tasks", "name", "options", "updates_per_dispatch",
-             "checkpoint_every", "log_every", "snapshot_every", "num_cpus", "num_gpus")
+             "checkpoint_every", "log_every", "snapshot_every", "num_cpus", "num_gpus", "priority")
 REPORT_KEYS = ("tables", "episodes", "curves")
 BEHAVIOUR_OWN_FIELDS = ("env_id", "total_steps", "seed", "alpha", "reset_seeds", "warmup_steps", "eval_every",
                         "eval_episodes", "checkpoint_every")
@@ -291,6 +291,9 @@ def _runs(block: Any, index: int, tasks: dict[str, Task], where: _Where) -> list
     options = _options(block.get("options", {}), where, algorithms)
     cpus = _number(block.get("num_cpus", 1), "num_cpus", where)
     gpus = _number(block.get("num_gpus", 0), "num_gpus", where)
+    priority = block.get("priority", 0)
+    if isinstance(priority, bool) or not isinstance(priority, int):
+        raise where.error("priority", f"{priority!r} is not an integer (higher starts first with --jobs)")
     for algo in algorithms:
         dispatch = min(upd[algo], steps[algo])
         for key, value in (("steps", steps[algo]), ("checkpoint_every", ckpt[algo]), ("log_every", log_every[algo]),
@@ -313,7 +316,8 @@ def _runs(block: Any, index: int, tasks: dict[str, Task], where: _Where) -> list
                         out=out, dataset=task.out / "dataset.npz",
                         updates_per_dispatch=min(upd[algo], steps[algo]),
                         checkpoint_every=ckpt[algo], log_every=log_every[algo], snapshot_every=snap[algo],
-                        options=mine, num_cpus=cpus, num_gpus=gpus, needs=(f"{t} dataset",), config=resolved))
+                        options=mine, num_cpus=cpus, num_gpus=gpus, needs=(f"{t} dataset",), priority=priority,
+                        config=resolved))
     return runs
 
 

@@ -241,10 +241,29 @@ def chain_seconds(steps: list[Step] | tuple[Step, ...], own: dict[str, float] | 
     return chain
 
 
+def priorities(steps: list[Step] | tuple[Step, ...]) -> dict[str, int]:
+    """Each step's priority for `--jobs`: a run's own (`[[runs]] priority`, default 0); a behaviour agent's or a
+    dataset's the highest of the steps that need it (0 when none of them is among `steps`), so a dataset needed only
+    by runs set to wait waits with them."""
+    after: dict[str, list[str]] = {s.name: [] for s in steps}
+    for s in steps:
+        for d in s.needs:
+            if d in after:
+                after[d].append(s.name)
+    out: dict[str, int] = {}
+    for s in reversed(steps):  # the steps are in an order that respects every `needs`
+        if isinstance(s, RunStep):
+            out[s.name] = s.priority
+        else:
+            out[s.name] = max((out[n] for n in after[s.name]), default=0)
+    return out
+
+
 def start_order(steps: list[Step], chain: dict[str, float] | None = None) -> list[Step]:
-    """The unfinished steps in the order `--jobs` starts them once they are ready: the longest remaining chain
-    first (list scheduling on the critical path), the file's order between equals. On a campaign whose behaviour
-    agents differ in how far they got, the furthest from done starts first, and a D-QL run before a GPDP run of
-    the same dataset."""
+    """The unfinished steps in the order `--jobs` starts them once they are ready: the highest priority first
+    (`priorities`), then the longest remaining chain (list scheduling on the critical path), then the file's order.
+    On a campaign whose behaviour agents differ in how far they got, the furthest from done starts first, and a
+    D-QL run before a GPDP run of the same dataset, unless their priorities say otherwise."""
     chain = chain if chain is not None else chain_seconds(steps)
-    return sorted(steps, key=lambda s: -chain[s.name])
+    prio = priorities(steps)
+    return sorted(steps, key=lambda s: (-prio[s.name], -chain[s.name]))

@@ -128,6 +128,9 @@ class RunStep:
     """GPUs the run asks Ray for."""
     needs: tuple[str, ...] = ()
     """Names of the steps that must finish first (the task's dataset)."""
+    priority: int = 0
+    """Of the steps ready to start, `--jobs` starts those of a higher priority first (the longest remaining
+    chain between equals); a step that others need takes the highest priority among them."""
     config: tuple[tuple[str, Any], ...] = ()
     """The agent's whole resolved config (profile, then options), as (field, JSON value): what a finished run
     on disk must have been trained with."""
