@@ -14,6 +14,11 @@ summary statistics and each episode's seed, return, length and, under the failur
 settings (`gpdp.reproduce.evaluation_key`) is kept, so a rerun evaluates only the new snapshots; SIGTERM / Ctrl-C
 stops at once and leaves no half-written record or guidance.
 
+Where the sweep file also trains D-QL on a task (`TASK/runs/dql-seed0`, issue 46 item 4: on a dataset where GPDP
+is above both SAC agents, claim (1) waits for D-QL trained as long), its snapshots and final agent are evaluated
+the same way, as D-QL acts with the profile's sampling settings (`TASK/curve/step-N-dql.json`), and claim (1) is
+made again with D-QL at the same updates and with each selection applied to each algorithm's own curve.
+
 From the records (the snapshots themselves are not needed) it writes beside the sweep file:
 
 - `table.md` and `results.json`: per task and snapshot GPDP's and the unguided networks' normal and shifted
@@ -62,11 +67,14 @@ from gpdp.report import bootstrap_ci
 SWEEP = Path("results/walker2d-v5-paper-scale/sweep.toml")
 RECIPES = Path("results/walker2d-v5-recipes")
 RUN = Path("runs") / "gpdp-seed0"
+DQL_RUN = Path("runs") / "dql-seed0"  # where the sweep file trains D-QL on a task (issue 46, item 4)
 CURVE = "curve"
 PROFILE = "recommended"  # the sweep trains with it; its sampling settings are the recipe table's
 EPISODE_SEEDS = "protocol"
-POLICIES = {"gpdp": "GPDP", "diffusion": "Diffusion (no guidance)"}
+POLICIES = {"gpdp": "GPDP", "diffusion": "Diffusion (no guidance)"}  # the GPDP run's two policies
+NAMES = {**POLICIES, "dql": "D-QL"}  # every policy a record may hold: D-QL's own snapshots, where the sweep trains it
 BASELINES = ("SAC-S", "SAC-D", "D-QL")
+SAME = "D-QL (same updates)"  # D-QL's own snapshot at the same updates as GPDP's, where the sweep trains D-QL
 SELECT = 10  # (c) selects on the protocol's first 10 episodes and reports the others
 FREE_CHECK_UPDATES = 100_000  # the recipe campaign's GPDP was trained for this many updates
 MIN_TREND = 3  # snapshots needed before the sentence on training length says anything
@@ -78,8 +86,18 @@ KEPT_FILES = ("agent.json", "agent.msgpack", "guidance.npz")  # what `gpdp evalu
 # The sweep's tasks and the points to evaluate
 
 
+def _steps_of(block: dict, algorithm: str) -> int | None:
+    """A [[runs]] block's updates for one algorithm (an integer or a table per algorithm), None if it has none."""
+    if algorithm not in block.get("algorithms", []) or "steps" not in block:
+        return None
+    st = block["steps"]
+    st = st.get(algorithm) if isinstance(st, dict) else st
+    return None if st is None else int(st)
+
+
 def read_sweep(sweep: Path) -> tuple[list[dict], int]:
-    """The sweep file's tasks in its order (label, folder, env) and the GPDP run's updates."""
+    """The sweep file's tasks in its order (label, folder, env, and `dql_steps`: the updates of the D-QL run the
+    file trains on that task, None where it trains none) and the GPDP run's updates."""
     try:
         spec = tomllib.loads(Path(sweep).read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
@@ -89,8 +107,11 @@ def read_sweep(sweep: Path) -> tuple[list[dict], int]:
         t = spec.get("task", {}).get(label, {})
         if "out" not in t:
             raise GPDPError(f"{sweep}: task {label!r} has no `out` folder in [task.{label}]")
-        tasks.append({"label": label, "folder": Path(t["out"]), "env": t.get("env", "Walker2d-v5")})
-    steps = [int(r["steps"]) for r in spec.get("runs", []) if "gpdp" in r.get("algorithms", []) and "steps" in r]
+        dql = [n for r in spec.get("runs", []) if label in r.get("tasks", spec["tasks"])
+               and (n := _steps_of(r, "dql")) is not None]
+        tasks.append({"label": label, "folder": Path(t["out"]), "env": t.get("env", "Walker2d-v5"),
+                      "dql_steps": max(dql) if dql else None})
+    steps = [n for r in spec.get("runs", []) if (n := _steps_of(r, "gpdp")) is not None]
     if not tasks or not steps:
         raise GPDPError(f"{sweep} names no tasks or no GPDP run with `steps`")
     return tasks, max(steps)
@@ -108,15 +129,16 @@ def choose_tasks(tasks: list[dict], wanted: list[str] | None, sweep: Path) -> li
     return tasks
 
 
-def sources(folder: Path, steps: int) -> list[tuple[str, int, Path]]:
-    """(point name, updates, folder) of every complete snapshot (its agent.json is written last) and of the final
-    agent once it has `steps` updates and its guidance (fitted by the training itself, never here)."""
-    run = folder / RUN
+def sources(folder: Path, steps: int, run_dir: Path = RUN) -> list[tuple[str, int, Path]]:
+    """(point name, updates, folder) of every complete snapshot (its agent.json is written last) of the run in
+    `run_dir` and of its final agent once it has `steps` updates (a GPDP run's also its guidance, fitted by the
+    training itself, never here)."""
+    run = folder / run_dir
     out = []
     for snap in sorted((run / "snapshots").glob("step-*")):
         if snap.name[5:].isdigit() and (snap / "agent.json").exists():
             out.append((snap.name, int(snap.name[5:]), snap))
-    if (run / "agent.json").exists() and (run / "guidance.npz").exists():
+    if (run / "agent.json").exists() and (run_dir != RUN or (run / "guidance.npz").exists()):
         if int(read_json(run / "agent.json", "agent record").get("trained_steps") or 0) == steps:
             out.append(("final", steps, run))
     return out
@@ -180,13 +202,14 @@ def evaluate_point(task: dict, point: str, updates: int, src: Path, policy: str,
     """Evaluate one policy of one point unless its record exists and was evaluated on the same agent files,
     episodes and settings; whether it wrote a record. A snapshot without guidance has it fitted on `dataset`
     (default: the task folder's dataset.npz)."""
+    from gpdp.agents.diffusion_ql import DQLConfig
     from gpdp.agents.gpdp import GPDPConfig
     from gpdp.data import OfflineDataset
     from gpdp.profiles import sampler_options
     from gpdp.reproduce import evaluate_snapshot, evaluation_key, fit_snapshot_guidance
 
-    algo, folder, env = POLICIES[policy], task["folder"], task["env"]
-    settings = sampler_options(PROFILE, GPDPConfig)
+    algo, folder, env = NAMES[policy], task["folder"], task["env"]
+    settings = sampler_options(PROFILE, DQLConfig if policy == "dql" else GPDPConfig)
     f = record_path(folder, point, policy)
     if f.exists() and read_json(f, "curve record").get("evaluated_on") == evaluation_key(
             src, algo, env, episodes, EPISODE_SEEDS, settings):
@@ -278,8 +301,8 @@ def load_points(folder: Path) -> list[dict]:
         if rec.get("kind") != "gpdp-paper-scale-point":
             continue
         p = points.setdefault(rec["point"], {"point": rec["point"], "updates": int(rec["updates"]),
-                                             "final": bool(rec["final"]), "gpdp": None, "diffusion": None,
-                                             "records": {}})
+                                             "final": bool(rec["final"]),
+                                             **{k: None for k in NAMES}, "records": {}})
         p[rec["policy"]] = side(rec)
         p["records"][rec["policy"]] = rec
     return sorted(points.values(), key=lambda p: (p["updates"], p["final"]))
@@ -377,8 +400,9 @@ def trend(points: list[dict], policy: str) -> dict | None:
 
 
 def paired_rows(points: list[dict], base: dict | None) -> list[dict]:
-    """Per point GPDP's shifted return against each baseline and against its own unguided networks, paired over
-    the same episodes: a claim (1) verdict on averages says nothing of whether the episode noise could reverse it."""
+    """Per point GPDP's shifted return against each baseline, against D-QL at the same updates where the sweep
+    trains it, and against its own unguided networks, paired over the same episodes: a claim (1) verdict on
+    averages says nothing of whether the episode noise could reverse it."""
     algos = (base or {}).get("algorithms", {})
     rows = []
     for p in points:
@@ -386,6 +410,8 @@ def paired_rows(points: list[dict], base: dict | None) -> list[dict]:
             continue
         g = p["gpdp"]["shifted"]
         others = {a: algos[a]["shifted"] for a in BASELINES if a in algos}
+        if p["dql"] is not None:
+            others[SAME] = p["dql"]["shifted"]
         if p["diffusion"] is not None:
             others["unguided"] = p["diffusion"]["shifted"]
         rows.append({"updates": p["updates"], "final": p["final"],
@@ -430,9 +456,10 @@ def sentence(label: str, points: list[dict], steps: int) -> tuple[str, dict]:
     return text, {"verdict": conclusion, "unguided": u, "gpdp": g, "snapshots": n}
 
 
-def selections(points: list[dict], base: dict | None, episodes: int) -> dict:
-    """The model selections (b) and (c) among the curve's points with GPDP evaluated, and claim (1) at each."""
-    have = [p for p in points if p["gpdp"] is not None]
+def selections(points: list[dict], base: dict | None, episodes: int, policy: str = "gpdp") -> dict:
+    """The model selections (b) and (c) among the curve's points with `policy` evaluated (GPDP, or D-QL on its own
+    curve), and claim (1) at each."""
+    have = [p for p in points if p[policy] is not None]
     out: dict = {}
     algos = (base or {}).get("algorithms", {})
 
@@ -444,33 +471,65 @@ def selections(points: list[dict], base: dict | None, episodes: int) -> dict:
 
     if not have:
         return out
-    b = max(have, key=lambda p: p["gpdp"]["normal"]["average"])  # the first of equal ones
-    out["best_normal"] = {"point": b["point"], "updates": b["updates"], "normal": b["gpdp"]["normal"]["average"],
-                          "normal_ci95": b["gpdp"]["normal"]["ci95"], "shifted": b["gpdp"]["shifted"]["average"],
-                          "shifted_ci95": b["gpdp"]["shifted"]["ci95"],
-                          "claim1": claim1(b["gpdp"]["shifted"]["average"], base_on(),
+    b = max(have, key=lambda p: p[policy]["normal"]["average"])  # the first of equal ones
+    out["best_normal"] = {"point": b["point"], "updates": b["updates"], "normal": b[policy]["normal"]["average"],
+                          "normal_ci95": b[policy]["normal"]["ci95"], "shifted": b[policy]["shifted"]["average"],
+                          "shifted_ci95": b[policy]["shifted"]["ci95"],
+                          "claim1": claim1(b[policy]["shifted"]["average"], base_on(),
                                            f"(b) the snapshot with the best normal average ({b['updates']:,} updates)")}
     select, report = selection_seeds(episodes)
     if not report:
         out["best_shifted_first10"] = {"unavailable": f"needs more than {SELECT} episodes per condition"}
         return out
-    scored = [(subset_mean(p["gpdp"]["shifted"], select), p) for p in have]
+    scored = [(subset_mean(p[policy]["shifted"], select), p) for p in have]
     scored = [(s, p) for s, p in scored if s is not None]
     if not scored:
         return out
     s, c = max(scored, key=lambda x: x[0])
-    rep = [r for seed, r in zip(c["gpdp"]["shifted"]["seeds"], c["gpdp"]["shifted"]["returns"], strict=True)
+    rep = [r for seed, r in zip(c[policy]["shifted"]["seeds"], c[policy]["shifted"]["returns"], strict=True)
            if seed in set(report)]
-    on_report = subset_mean(c["gpdp"]["shifted"], report)
+    on_report = subset_mean(c[policy]["shifted"], report)
     out["best_shifted_first10"] = {
         "point": c["point"], "updates": c["updates"], "selection_seeds": select, "report_seeds": report,
         "selected_on_first10": s, "reported_on_other": on_report,
         "reported_on_other_ci95": list(bootstrap_ci(rep)) if on_report is not None else None,
-        "same_episodes_paper_practice": s, "shifted_all": c["gpdp"]["shifted"]["average"],
+        "same_episodes_paper_practice": s, "shifted_all": c[policy]["shifted"]["average"],
         "claim1": claim1(on_report, base_on(report), f"(c) the snapshot with the best shifted average on episodes "
                          f"0-{SELECT - 1} ({c['updates']:,} updates), reported on episodes {SELECT}-{episodes - 1}"),
         "claim1_paper_practice": claim1(s, base_on(select), f"(c) the same snapshot, the paper's practice: "
                                         f"selected and reported on episodes 0-{SELECT - 1}")}
+    return out
+
+
+def matched_claims(points: list[dict], sel: dict, dql_sel: dict, base: dict | None) -> list[dict]:
+    """Claim (1) with D-QL trained as long as GPDP (item 4 of issue 46): at the latest point where both are
+    evaluated, and with each model selection applied to each algorithm's own curve; SAC-S and SAC-D are the
+    recipe campaign's, on the same episodes. Empty where the sweep trains no D-QL on the task."""
+    algos = (base or {}).get("algorithms", {})
+    if not dql_sel or not all(a in algos for a in ("SAC-S", "SAC-D")):
+        return []
+
+    def sac(seeds=None):
+        return {a: (algos[a]["shifted"]["average"] if seeds is None else subset_mean(algos[a]["shifted"], seeds))
+                for a in ("SAC-S", "SAC-D")}
+
+    out = []
+    both = [p for p in points if p["gpdp"] is not None and p["dql"] is not None]
+    if both:
+        p = both[-1]
+        out.append(claim1(p["gpdp"]["shifted"]["average"], {**sac(), "D-QL": p["dql"]["shifted"]["average"]},
+                          f"D-QL at the same length: the latest point with both ({p['updates']:,} updates)"))
+    g, q = sel.get("best_normal"), dql_sel.get("best_normal")
+    if g and q:
+        out.append(claim1(g["shifted"], {**sac(), "D-QL": q["shifted"]},
+                          f"D-QL at the same length, (b) on each curve: GPDP at {g['updates']:,}, D-QL at "
+                          f"{q['updates']:,} updates (each its best normal average)"))
+    g, q = sel.get("best_shifted_first10"), dql_sel.get("best_shifted_first10")
+    if g and q and "unavailable" not in g and "unavailable" not in q:
+        out.append(claim1(g["reported_on_other"], {**sac(g["report_seeds"]), "D-QL": q["reported_on_other"]},
+                          f"D-QL at the same length, (c) on each curve: GPDP at {g['updates']:,}, D-QL at "
+                          f"{q['updates']:,} updates (each the best on episodes 0-{SELECT - 1}), reported on the "
+                          "other episodes"))
     return out
 
 
@@ -525,15 +584,17 @@ def keep_selected(folder: Path, points: list[dict], sel: dict) -> dict:
     return out
 
 
-def free_check(points: list[dict], base: dict | None, recipes: Path, label: str) -> dict:
-    """The 100k snapshot against the recipe campaign's 100k agent: parameters, dataset, guidance, evaluations."""
+def free_check(points: list[dict], base: dict | None, recipes: Path, label: str, policy: str = "gpdp") -> dict:
+    """The 100k snapshot against the recipe campaign's 100k agent: parameters, dataset, guidance, evaluations;
+    `policy` "dql": the D-QL run's 100k snapshot against the recipe campaign's 100k D-QL agent (its learning rate is
+    constant too, so its first 100k updates are that run's on the same CPU type)."""
     p = next((x for x in points if x["updates"] == FREE_CHECK_UPDATES and not x["final"]), None)
-    run = recipes / label / RUN
-    if p is None or "gpdp" not in p["records"]:
+    run = recipes / label / (DQL_RUN if policy == "dql" else RUN)
+    if p is None or policy not in p["records"]:
         return {"done": False, "why": f"no evaluated {FREE_CHECK_UPDATES:,}-update snapshot yet"}
     if not (run / "agent.json").exists():
         return {"done": False, "why": f"no recipe agent {run}"}
-    ours = p["records"]["gpdp"]
+    ours = p["records"][policy]
     theirs = read_json(run / "agent.json", "agent record")
     msg = run / "agent.msgpack"
     recipe_files = {"agent.msgpack": hashlib.sha256(msg.read_bytes()).hexdigest() if msg.exists() else None}
@@ -549,14 +610,15 @@ def free_check(points: list[dict], base: dict | None, recipes: Path, label: str)
            "agent_msgpack_sha256": {"snapshot": ours_files.get("agent.msgpack"),
                                     "recipe": recipe_files["agent.msgpack"],
                                     "identical": ours_files.get("agent.msgpack") == recipe_files["agent.msgpack"]}}
-    g_recipe = guidance_digest(run / "guidance.npz")
-    out["guidance_arrays_sha256"] = {"snapshot": ours.get("guidance_arrays_sha256"), "recipe": g_recipe,
-                                     "identical": ours.get("guidance_arrays_sha256") == g_recipe,
-                                     "about": "every array of guidance.npz but its fit time"}
+    if policy == "gpdp":
+        g_recipe = guidance_digest(run / "guidance.npz")
+        out["guidance_arrays_sha256"] = {"snapshot": ours.get("guidance_arrays_sha256"), "recipe": g_recipe,
+                                         "identical": ours.get("guidance_arrays_sha256") == g_recipe,
+                                         "about": "every array of guidance.npz but its fit time"}
     algos = (base or {}).get("algorithms", {})
     evals = {}
-    for policy, algo in POLICIES.items():
-        mine, rec = p[policy], algos.get(algo)
+    for pol, algo in (POLICIES.items() if policy == "gpdp" else [("dql", "D-QL")]):
+        mine, rec = p[pol], algos.get(algo)
         if mine is None or rec is None:
             continue
         e = {}
@@ -605,15 +667,22 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
         for ck in ("claim1", "claim1_paper_practice"):
             if ck in sel.get(k, {}):
                 claims.append(sel[k][ck])
+    dql_sel = {}
+    if any(p["dql"] is not None for p in curve):  # D-QL's own selections: no claim of their own
+        dql_sel = {k: {kk: vv for kk, vv in v.items() if not kk.startswith("claim1")}
+                   for k, v in selections(curve, None, episodes, "dql").items()}
+    claims += matched_claims(curve, sel, dql_sel, base)
     text, trend_numbers = sentence(task["label"], curve, steps)
+    if dql_sel:
+        trend_numbers["dql"] = trend(curve, "dql")
     seconds = [r["evaluated"]["seconds"] for p in points for r in p["records"].values()]
     fits = [r["guidance"]["fit_seconds"] for p in points for r in p["records"].values()
             if not r["final"] and (r.get("guidance") or {}).get("fit_seconds") is not None]
-    seeds = sorted({tuple(s[c]["seeds"]) for p in points for pol in POLICIES if (s := p[pol]) for c in s})
+    seeds = sorted({tuple(s[c]["seeds"]) for p in points for pol in NAMES if (s := p[pol]) for c in s})
     slim = [{"point": p["point"], "updates": p["updates"], "final": p["final"],
              **{pol: p[pol] and {c: {k: v for k, v in p[pol][c].items() if k != "seeds"} for c in p[pol]}
-                for pol in POLICIES}} for p in points]
-    return {"label": task["label"], "folder": str(task["folder"]), "steps": steps,
+                for pol in NAMES}} for p in points]
+    return {"label": task["label"], "folder": str(task["folder"]), "steps": steps, "dql_steps": task.get("dql_steps"),
             "episode_reset_seeds": [list(x) for x in seeds], "points": slim,
             "baselines": base and {"source": base["source"], "git_commit": base["git_commit"],
                                    "machine": base["machine"],
@@ -621,8 +690,11 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
                                                           if k in ("average", "ci95", "walks_again", "episodes")}
                                                       for c in s} for a, s in base["algorithms"].items()}},
             "training": training_record(task["folder"] / RUN), "paired_shifted": paired_rows(curve, base),
-            "selections": {"final": sel_final, **sel}, "kept": kept, "claims": claims, "training_length": trend_numbers,
+            "selections": {"final": sel_final, **sel}, "dql_selections": dql_sel, "kept": kept, "claims": claims,
+            "training_length": trend_numbers,
             "sentence": text, "free_check": free_check(points, base, recipes, task["label"]),
+            **({"dql_training": training_record(task["folder"] / DQL_RUN),
+                "dql_free_check": free_check(points, base, recipes, task["label"], "dql")} if dql_sel else {}),
             "evaluation_seconds": {"per_policy_mean": float(np.mean(seconds)) if seconds else None,
                                    "evaluations": len(seconds),
                                    "guidance_fit_mean": float(np.mean(fits)) if fits else None},
@@ -648,47 +720,24 @@ def _verdict(c: dict) -> str:
     return {True: "HOLDS", False: "DOES NOT HOLD", None: "UNDECIDED"}[c["holds"]]
 
 
-def task_markdown(t: dict, episodes: int) -> list[str]:
-    md = [f"## {t['label']}", ""]
-    if not t["points"]:
-        return md + ["No snapshot evaluated yet.", ""]
-    md += [f"Protocol evaluations of `{t['folder']}/{RUN}` ({episodes} episodes per condition; cells: average "
-           "[95 % percentile bootstrap interval over the episodes]; walks again: shifted episodes with at least half "
-           "their pre-failure reward rate after the failure):", "",
-           "| updates | GPDP normal | GPDP shifted | unguided normal | unguided shifted | walks again (GPDP / "
-           "unguided) |", "|---:|---:|---:|---:|---:|---:|"]
-    for p in t["points"]:
-        walks = " / ".join("—" if p[k] is None else f"{p[k]['shifted']['walks_again']}/{p[k]['shifted']['episodes']}"
-                           for k in POLICIES)
-        md.append(f"| {p['updates']:,}{' (final agent)' if p['final'] else ''} | {_cell(p['gpdp'], 'normal')} | "
-                  f"{_cell(p['gpdp'], 'shifted')} | {_cell(p['diffusion'], 'normal')} | "
-                  f"{_cell(p['diffusion'], 'shifted')} | {walks} |")
-    tr = t.get("training") or {}
-    if tr.get("calls"):
-        machines = sorted({c["machine"] + (f" {c['cpu_id']}" if c["cpu_id"] else "") for c in tr["calls"]})
-        resumed = [f"{c['from_step']:,} ({(c['created'] or '?')[:10]})" for c in tr["calls"][1:]
-                   if c["from_step"] is not None]
-        md += ["", f"Trained so far: {tr['logged_step'] or 0:,} updates logged in {tr['hours']:.1f} h over "
-               f"{len(tr['calls'])} call(s) (`{RUN}/history.json`, `progress.csv`), on " + "; ".join(machines)
-               + (f"; resumed from {', '.join(resumed)}" if resumed else "") + "."]
-    b = t["baselines"]
-    if b:
-        md += ["", f"Baselines (flat lines in `fig_{t['label']}.png`), from the recipe campaign's record "
-               f"`{b['source']}` ({FREE_CHECK_UPDATES:,} updates for D-QL):", "",
-               "| baseline | normal | shifted | walks again |", "|---|---:|---:|---:|"]
-        for a in BASELINES:
-            s = b["algorithms"].get(a)
-            if s:
-                md.append(f"| {a} | {s['normal']['average']:.1f} {_ci(s['normal']['ci95'])} | "
-                          f"{s['shifted']['average']:.1f} {_ci(s['shifted']['ci95'])} | "
-                          f"{s['shifted']['walks_again']}/{s['shifted']['episodes']} |")
-    else:
-        md += ["", "No recipe-campaign record for this task: the baselines and claim (1) are undecided."]
-    sel = t["selections"]
-    md += ["", "Model selections (GPDP):", ""]
-    f = sel["final"]
-    if f.get("not_reached"):
-        md.append(f"- (a) the final agent ({t['steps']:,} updates): not reached yet: latest snapshot "
+def _trained_so_far(what: str, tr: dict, run: Path) -> list[str]:
+    if not tr.get("calls"):
+        return []
+    machines = sorted({c["machine"] + (f" {c['cpu_id']}" if c["cpu_id"] else "") for c in tr["calls"]})
+    resumed = [f"{c['from_step']:,} ({(c['created'] or '?')[:10]})" for c in tr["calls"][1:]
+               if c["from_step"] is not None]
+    return ["", f"{what}: {tr['logged_step'] or 0:,} updates logged in {tr['hours']:.1f} h over "
+            f"{len(tr['calls'])} call(s) (`{run}/history.json`, `progress.csv`), on " + "; ".join(machines)
+            + (f"; resumed from {', '.join(resumed)}" if resumed else "") + "."]
+
+
+def _selection_lines(sel: dict, steps: int) -> list[str]:
+    md = []
+    f = sel.get("final")
+    if f is None:
+        pass
+    elif f.get("not_reached"):
+        md.append(f"- (a) the final agent ({steps:,} updates): not reached yet: latest snapshot "
                   f"{f['latest_snapshot']:,}" if f["latest_snapshot"] else "- (a) the final agent: not reached yet")
     else:
         md.append(f"- (a) the final agent ({f['updates']:,} updates): normal {f['normal']:.1f} "
@@ -708,15 +757,60 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
                   f"(episodes {SELECT}-{SELECT + n - 1}, disjoint from the selection): {c['reported_on_other']:.1f} "
                   f"{_ci(c['reported_on_other_ci95'])}; the paper's practice (selected and reported on the same "
                   f"episodes): {c['same_episodes_paper_practice']:.1f} on episodes 0-{SELECT - 1}")
+    return md
+
+
+def task_markdown(t: dict, episodes: int) -> list[str]:
+    md = [f"## {t['label']}", ""]
+    if not t["points"]:
+        return md + ["No snapshot evaluated yet.", ""]
+    dql = any(p.get("dql") for p in t["points"])
+    pols = [*POLICIES, "dql"] if dql else list(POLICIES)
+    walk_names = ["GPDP", "unguided", "D-QL"][:len(pols)]
+    md += [f"Protocol evaluations of `{t['folder']}/{RUN}` ({episodes} episodes per condition; cells: average "
+           "[95 % percentile bootstrap interval over the episodes]; walks again: shifted episodes with at least half "
+           "their pre-failure reward rate after the failure):", "",
+           "| updates | GPDP normal | GPDP shifted | unguided normal | unguided shifted | "
+           + ("D-QL normal | D-QL shifted | " if dql else "") + f"walks again ({' / '.join(walk_names)}) |",
+           "|---:|---:|---:|---:|---:|" + "---:|---:|" * dql + "---:|"]
+    for p in t["points"]:
+        walks = " / ".join("—" if p[k] is None else f"{p[k]['shifted']['walks_again']}/{p[k]['shifted']['episodes']}"
+                           for k in pols)
+        md.append(f"| {p['updates']:,}{' (final agent)' if p['final'] else ''} | {_cell(p['gpdp'], 'normal')} | "
+                  f"{_cell(p['gpdp'], 'shifted')} | {_cell(p['diffusion'], 'normal')} | "
+                  f"{_cell(p['diffusion'], 'shifted')} | "
+                  + (f"{_cell(p['dql'], 'normal')} | {_cell(p['dql'], 'shifted')} | " if dql else "") + f"{walks} |")
+    md += _trained_so_far("Trained so far", t.get("training") or {}, RUN)
+    if dql:
+        of = f" (the sweep file trains it to {t['dql_steps']:,} updates)" if t.get("dql_steps") else ""
+        md += _trained_so_far(f"D-QL{of} trained so far", t.get("dql_training") or {}, DQL_RUN)
+    b = t["baselines"]
+    if b:
+        md += ["", f"Baselines (flat lines in `fig_{t['label']}.png`), from the recipe campaign's record "
+               f"`{b['source']}` ({FREE_CHECK_UPDATES:,} updates for D-QL):", "",
+               "| baseline | normal | shifted | walks again |", "|---|---:|---:|---:|"]
+        for a in BASELINES:
+            s = b["algorithms"].get(a)
+            if s:
+                md.append(f"| {a} | {s['normal']['average']:.1f} {_ci(s['normal']['ci95'])} | "
+                          f"{s['shifted']['average']:.1f} {_ci(s['shifted']['ci95'])} | "
+                          f"{s['shifted']['walks_again']}/{s['shifted']['episodes']} |")
+    else:
+        md += ["", "No recipe-campaign record for this task: the baselines and claim (1) are undecided."]
+    sel = t["selections"]
+    md += ["", "Model selections (GPDP):", "", *_selection_lines(sel, t["steps"])]
     for name, k in t.get("kept", {}).items():
         md.append(f"- kept in git: `{k['kept']}`" if k["kept"] else
                   f"- {name} is not kept: {k['why']}; a run trained to its updates is that snapshot (the same "
                   f"parameters and guidance on the same CPU type; tests/test_gpdp.py): `{k['remake']}`")
+    if t.get("dql_selections"):
+        md += ["", "Model selections (D-QL, the same rules on its own curve; its snapshots are not kept):", "",
+               *_selection_lines(t["dql_selections"], t["dql_steps"] or 0)]
     md += ["", "Claim (1), GPDP's shifted average above SAC-S, SAC-D and D-QL's (the recipe campaign's, on the same "
-           "episodes as GPDP's number):", ""]
+           "episodes as GPDP's number; where it says so, D-QL trained as long as GPDP):", ""]
     md += [f"- {_verdict(c)}, {c['where']}: {c['detail']}" for c in t["claims"]] or ["- no point evaluated"]
     rows = t.get("paired_shifted") or []
-    cols = [k for k in (*BASELINES, "unguided") if any(r["gpdp_minus"].get(k) for r in rows)]
+    cols = [k for k in (*BASELINES, SAME, "unguided") if any(r["gpdp_minus"].get(k) for r in rows)]
     if cols:
         md += ["", "GPDP's shifted return minus each baseline's and its unguided networks', paired over the same "
                "episodes (mean [95 % bootstrap interval]; an interval that holds 0 is within the episode noise):", "",
@@ -726,12 +820,23 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
             cells = ["—" if d is None else f"{d['difference']:+.0f} {_ci(d['ci95'])}" for d in ds]
             md.append(f"| {r['updates']:,}{' (final agent)' if r['final'] else ''} | " + " | ".join(cells) + " |")
     md += ["", "Training length: " + t["sentence"], ""]
-    fc = t["free_check"]
-    md += [f"Free check (the {FREE_CHECK_UPDATES:,}-update snapshot against the recipe campaign's "
-           f"{FREE_CHECK_UPDATES:,}-update agent):", ""]
+    q = (t.get("training_length") or {}).get("dql")
+    if q:
+        md += [f"D-QL's shifted average from {q['first_updates']:,} to {q['latest_updates']:,} updates: "
+               f"{q['first']:.0f} {_ci(q['first_ci95'])} -> {q['latest']:.0f} {_ci(q['latest_ci95'])}, paired "
+               f"difference {q['difference']:+.0f} {_ci(q['difference_ci95'])} over {q['paired_episodes']} episodes "
+               f"({q['verdict']}).", ""]
+    md += _free_check_lines(t["free_check"], "")
+    if "dql_free_check" in t:
+        md += _free_check_lines(t["dql_free_check"], "D-QL ")
+    return md
+
+
+def _free_check_lines(fc: dict, algo: str) -> list[str]:
+    md = [f"{algo}{'free' if algo else 'Free'} check (the {algo}{FREE_CHECK_UPDATES:,}-update snapshot against the "
+          f"recipe campaign's {FREE_CHECK_UPDATES:,}-update {algo}agent):", ""]
     if not fc["done"]:
-        md += [f"- not made: {fc['why']}", ""]
-        return md
+        return md + [f"- not made: {fc['why']}", ""]
     yes = {True: "identical", False: "different"}
     md += [f"- trained on: this run's snapshot header {_cpu(fc['machines']['snapshot_header'])}; the recipe agent "
            f"{_cpu(fc['machines']['recipe'])}",
@@ -739,14 +844,15 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
            f"{(fc['dataset_hash']['recipe'] or '?')[:12]})",
            f"- acting parameters (`params_hash`): {yes[fc['params_hash']['identical']]} "
            f"({(fc['params_hash']['snapshot'] or '?')[:12]} / {(fc['params_hash']['recipe'] or '?')[:12]}); "
-           f"agent.msgpack bytes {yes[fc['agent_msgpack_sha256']['identical']]}",
-           f"- guidance (every array of guidance.npz but its fit time): "
-           f"{yes[fc['guidance_arrays_sha256']['identical']]}"]
-    for algo, e in fc["evaluations"].items():
+           f"agent.msgpack bytes {yes[fc['agent_msgpack_sha256']['identical']]}"]
+    if "guidance_arrays_sha256" in fc:
+        md.append(f"- guidance (every array of guidance.npz but its fit time): "
+                  f"{yes[fc['guidance_arrays_sha256']['identical']]}")
+    for name, e in fc["evaluations"].items():
         parts = [f"{c} {e[c]['snapshot']:.1f} vs {e[c]['recipe']:.1f} ({e[c]['difference']:+.1f}; "
                  f"{e[c]['identical_episodes']}/{e[c]['episodes']} episodes with the same return)"
                  for c in ("normal", "shifted")]
-        md.append(f"- {algo}, this snapshot vs the recipe table: " + "; ".join(parts) +
+        md.append(f"- {name}, this snapshot vs the recipe table: " + "; ".join(parts) +
                   f"; walks again {e['walks_again']['snapshot']} vs {e['walks_again']['recipe']}")
     return md + [""]
 
@@ -758,7 +864,7 @@ def plot_task(t: dict, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(3, 1, figsize=(7.5, 9), sharex=True, gridspec_kw={"height_ratios": [3, 3, 2]})
-    colours = {"gpdp": "tab:blue", "diffusion": "tab:orange"}
+    colours = {"gpdp": "tab:blue", "diffusion": "tab:orange", "dql": "tab:purple"}  # D-QL's own curve, where trained
     base_colours = {"SAC-S": "tab:green", "SAC-D": "tab:red", "D-QL": "tab:purple"}
     pts = [p for p in t["points"] if not p["final"]]
     finals = [p for p in t["points"] if p["final"]]
@@ -768,9 +874,9 @@ def plot_task(t: dict, out: Path) -> None:
             if have:
                 y = np.array([p[pol][c]["average"] for p in have])
                 ci = np.array([p[pol][c]["ci95"] for p in have]).T
-                shift = 1.0 if pol == "gpdp" else 1.04  # side by side on the log axis: the intervals overlap
+                shift = {"gpdp": 1.0, "diffusion": 1.04, "dql": 0.96}[pol]  # side by side on the log axis
                 ax.errorbar([p["updates"] * shift for p in have], y, yerr=[y - ci[0], ci[1] - y], fmt="o-", capsize=3,
-                            color=colour, label=f"{POLICIES[pol]} [95 % interval]")
+                            color=colour, label=f"{NAMES[pol]} [95 % interval]")
             for p in finals:
                 if p[pol] is not None:
                     ax.plot([p["updates"]], [p[pol][c]["average"]], "*", ms=12, color=colour)
@@ -786,7 +892,7 @@ def plot_task(t: dict, out: Path) -> None:
     for pol, colour in colours.items():
         have = [p for p in t["points"] if p[pol] is not None]
         ax.plot([p["updates"] for p in have], [p[pol]["shifted"]["walks_again"] for p in have], "s",
-                color=colour, label=POLICIES[pol])
+                color=colour, label=NAMES[pol])
     for a, colour in base_colours.items():
         s = ((t["baselines"] or {}).get("algorithms") or {}).get(a)
         if s:
@@ -796,7 +902,8 @@ def plot_task(t: dict, out: Path) -> None:
     ax.set_xscale("log")
     ax.set_xlim(FREE_CHECK_UPDATES * 0.8, t["steps"] * 1.25)  # the whole training, whatever is evaluated yet
     ax.grid(alpha=0.3)
-    fig.suptitle(f"{t['label']}: GPDP to {t['steps']:,} updates (stars: the final agent)")
+    fig.suptitle(f"{t['label']}: GPDP" + (" and D-QL" if t.get("dql_steps") else "")
+                 + f" to {t['steps']:,} updates (stars: the final agent)")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
@@ -814,7 +921,10 @@ def write_summary(tasks: list[dict], sweep: Path, recipes: Path, steps: int, epi
           f"`gpdp sweep {sweep}`, GPDP, profile `{PROFILE}`, training seed 0, {steps:,} updates, a snapshot every "
           "100k. Each snapshot evaluated with the protocol, both conditions, GPDP guided (its guidance fitted into "
           "the snapshot as at the end of training) and its networks unguided, as `gpdp reproduce`'s learning curves "
-          f"evaluate them. {episodes} episodes per condition.", "",
+          f"evaluate them."
+          + "".join(f" On {s['label']} the sweep file trains D-QL too (seed 0, {s['dql_steps']:,} updates, same "
+                    "profile), its snapshots evaluated as it acts." for s in summaries if s.get("dql_steps"))
+          + f" {episodes} episodes per condition.", "",
           f"Summary written at commit {prov['git_commit']} on {_cpu(m)}; the evaluations were made at commit(s) "
           + (", ".join(sorted({c for s in summaries for c in s["evaluated_at"]})) or "—") + " on "
           + (", ".join(sorted({c for s in summaries for c in s["evaluated_on_machines"]})) or "—") + ".", ""]
@@ -858,14 +968,17 @@ def main(argv: list[str] | None = None) -> int:
         tasks = choose_tasks(tasks, args.tasks, args.sweep)
         if not args.summary_only:
             with stop_at_once():
-                todo = sorted(((updates, i, t, point, src) for i, t in enumerate(tasks)
-                               for point, updates, src in sources(t["folder"], steps)), key=lambda x: x[:2])
+                todo = [(updates, i, t, point, src, tuple(POLICIES)) for i, t in enumerate(tasks)
+                        for point, updates, src in sources(t["folder"], steps)]
+                todo += [(updates, i, t, point, src, ("dql",)) for i, t in enumerate(tasks) if t["dql_steps"]
+                         for point, updates, src in sources(t["folder"], t["dql_steps"], DQL_RUN)]
+                todo.sort(key=lambda x: x[:2])  # every task's 100k first (GPDP before D-QL), then every 200k, ...
                 n = 0
-                for updates, _, t, point, src in todo:  # every task's 100k first, then every 200k, ...
-                    for policy in POLICIES:
+                for updates, _, t, point, src, policies in todo:
+                    for policy in policies:
                         n += evaluate_point(t, point, updates, src, policy, args.episodes,
                                             log=lambda s: print(s, flush=True))
-                print(f"paper_scale: {n} record(s) written, {2 * len(todo) - n} kept", flush=True)
+                print(f"paper_scale: {n} record(s) written, {sum(len(x[-1]) for x in todo) - n} kept", flush=True)
         write_summary(tasks, args.sweep, args.recipes, steps, args.episodes, command)
     except (Interrupted, Stopped, GPDPError) as exc:
         return failed("paper_scale", exc)

@@ -142,7 +142,7 @@ def point(folder: Path, updates: int, policy: str, normal: float, shifted: tuple
           final: bool = False, params_hash: str = "p", guidance: str = "g", msgpack: str = "m") -> None:
     name = "final" if final else f"step-{updates:07d}"
     rec = {"kind": "gpdp-paper-scale-point", "task": folder.name, "point": name, "updates": updates, "final": final,
-           "algorithm": paper_scale.POLICIES[policy], "policy": policy, "source": f"{folder}/snap/{name}",
+           "algorithm": paper_scale.NAMES[policy], "policy": policy, "source": f"{folder}/snap/{name}",
            "params_hash": params_hash, "dataset_hash": "d", "header_machine": {"cpus": 2, "cpu_model": "CPU A"},
            "guidance_arrays_sha256": guidance,
            "evaluated": {"git_commit": "abc1234", "machine": {"cpus": 2, "cpu_model": "CPU B"}, "seconds": 60.0},
@@ -477,3 +477,102 @@ def test_the_paired_differences_are_over_the_same_episodes(tmp_path):
     md = (sweep.parent / "table.md").read_text()
     assert "| updates | GPDP - SAC-S | GPDP - SAC-D | GPDP - D-QL | GPDP - unguided |" in md
     assert f"| 200,000 | {at['SAC-S']['difference']:+.0f} " in md
+
+
+# ---------------------------------------------------------------------------------------------------
+# D-QL at the same length (issue 46, item 4)
+
+
+def with_dql(tmp_path: Path) -> tuple[Path, Path]:
+    """made_up's GPDP, and a D-QL run the sweep trains to 2e6 on the task. D-QL shifted per (first 10, other 20):
+    100k (1400, 1400), 200k (2000, 1200), 300k (1500, 1800); normal 3000, 3500, 3200."""
+    folder, sweep = made_up(tmp_path)
+    for n, normal, shifted in ((100_000, 3000.0, (1400.0, 1400.0)), (200_000, 3500.0, (2000.0, 1200.0)),
+                               (300_000, 3200.0, (1500.0, 1800.0))):
+        point(folder, n, "dql", normal, shifted, 1)
+    sweep.write_text(sweep.read_text() + '[[runs]]\nalgorithms = ["dql"]\nseeds = [0]\nsteps = 2000000\n')
+    run = tmp_path / "recipes" / folder.name / "runs" / "dql-seed0"
+    run.mkdir(parents=True)
+    (run / "agent.json").write_text(json.dumps({"params_hash": "p", "dataset_hash": "d", "trained_steps": 100_000}))
+    (run / "agent.msgpack").write_bytes(b"weights")
+    return folder, sweep
+
+
+def test_claim_1_with_d_ql_trained_as_long_as_gpdp(tmp_path):
+    """Where the sweep trains D-QL on a task: claim (1) against D-QL at the same updates, and with each selection
+    applied to each algorithm's own curve; the recipe campaign's 100k D-QL stays the plain claims' baseline."""
+    folder, sweep = with_dql(tmp_path)
+    t = summary(tmp_path, folder, sweep)
+    assert t["dql_steps"] == 2_000_000
+    claims = {c["where"].split(" (")[0].split(":")[0]: c for c in t["claims"]}
+    assert claims["the latest point"]["holds"] and claims["the latest point"]["baselines"]["D-QL"] == 1400.0
+    same = [c for c in t["claims"] if c["where"].startswith("D-QL at the same length")]
+    assert len(same) == 3
+    latest, b, c = same
+    # 300k: GPDP 1666.7 against D-QL's own 300k snapshot, 1700: the claim that held against D-QL at 100k fails
+    assert latest["holds"] is False and latest["baselines"]["D-QL"] == pytest.approx(1700.0)
+    assert "(300,000 updates)" in latest["where"]
+    # (b): GPDP's best normal (300k, 1666.7) against D-QL's best normal (200k, 1466.7) and SAC-D's 1500
+    assert b["holds"] and b["baselines"]["D-QL"] == pytest.approx(4400 / 3) and "D-QL at 200,000" in b["where"]
+    # (c): each selected on episodes 0-9 (both 200k), reported on 10-29: GPDP 1000, SAC-D 1000, D-QL 1200
+    assert c["holds"] is False and c["gpdp"] == 1000.0
+    assert c["baselines"] == {"SAC-S": 1200.0, "SAC-D": 1000.0, "D-QL": 1200.0}
+    q = t["dql_selections"]
+    assert q["best_normal"]["updates"] == 200_000 and q["best_shifted_first10"]["reported_on_other"] == 1200.0
+    assert not any(k.startswith("claim1") for v in q.values() for k in v)  # D-QL's selections claim nothing
+    rows = {r["updates"]: r["gpdp_minus"] for r in t["paired_shifted"]}
+    assert rows[300_000][paper_scale.SAME]["difference"] == pytest.approx((500 * 10 - 300 * 20) / 30)
+    assert rows[300_000]["D-QL"]["difference"] == pytest.approx(1666.7 - 1400, abs=0.1)  # the recipe's 100k
+    trend = t["training_length"]["dql"]
+    assert trend["verdict"] == "rises" and trend["difference"] == pytest.approx(300.0)
+    fc = t["dql_free_check"]
+    assert fc["done"] and fc["params_hash"]["identical"] and "guidance_arrays_sha256" not in fc
+    assert fc["evaluations"]["D-QL"]["shifted"]["identical_episodes"] == 30
+    md = (sweep.parent / "table.md").read_text()
+    assert "| unguided shifted | D-QL normal | D-QL shifted | walks again (GPDP / unguided / D-QL) |" in md
+    assert "| 300,000 | 4500.0 [4500, 4500] |" in md and "| 3200.0 [3200, 3200] | 1700.0 [" in md
+    assert "Model selections (D-QL, the same rules on its own curve" in md
+    assert "- DOES NOT HOLD, D-QL at the same length: the latest point with both (300,000 updates)" in md
+    assert "| GPDP - D-QL | GPDP - D-QL (same updates) | GPDP - unguided |" in md
+    assert "D-QL's shifted average from 100,000 to 300,000 updates: 1400 [1400, 1400] -> 1700" in md
+    assert "D-QL free check (the D-QL 100,000-update snapshot" in md
+    # without the D-QL block the same records give the plain claims only
+    made_up_sweep = sweep.read_text().split("[[runs]]\nalgorithms = [\"dql\"]")[0]
+    sweep.write_text(made_up_sweep)
+    t = summary(tmp_path, folder, sweep)
+    assert t["dql_steps"] is None and t["points"][0]["dql"] is not None  # the records are still read
+    assert t["dql_selections"] and "dql_free_check" in t  # from the records there are, whatever the file says
+
+
+def test_the_d_ql_runs_snapshots_and_final_agent_are_evaluated_with_its_sampling_settings(tmp_path, monkeypatch):
+    import gpdp.reproduce
+    from gpdp.agents.diffusion_ql import DQLConfig
+    from gpdp.profiles import sampler_options
+
+    folder = fake_snapshot(tmp_path)
+    dql = folder / "runs" / "dql-seed0"
+    (dql / "snapshots" / "step-0000100").mkdir(parents=True)
+    (dql / "snapshots" / "step-0000100" / "agent.json").write_text(json.dumps({"trained_steps": 100}))
+    (dql / "snapshots" / "step-0000200").mkdir()  # no agent.json yet: still being written
+    (dql / "agent.json").write_text(json.dumps({"trained_steps": 150}))  # a checkpoint short of the file's 200
+    calls, settings = [], []
+    fake = fake_evaluation(calls)
+
+    def evaluate(snap, algo, dataset, env, episodes, episode_seeds, sampling, *a, **k):
+        settings.append((algo, sampling))
+        return fake(snap, algo, dataset, env, episodes, episode_seeds, sampling, *a, **k)
+
+    monkeypatch.setattr(gpdp.reproduce, "evaluate_snapshot", evaluate)
+    sweep = sweep_file(tmp_path, {folder.name: folder}, 200)
+    sweep.write_text(sweep.read_text() + '[[runs]]\nalgorithms = ["dql"]\nseeds = [0]\nsteps = {dql = 200}\n')
+    argv = ["--sweep", str(sweep), "--recipes", str(tmp_path)]
+    assert paper_scale.main(argv) == 0
+    assert calls == [("step-0000100", "GPDP", 30), ("step-0000100", "Diffusion (no guidance)", 30),
+                     ("step-0000100", "D-QL", 30)]
+    assert dict(settings)["D-QL"] == sampler_options("recommended", DQLConfig)
+    rec = json.loads((folder / "curve" / "step-0000100-dql.json").read_text())
+    assert rec["algorithm"] == "D-QL" and rec["policy"] == "dql" and rec["guidance"] is None
+    assert rec["source"].endswith("runs/dql-seed0/snapshots/step-0000100")
+    (dql / "agent.json").write_text(json.dumps({"trained_steps": 200}))  # the run has finished
+    assert paper_scale.main(argv) == 0 and calls[3:] == [("dql-seed0", "D-QL", 30)]
+    assert json.loads((folder / "curve" / "final-dql.json").read_text())["final"]
