@@ -74,6 +74,7 @@ EPISODE_SEEDS = "protocol"
 POLICIES = {"gpdp": "GPDP", "diffusion": "Diffusion (no guidance)"}  # the GPDP run's two policies
 NAMES = {**POLICIES, "dql": "D-QL"}  # every policy a record may hold: D-QL's own snapshots, where the sweep trains it
 BASELINES = ("SAC-S", "SAC-D", "D-QL")
+PHASES = ("before", "during", "after")  # a shifted episode's reward before, during and after the failure window
 SAME = "D-QL (same updates)"  # D-QL's own snapshot at the same updates as GPDP's, where the sweep trains D-QL
 SELECT = 10  # (c) selects on the protocol's first 10 episodes and reports the others
 FREE_CHECK_UPDATES = 100_000  # the recipe campaign's GPDP was trained for this many updates
@@ -273,6 +274,10 @@ def side(rec: dict) -> dict:
         if c == "shifted":
             walks = [bool((e.get("phases") or {}).get("walks_again")) for e in eps]
             d["walks"] = walks
+            ph = [e.get("phases") or {} for e in eps]
+            if all(k in x for x in ph for k in PHASES):
+                d["phases"] = {k: [float(x[k]) for x in ph] for k in PHASES}
+                d["window"] = ph[0].get("window") if ph else None
             d["walks_again"] = sum(walks)
         out[c] = d
     return out
@@ -416,6 +421,23 @@ def paired_rows(points: list[dict], base: dict | None) -> list[dict]:
             others["unguided"] = p["diffusion"]["shifted"]
         rows.append({"updates": p["updates"], "final": p["final"],
                      "gpdp_minus": {k: paired(g, v) for k, v in others.items()}})
+    return rows
+
+
+def phase_rows(points: list[dict]) -> list[dict]:
+    """Per point GPDP's shifted return minus its unguided networks', split into the reward before, during and after
+    the failure window (gpdp.records phase sums), each paired over the same episodes with its bootstrap interval:
+    where in the episode the guidance changes the return."""
+    rows = []
+    for p in points:
+        g, u = (p[k] and p[k]["shifted"] for k in ("gpdp", "diffusion"))
+        if not g or not u or "phases" not in g or "phases" not in u:
+            continue
+        row = {"updates": p["updates"], "final": p["final"], "window": g.get("window")}
+        for k in PHASES:
+            row[k] = paired({"seeds": g["seeds"], "returns": g["phases"][k]},
+                            {"seeds": u["seeds"], "returns": u["phases"][k]})
+        rows.append(row)
     return rows
 
 
@@ -680,8 +702,8 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
             if not r["final"] and (r.get("guidance") or {}).get("fit_seconds") is not None]
     seeds = sorted({tuple(s[c]["seeds"]) for p in points for pol in NAMES if (s := p[pol]) for c in s})
     slim = [{"point": p["point"], "updates": p["updates"], "final": p["final"],
-             **{pol: p[pol] and {c: {k: v for k, v in p[pol][c].items() if k != "seeds"} for c in p[pol]}
-                for pol in NAMES}} for p in points]
+             **{pol: p[pol] and {c: {k: v for k, v in p[pol][c].items() if k not in ("seeds", "phases")}
+                                 for c in p[pol]} for pol in NAMES}} for p in points]
     return {"label": task["label"], "folder": str(task["folder"]), "steps": steps, "dql_steps": task.get("dql_steps"),
             "episode_reset_seeds": [list(x) for x in seeds], "points": slim,
             "baselines": base and {"source": base["source"], "git_commit": base["git_commit"],
@@ -690,6 +712,7 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
                                                           if k in ("average", "ci95", "walks_again", "episodes")}
                                                       for c in s} for a, s in base["algorithms"].items()}},
             "training": training_record(task["folder"] / RUN), "paired_shifted": paired_rows(curve, base),
+            "phases_gpdp_minus_unguided": phase_rows(curve),
             "selections": {"final": sel_final, **sel}, "dql_selections": dql_sel, "kept": kept, "claims": claims,
             "training_length": trend_numbers,
             "sentence": text, "free_check": free_check(points, base, recipes, task["label"]),
@@ -819,6 +842,18 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
             ds = [r["gpdp_minus"].get(c) for c in cols]
             cells = ["—" if d is None else f"{d['difference']:+.0f} {_ci(d['ci95'])}" for d in ds]
             md.append(f"| {r['updates']:,}{' (final agent)' if r['final'] else ''} | " + " | ".join(cells) + " |")
+    prow = t.get("phases_gpdp_minus_unguided") or []
+    if prow:
+        a, b = prow[0].get("window") or (None, None)
+        steps = (f" (steps 0-{a - 1}, {a}-{b - 1} and {b} on, counted from 0)" if isinstance(a, int) and
+                 isinstance(b, int) else "")
+        md += ["", "Where GPDP and its unguided networks differ: GPDP's shifted return minus theirs, split into the "
+               f"reward before, during and after the failure window{steps}, paired over the same episodes (mean "
+               "[95 % bootstrap interval]):",
+               "", "| updates | before | during | after |", "|---:|---:|---:|---:|"]
+        for r in prow:
+            md.append(f"| {r['updates']:,}{' (final agent)' if r['final'] else ''} | " + " | ".join(
+                "—" if r[k] is None else f"{r[k]['difference']:+.0f} {_ci(r[k]['ci95'])}" for k in PHASES) + " |")
     md += ["", "Training length: " + t["sentence"], ""]
     q = (t.get("training_length") or {}).get("dql")
     if q:

@@ -479,6 +479,31 @@ def test_the_paired_differences_are_over_the_same_episodes(tmp_path):
     assert f"| 200,000 | {at['SAC-S']['difference']:+.0f} " in md
 
 
+def test_the_difference_from_the_unguided_networks_is_split_by_phase_of_the_episode(tmp_path):
+    """made_up's phase sums: 1000 before the failure window, 300 during it, the rest after, for both policies; so
+    the whole paired difference is after the window (at 200k: +1500 on episodes 0-9, -500 on the others)."""
+    folder, sweep = made_up(tmp_path)
+    t = summary(tmp_path, folder, sweep)
+    rows = {r["updates"]: r for r in t["phases_gpdp_minus_unguided"]}
+    assert sorted(rows) == [100_000, 200_000, 300_000] and rows[200_000]["window"] == WINDOW
+    at = rows[200_000]
+    assert at["before"]["difference"] == 0.0 and at["during"]["difference"] == 0.0
+    assert at["after"]["difference"] == pytest.approx((1500 * 10 - 500 * 20) / 30) and at["after"]["episodes"] == 30
+    assert at["after"]["difference"] == pytest.approx(t["paired_shifted"][1]["gpdp_minus"]["unguided"]["difference"])
+    assert "phases" not in t["points"][0]["gpdp"]["shifted"]  # results.json keeps the sums in the records only
+    md = (sweep.parent / "table.md").read_text()
+    assert "during and after the failure window (steps 0-300, 301-399 and 400 on, counted from 0)" in md
+    assert f"| 200,000 | +0 [0, 0] | +0 [0, 0] | +{at['after']['difference']:.0f} [" in md
+    for f in (folder / "curve").glob("*-diffusion.json"):  # records without phase sums: no row, no table
+        rec = json.loads(f.read_text())
+        for e in rec["conditions"]["shifted"]["episodes"]:
+            e.pop("phases")
+        f.write_text(json.dumps(rec))
+    t = summary(tmp_path, folder, sweep)
+    assert t["phases_gpdp_minus_unguided"] == []
+    assert "Where GPDP and its unguided networks differ" not in (sweep.parent / "table.md").read_text()
+
+
 # ---------------------------------------------------------------------------------------------------
 # D-QL at the same length (issue 46, item 4)
 
