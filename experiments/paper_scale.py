@@ -37,6 +37,7 @@ From the records (the snapshots themselves are not needed) it writes beside the 
     python experiments/paper_scale.py                          # evaluate the new snapshots, then the table
     python experiments/paper_scale.py --tasks ours-sac0        # one task (the table lists only it)
     python experiments/paper_scale.py --summary-only           # the table from the records there are
+    nice python experiments/paper_scale.py --follow 120        # beside the sweep: each snapshot as it appears
 """
 
 from __future__ import annotations
@@ -946,7 +947,8 @@ def plot_task(t: dict, out: Path) -> None:
     atomic_write(out, lambda fh: fh.write(buf.getvalue()))
 
 
-def write_summary(tasks: list[dict], sweep: Path, recipes: Path, steps: int, episodes: int, command: str) -> dict:
+def write_summary(tasks: list[dict], sweep: Path, recipes: Path, steps: int, episodes: int, command: str,
+                  echo: bool = True) -> dict:
     summaries = [summarize_task(t, recipes, steps, episodes) for t in tasks]
     prov = provenance()
     out = sweep.parent
@@ -980,8 +982,43 @@ def write_summary(tasks: list[dict], sweep: Path, recipes: Path, steps: int, epi
               "episodes": episodes, "episode_seeds": EPISODE_SEEDS, "selection_episodes": SELECT, **prov,
               "tasks": summaries}
     atomic_write_json(out / "results.json", result)
-    print(text)
+    if echo:
+        print(text)
     return result
+
+
+def evaluate_new(tasks: list[dict], steps: int, episodes: int) -> int:
+    """Evaluate every point of every task that has no record for its files yet (GPDP and unguided of the GPDP run,
+    D-QL of a D-QL run the sweep file trains): every task's 100k first (GPDP before D-QL), then every 200k, ...;
+    the records written."""
+    with stop_at_once():
+        todo = [(updates, i, t, point, src, tuple(POLICIES)) for i, t in enumerate(tasks)
+                for point, updates, src in sources(t["folder"], steps)]
+        todo += [(updates, i, t, point, src, ("dql",)) for i, t in enumerate(tasks) if t["dql_steps"]
+                 for point, updates, src in sources(t["folder"], t["dql_steps"], DQL_RUN)]
+        todo.sort(key=lambda x: x[:2])
+        n = 0
+        for updates, _, t, point, src, policies in todo:
+            for policy in policies:
+                n += evaluate_point(t, point, updates, src, policy, episodes, log=lambda s: print(s, flush=True))
+        print(f"paper_scale: {n} record(s) written, {sum(len(x[-1]) for x in todo) - n} kept", flush=True)
+    return n
+
+
+def wait(seconds: float) -> None:
+    """--follow's pause between two looks (a name of its own, for the tests)."""
+    time.sleep(seconds)
+
+
+def unfinished(tasks: list[dict], steps: int) -> list[str]:
+    """The runs whose final agent has no record yet, as 'TASK gpdp-seed0' / 'TASK dql-seed0'."""
+    left = []
+    for t in tasks:
+        runs = [(RUN, tuple(POLICIES))] + ([(DQL_RUN, ("dql",))] if t["dql_steps"] else [])
+        for run, policies in runs:
+            if not all(record_path(t["folder"], "final", pol).exists() for pol in policies):
+                left.append(f"{t['label']} {run.name}")
+    return left
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -993,28 +1030,38 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=30, help="protocol episodes per condition (default: 30)")
     p.add_argument("--summary-only", action="store_true",
                    help="evaluate nothing: write the table from the records that exist")
+    p.add_argument("--follow", type=float, metavar="SECONDS",
+                   help="beside a sweep that is training: look for new snapshots every SECONDS, evaluate each as it "
+                        "appears and write the table again, until every run's final agent is evaluated (SIGTERM or "
+                        "Ctrl-C stops it at once and leaves no half-written record)")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes must be positive")
+    if args.follow is not None and (args.follow <= 0 or args.summary_only):
+        p.error("--follow takes a positive number of seconds, and no --summary-only")
     command = "python experiments/paper_scale.py" + "".join(
         f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
     try:
         tasks, steps = read_sweep(args.sweep)
         tasks = choose_tasks(tasks, args.tasks, args.sweep)
-        if not args.summary_only:
+        first = True
+        while True:
+            n = 0 if args.summary_only else evaluate_new(tasks, steps, args.episodes)
+            if n or first or not args.follow:
+                write_summary(tasks, args.sweep, args.recipes, steps, args.episodes, command, echo=not args.follow)
+                if args.follow:
+                    print(f"paper_scale: wrote {args.sweep.parent / 'table.md'} and results.json", flush=True)
+            first = False
+            if not args.follow:
+                break
+            left = unfinished(tasks, steps)
+            if not left:
+                print("paper_scale: every run's final agent is evaluated", flush=True)
+                break
+            print(f"paper_scale: {_dt.datetime.now(_dt.UTC):%H:%M:%S} UTC: waiting for {', '.join(left)}; the next "
+                  f"look in {args.follow:g} s", flush=True)
             with stop_at_once():
-                todo = [(updates, i, t, point, src, tuple(POLICIES)) for i, t in enumerate(tasks)
-                        for point, updates, src in sources(t["folder"], steps)]
-                todo += [(updates, i, t, point, src, ("dql",)) for i, t in enumerate(tasks) if t["dql_steps"]
-                         for point, updates, src in sources(t["folder"], t["dql_steps"], DQL_RUN)]
-                todo.sort(key=lambda x: x[:2])  # every task's 100k first (GPDP before D-QL), then every 200k, ...
-                n = 0
-                for updates, _, t, point, src, policies in todo:
-                    for policy in policies:
-                        n += evaluate_point(t, point, updates, src, policy, args.episodes,
-                                            log=lambda s: print(s, flush=True))
-                print(f"paper_scale: {n} record(s) written, {sum(len(x[-1]) for x in todo) - n} kept", flush=True)
-        write_summary(tasks, args.sweep, args.recipes, steps, args.episodes, command)
+                wait(args.follow)
     except (Interrupted, Stopped, GPDPError) as exc:
         return failed("paper_scale", exc)
     return 0

@@ -601,3 +601,50 @@ def test_the_d_ql_runs_snapshots_and_final_agent_are_evaluated_with_its_sampling
     (dql / "agent.json").write_text(json.dumps({"trained_steps": 200}))  # the run has finished
     assert paper_scale.main(argv) == 0 and calls[3:] == [("dql-seed0", "D-QL", 30)]
     assert json.loads((folder / "curve" / "final-dql.json").read_text())["final"]
+
+
+def test_follow_evaluates_each_snapshot_as_it_appears_until_the_final_agent(tmp_path, monkeypatch, capsys):
+    """--follow: evaluate, write the table, wait; a snapshot written while it waits is evaluated at the next look,
+    and it ends once every run's final agent has its records. SIGTERM while it waits stops it at once."""
+    import gpdp.reproduce
+
+    folder = fake_snapshot(tmp_path)
+    calls = []
+    monkeypatch.setattr(gpdp.reproduce, "evaluate_snapshot", fake_evaluation(calls))
+    sweep = sweep_file(tmp_path, {folder.name: folder}, 200)
+    run = folder / "runs" / "gpdp-seed0"
+    looks = []
+
+    def sleep(seconds):  # the training goes on while the script waits: a snapshot, then the final agent
+        looks.append(seconds)
+        if len(looks) == 1:
+            snap = run / "snapshots" / "step-0000200"
+            snap.mkdir()
+            (snap / "agent.json").write_text(json.dumps({"trained_steps": 200}))
+            np.savez(snap / "guidance.npz", x=np.zeros(1))
+        else:
+            (run / "agent.json").write_text(json.dumps({"trained_steps": 200}))
+            np.savez(run / "guidance.npz", x=np.zeros(1))
+
+    monkeypatch.setattr(paper_scale, "wait", sleep)
+    argv = ["--sweep", str(sweep), "--recipes", str(tmp_path), "--episodes", "1", "--follow", "60"]
+    assert paper_scale.main(argv) == 0
+    assert looks == [60.0, 60.0]
+    assert [c[0] for c in calls] == ["step-0000100"] * 2 + ["step-0000200"] * 2 + ["gpdp-seed0"] * 2
+    out = capsys.readouterr().out
+    assert out.count("waiting for task-sac0 gpdp-seed0") == 2 and "every run's final agent is evaluated" in out
+    assert "| updates |" not in out  # the table goes to table.md, not to the terminal, while it follows
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert [p["point"] for p in res["tasks"][0]["points"]] == ["step-0000100", "step-0000200", "final"]
+    for f in (run / "agent.json", run / "guidance.npz"):  # the final agent is gone again: the script waits
+        f.unlink()
+    (folder / "curve" / "final-gpdp.json").unlink()
+    (folder / "curve" / "final-diffusion.json").unlink()
+    monkeypatch.setattr(paper_scale, "wait", lambda s: os.kill(os.getpid(), signal.SIGTERM))
+    assert paper_scale.main(argv) == 128 + signal.SIGTERM
+    assert len(calls) == 6  # nothing new to evaluate, nothing half-written
+    for bad in ([*argv[:-2], "--follow", "0"], [*argv, "--summary-only"]):
+        with pytest.raises(SystemExit) as exc:
+            paper_scale.main(bad)
+        assert exc.value.code == 2
+    assert "--follow takes a positive number of seconds, and no --summary-only" in capsys.readouterr().err
