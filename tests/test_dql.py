@@ -92,3 +92,26 @@ def test_cli_train_and_evaluate_dql(tmp_path, capsys):
                  "--num-candidates", "4", "--quiet"]) == 0
     assert main(["evaluate", "--policy", f"dql:{out}", "--episodes", "1", "--condition", "normal", "--quiet"]) == 0
     assert "dql:" in capsys.readouterr().out
+
+
+def test_the_first_updates_of_a_longer_run_are_the_shorter_run(tmp_path):
+    """A D-QL snapshot at N updates is the run trained to N, and the last snapshot the final agent: the premise of
+    experiments/paper_scale.py's D-QL free check (a 2e6 run's 100k snapshot against the recipe campaign's 100k
+    agent) and of its evaluating snapshots as the agents they stand for."""
+    from gpdp.checkpoint import load_params
+
+    ds = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    kw = dict(updates_per_dispatch=20, log_every=20, checkpoint_every=20, progress=False)
+    train_dql(TINY, ds, tmp_path / "long", steps=60, snapshot_every=20, **kw)
+    train_dql(TINY, ds, tmp_path / "short", steps=20, **kw)
+    snaps = sorted(p.name for p in (tmp_path / "long" / "snapshots").iterdir())
+    assert snaps == ["step-0000020", "step-0000040", "step-0000060"]
+    meta = {n: load_params(tmp_path / "long" / "snapshots" / n, "agent", kind="dql")[1] for n in snaps}
+    _, short = load_params(tmp_path / "short", "agent", kind="dql")
+    _, final = load_params(tmp_path / "long", "agent", kind="dql")
+    assert meta["step-0000020"]["params_hash"] == short["params_hash"]
+    assert meta["step-0000060"]["params_hash"] == final["params_hash"]
+    assert meta["step-0000040"]["params_hash"] != final["params_hash"]  # the hash sees the training
+    obs = np.random.default_rng(0).normal(size=(3, 17)).astype(np.float32)
+    np.testing.assert_array_equal(DQLPolicy.load(tmp_path / "long" / "snapshots" / "step-0000020", seed=1).act(obs),
+                                  DQLPolicy.load(tmp_path / "short", seed=1).act(obs))
