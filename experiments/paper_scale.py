@@ -74,6 +74,7 @@ PROFILE = "recommended"  # the sweep trains with it; its sampling settings are t
 EPISODE_SEEDS = "protocol"
 POLICIES = {"gpdp": "GPDP", "diffusion": "Diffusion (no guidance)"}  # the GPDP run's two policies
 NAMES = {**POLICIES, "dql": "D-QL"}  # every policy a record may hold: D-QL's own snapshots, where the sweep trains it
+RUN_POLICIES = {"gpdp": (RUN, tuple(POLICIES)), "dql": (DQL_RUN, ("dql",))}  # each run's folder and policies
 BASELINES = ("SAC-S", "SAC-D", "D-QL")
 PHASES = ("before", "during", "after")  # a shifted episode's reward before, during and after the failure window
 SAME = "D-QL (same updates)"  # D-QL's own snapshot at the same updates as GPDP's, where the sweep trains D-QL
@@ -992,10 +993,9 @@ def evaluate_new(tasks: list[dict], steps: int, episodes: int) -> int:
     D-QL of a D-QL run the sweep file trains): every task's 100k first (GPDP before D-QL), then every 200k, ...;
     the records written."""
     with stop_at_once():
-        todo = [(updates, i, t, point, src, tuple(POLICIES)) for i, t in enumerate(tasks)
-                for point, updates, src in sources(t["folder"], steps)]
-        todo += [(updates, i, t, point, src, ("dql",)) for i, t in enumerate(tasks) if t["dql_steps"]
-                 for point, updates, src in sources(t["folder"], t["dql_steps"], DQL_RUN)]
+        todo = [(updates, i, t, point, src, policies) for i, t in enumerate(tasks)
+                for algo, (run, policies) in RUN_POLICIES.items() if (total := run_steps(t, algo, steps))
+                for point, updates, src in sources(t["folder"], total, run)]
         todo.sort(key=lambda x: x[:2])
         n = 0
         for updates, _, t, point, src, policies in todo:
@@ -1005,6 +1005,11 @@ def evaluate_new(tasks: list[dict], steps: int, episodes: int) -> int:
     return n
 
 
+def run_steps(task: dict, algorithm: str, steps: int) -> int | None:
+    """The updates the sweep file trains `algorithm` on a task to (None: it trains none there)."""
+    return steps if algorithm == "gpdp" else task["dql_steps"]
+
+
 def wait(seconds: float) -> None:
     """--follow's pause between two looks (a name of its own, for the tests)."""
     time.sleep(seconds)
@@ -1012,13 +1017,9 @@ def wait(seconds: float) -> None:
 
 def unfinished(tasks: list[dict], steps: int) -> list[str]:
     """The runs whose final agent has no record yet, as 'TASK gpdp-seed0' / 'TASK dql-seed0'."""
-    left = []
-    for t in tasks:
-        runs = [(RUN, tuple(POLICIES))] + ([(DQL_RUN, ("dql",))] if t["dql_steps"] else [])
-        for run, policies in runs:
-            if not all(record_path(t["folder"], "final", pol).exists() for pol in policies):
-                left.append(f"{t['label']} {run.name}")
-    return left
+    return [f"{t['label']} {run.name}" for t in tasks for algo, (run, policies) in RUN_POLICIES.items()
+            if run_steps(t, algo, steps) and not all(record_path(t["folder"], "final", pol).exists()
+                                                     for pol in policies)]
 
 
 def main(argv: list[str] | None = None) -> int:

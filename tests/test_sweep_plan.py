@@ -11,6 +11,25 @@ from gpdp.cli import main
 from gpdp.sweep import chain_seconds, load_sweep, priorities, remaining_seconds, start_order
 
 
+def started_in_one_slot(sweep, monkeypatch) -> list[str]:
+    """The steps gpdp.sweep.local's scheduler starts, in order, with one slot and processes that end at once."""
+    started = []
+
+    class Done:
+        def poll(self):
+            return 0
+
+    def start(sweep_, step, slot, cores):
+        started.append(step.name)
+        return sweep_local._Job(step, slot, Done(), None, None)
+
+    monkeypatch.setattr(sweep_local, "_start_job", start)
+    monkeypatch.setattr(sweep_local, "_job_result",
+                        lambda job: ("done", {"name": job.step.name, "skipped": False, "seconds": 0.0}))
+    sweep_local.run_parallel(sweep, 1, log=lambda *a: None, poll_s=0)
+    return started
+
+
 def test_jobs_start_the_longest_remaining_chain_first(tmp_path, capsys, monkeypatch):
     """`--jobs` starts, of the ready steps, the one with the most work left after it: the behaviour agent
     furthest from done (its checkpoint says how far), then datasets, a D-QL run before a GPDP run of the same
@@ -40,21 +59,8 @@ def test_jobs_start_the_longest_remaining_chain_first(tmp_path, capsys, monkeypa
     listed = capsys.readouterr().out.split("longest remaining chain first")[1].splitlines()[1:]
     assert [line.split(":")[0].strip() for line in listed] == order
     # the scheduler itself, with processes that end at once, one slot
-    started = []
-
-    class Done:
-        def poll(self):
-            return 0
-
-    def start(sweep_, step, slot, cores):
-        started.append(step.name)
-        return sweep_local._Job(step, slot, Done(), None, None)
-
-    monkeypatch.setattr(sweep_local, "_start_job", start)
-    monkeypatch.setattr(sweep_local, "_job_result",
-                        lambda job: ("done", {"name": job.step.name, "skipped": False, "seconds": 0.0}))
-    sweep_local.run_parallel(sweep, 1, log=lambda *a: None, poll_s=0)
-    assert started == order  # each step is ready by its turn here: its behaviour agent or dataset has ended
+    # each step is ready by its turn here: its behaviour agent or dataset has ended
+    assert started_in_one_slot(sweep, monkeypatch) == order
 
 
 def test_a_lower_priority_waits_for_the_ready_steps_of_a_higher_one(tmp_path, capsys, monkeypatch):
@@ -80,21 +86,7 @@ def test_a_lower_priority_waits_for_the_ready_steps_of_a_higher_one(tmp_path, ca
     listed = capsys.readouterr().out.split("a higher priority before a lower one")[1].splitlines()[1:]
     assert [line.split(":")[0].strip() for line in listed] == order
     assert listed[-1].endswith("priority -1") and listed[0].endswith("priority 0")
-    started = []
-
-    class Done:
-        def poll(self):
-            return 0
-
-    def start(sweep_, step, slot, cores):
-        started.append(step.name)
-        return sweep_local._Job(step, slot, Done(), None, None)
-
-    monkeypatch.setattr(sweep_local, "_start_job", start)
-    monkeypatch.setattr(sweep_local, "_job_result",
-                        lambda job: ("done", {"name": job.step.name, "skipped": False, "seconds": 0.0}))
-    sweep_local.run_parallel(sweep, 1, log=lambda *a: None, poll_s=0)
-    assert started == order
+    assert started_in_one_slot(sweep, monkeypatch) == order
     f.write_text(text.replace("priority = -1", 'priority = "last"'))
     assert main(["sweep", str(f), "--dry-run"]) == 2
     assert "s.toml: [runs][1] priority: 'last' is not an integer" in capsys.readouterr().err

@@ -225,15 +225,21 @@ def remaining_seconds(step: Step) -> float:
     return left * SECONDS_PER_UNIT[kind]
 
 
-def chain_seconds(steps: list[Step] | tuple[Step, ...], own: dict[str, float] | None = None) -> dict[str, float]:
-    """Each step's own remaining work (`own`, else `remaining_seconds`) plus the longest chain of steps that
-    need it, in rough single-core seconds: the time below which the sweep cannot end once that step starts,
-    however many cores it has."""
+def _needed_by(steps: list[Step] | tuple[Step, ...]) -> dict[str, list[str]]:
+    """Each step's name -> the names of the steps among `steps` that need it."""
     after: dict[str, list[str]] = {s.name: [] for s in steps}
     for s in steps:
         for d in s.needs:
             if d in after:
                 after[d].append(s.name)
+    return after
+
+
+def chain_seconds(steps: list[Step] | tuple[Step, ...], own: dict[str, float] | None = None) -> dict[str, float]:
+    """Each step's own remaining work (`own`, else `remaining_seconds`) plus the longest chain of steps that
+    need it, in rough single-core seconds: the time below which the sweep cannot end once that step starts,
+    however many cores it has."""
+    after = _needed_by(steps)
     chain: dict[str, float] = {}
     for s in reversed(steps):  # the steps are in an order that respects every `needs`
         left = own[s.name] if own is not None else remaining_seconds(s)
@@ -245,11 +251,7 @@ def priorities(steps: list[Step] | tuple[Step, ...]) -> dict[str, int]:
     """Each step's priority for `--jobs`: a run's own (`[[runs]] priority`, default 0); a behaviour agent's or a
     dataset's the highest of the steps that need it (0 when none of them is among `steps`), so a dataset needed only
     by runs set to wait waits with them."""
-    after: dict[str, list[str]] = {s.name: [] for s in steps}
-    for s in steps:
-        for d in s.needs:
-            if d in after:
-                after[d].append(s.name)
+    after = _needed_by(steps)
     out: dict[str, int] = {}
     for s in reversed(steps):  # the steps are in an order that respects every `needs`
         if isinstance(s, RunStep):
