@@ -96,14 +96,15 @@ def test_dry_run_warns_before_remaking_the_dataset_of_a_run_that_last_ran_on_ano
                                                                                              monkeypatch):
     """A run whose dataset is gone (a fresh clone) and whose history names another CPU type than this one: the
     sweep would spend minutes making its dataset again before the resume could refuse it, so `--dry-run` names
-    it, and a run last on this CPU type or without a checkpoint is not named."""
+    it, and a run last on this CPU type or without a checkpoint is not named. Two EPYCs with the same matmul
+    route and model name differ only in their CPU ids, which the warning names."""
     import gpdp.checkpoint as ckpt
 
     out = tmp_path / "o"
     f = tmp_path / "s.toml"
-    f.write_text(f'out = "{out}"\ntasks = ["a", "b"]\n[task.a]\nenv = "Walker2d-v5"\nbehaviour = {{ agent = '
-                 f'"Walker2d-v5" }}\n[task.b]\nenv = "Walker2d-v5"\nbehaviour = {{ agent = "Walker2d-v5" }}\n'
-                 '[[runs]]\nalgorithms = ["gpdp"]\nseeds = [0]\nsteps = 1000\n')
+    f.write_text(f'out = "{out}"\ntasks = ["a", "b", "c"]\n'
+                 + "".join(f'[task.{t}]\nenv = "Walker2d-v5"\nbehaviour = {{ agent = "Walker2d-v5" }}\n' for t in "abc")
+                 + '[[runs]]\nalgorithms = ["gpdp"]\nseeds = [0]\nsteps = 1000\n')
     here = {"cpus": 2, "processor": "x86_64", "cpu_model": "AMD EPYC", "cpu_id": "AuthenticAMD family 25 model 17",
             "instruction_set": "AVX-512, float32"}
     monkeypatch.setattr(ckpt, "machine", lambda: here)
@@ -113,10 +114,18 @@ def test_dry_run_warns_before_remaking_the_dataset_of_a_run_that_last_ran_on_ano
         (run / "loop.json").write_text(json.dumps({"step": 500}))
         machine = {k: v for k, v in here.items() if k != "cpu_id"} | {"instruction_set": isa}  # an older record
         (run / "history.json").write_text(json.dumps({"started": {"machine": machine}, "resumed": []}))
+    run = out / "c" / "runs" / "gpdp-seed0"
+    run.mkdir(parents=True)
+    (run / "loop.json").write_text(json.dumps({"step": 500}))
+    zen5 = here | {"cpu_id": "AuthenticAMD family 26 model 2"}
+    (run / "history.json").write_text(json.dumps({"started": {"machine": here}, "resumed": [{"machine": zen5}]}))
     assert main(["sweep", str(f), "--dry-run"]) == 0
     warnings = [line for line in capsys.readouterr().out.splitlines() if line.startswith("warning:")]
-    assert len(warnings) == 1 and warnings[0].startswith("warning: a gpdp-seed0 last ran on AMD EPYC (AVX2 + FMA")
-    assert "continue it on the CPU type that made its dataset" in warnings[0]
-    make_dataset(env_id="Walker2d-v5").save(out / "a" / "dataset.npz")  # here: nothing is remade, resume decides
+    assert len(warnings) == 2 and warnings[0].startswith("warning: a gpdp-seed0 last ran on AMD EPYC, AVX2 + FMA")
+    assert all("continue it on the CPU type that made its dataset" in w for w in warnings)
+    assert warnings[1].startswith("warning: c gpdp-seed0 last ran on AMD EPYC AuthenticAMD family 26 model 2, "
+                                  "AVX-512, float32, this machine is AMD EPYC AuthenticAMD family 25 model 17, ")
+    for task in "ac":
+        make_dataset(env_id="Walker2d-v5").save(out / task / "dataset.npz")  # nothing is remade, resume decides
     assert main(["sweep", str(f), "--dry-run"]) == 0
     assert "warning:" not in capsys.readouterr().out

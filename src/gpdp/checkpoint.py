@@ -237,6 +237,13 @@ def last_machine(out: Path | str) -> dict[str, Any] | None:
         return None
 
 
+def describe_machine(m: dict[str, Any]) -> str:
+    """A record's machine in one phrase that tells CPU types apart: model name, CPU id where the record has
+    one (older records do not), matmul route; e.g. "AMD EPYC AuthenticAMD family 25 model 17, AVX-512, float32"."""
+    cpu_id_part = f" {m['cpu_id']}" if m.get("cpu_id") else ""
+    return f"{m.get('cpu_model', '?')}{cpu_id_part}, {m.get('instruction_set')}"
+
+
 def other_cpu_hint(out: Path | str, diff: dict[str, Any]) -> str:
     """What to add to a refused resume whose dataset differs and whose run last ran on another CPU type: a
     dataset rolled out again there is another dataset (results/walker2d-v5-paper-scale/README.md), so the run can
@@ -244,11 +251,8 @@ def other_cpu_hint(out: Path | str, diff: dict[str, Any]) -> str:
     then = last_machine(out)
     if "dataset_hash" not in diff or then is None or same_cpu_type(then, now := machine()):
         return ""
-
-    def show(m: dict[str, Any]) -> str:
-        return f"{m.get('cpu_model', '?')}{' ' + m['cpu_id'] if m.get('cpu_id') else ''}, {m.get('instruction_set')}"
-
-    return (f". The run last ran on another CPU type ({show(then)}; this machine: {show(now)}), and a dataset "
+    return (f". The run last ran on another CPU type ({describe_machine(then)}; this machine: "
+            f"{describe_machine(now)}), and a dataset "
             "made again by `gpdp collect dataset` on another CPU type can differ in its last bits and then in "
             "its trajectories: continue the run on the CPU type that made its dataset, or start a new one")
 
