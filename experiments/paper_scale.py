@@ -726,13 +726,39 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
             "evaluated_at": sorted({(r["evaluated"]["git_commit"] or "?") for p in points
                                     for r in p["records"].values()}),
             "evaluated_on_machines": sorted({_cpu(r["evaluated"]["machine"]) for p in points
-                                             for r in p["records"].values()})}
+                                             for r in p["records"].values()}),
+            "evaluated_on": evaluated_on(points)}
+
+
+def evaluated_on(points: list[dict]) -> list[dict]:
+    """The curve's points grouped, in order of updates, by the CPU type(s) that evaluated them: one entry per
+    stretch of consecutive points evaluated on the same machine(s). Two CPU types can evaluate one agent
+    differently (results/walker2d-v5-paper-scale/README.md), so a curve with more than one entry mixes draws."""
+    out: list[dict] = []
+    for p in points:
+        cpus = sorted({_cpu(r["evaluated"]["machine"]) for r in p["records"].values()})
+        if out and out[-1]["cpus"] == cpus:
+            out[-1]["last"] = p["updates"]
+        else:
+            out.append({"cpus": cpus, "first": p["updates"], "last": p["updates"]})
+    return out
 
 
 def _cpu(m: dict | None) -> str:
     m = m or {}
     isa = f" ({m['instruction_set']})" if m.get("instruction_set") else ""
-    return f"{m.get('cpus', '?')} CPUs, {m.get('cpu_model') or m.get('processor', '?')}{isa}"
+    cpu_id = f" {m['cpu_id']}" if m.get("cpu_id") else ""
+    return f"{m.get('cpus', '?')} CPUs, {m.get('cpu_model') or m.get('processor', '?')}{isa}{cpu_id}"
+
+
+def _evaluated_on_lines(stretches: list[dict]) -> list[str]:
+    if len(stretches) < 2:
+        return []
+    parts = [f"{s['first']:,}" + (f"-{s['last']:,}" if s["last"] != s["first"] else "") + " on "
+             + " and ".join(s["cpus"]) for s in stretches]
+    return ["", "These points were evaluated on more than one CPU type: " + "; ".join(parts) + ". The same agent "
+            "evaluated on another CPU type is another draw of its episodes (README, the free checks), so a step "
+            "between two stretches is not all training."]
 
 
 def _cell(s: dict | None, c: str) -> str:
@@ -748,7 +774,7 @@ def _verdict(c: dict) -> str:
 def _trained_so_far(what: str, tr: dict, run: Path) -> list[str]:
     if not tr.get("calls"):
         return []
-    machines = sorted({c["machine"] + (f" {c['cpu_id']}" if c["cpu_id"] else "") for c in tr["calls"]})
+    machines = sorted({c["machine"] for c in tr["calls"]})  # _cpu names the CPU id where the record has one
     resumed = [f"{c['from_step']:,} ({(c['created'] or '?')[:10]})" for c in tr["calls"][1:]
                if c["from_step"] is not None]
     return ["", f"{what}: {tr['logged_step'] or 0:,} updates logged in {tr['hours']:.1f} h over "
@@ -805,6 +831,7 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
                   f"{_cell(p['gpdp'], 'shifted')} | {_cell(p['diffusion'], 'normal')} | "
                   f"{_cell(p['diffusion'], 'shifted')} | "
                   + (f"{_cell(p['dql'], 'normal')} | {_cell(p['dql'], 'shifted')} | " if dql else "") + f"{walks} |")
+    md += _evaluated_on_lines(t.get("evaluated_on") or [])
     md += _trained_so_far("Trained so far", t.get("training") or {}, RUN)
     if dql:
         of = f" (the sweep file trains it to {t['dql_steps']:,} updates)" if t.get("dql_steps") else ""

@@ -139,13 +139,15 @@ def condition(first10: float, other20: float, walks: int = 0, shifted: bool = Fa
 
 
 def point(folder: Path, updates: int, policy: str, normal: float, shifted: tuple[float, float], walks: int = 0,
-          final: bool = False, params_hash: str = "p", guidance: str = "g", msgpack: str = "m") -> None:
+          final: bool = False, params_hash: str = "p", guidance: str = "g", msgpack: str = "m",
+          machine: dict | None = None) -> None:
     name = "final" if final else f"step-{updates:07d}"
     rec = {"kind": "gpdp-paper-scale-point", "task": folder.name, "point": name, "updates": updates, "final": final,
            "algorithm": paper_scale.NAMES[policy], "policy": policy, "source": f"{folder}/snap/{name}",
            "params_hash": params_hash, "dataset_hash": "d", "header_machine": {"cpus": 2, "cpu_model": "CPU A"},
            "guidance_arrays_sha256": guidance,
-           "evaluated": {"git_commit": "abc1234", "machine": {"cpus": 2, "cpu_model": "CPU B"}, "seconds": 60.0},
+           "evaluated": {"git_commit": "abc1234", "machine": machine or {"cpus": 2, "cpu_model": "CPU B"},
+                         "seconds": 60.0},
            "conditions": {"normal": condition(normal, normal), "shifted": condition(*shifted, walks, shifted=True)},
            "evaluated_on": {"agent_files": {"agent.msgpack": msgpack}}}
     (folder / "curve").mkdir(parents=True, exist_ok=True)
@@ -205,6 +207,26 @@ def test_selection_on_the_first_10_episodes_is_reported_on_the_other_20(tmp_path
     assert "the paper's practice (selected and reported on the same episodes): 3000.0 on episodes 0-9" in md
     assert "its shifted average on the other 20 (episodes 10-29, disjoint from the selection): 1000.0" in md
     assert "| 200,000 | 4100.0 [4100, 4100] | 1666.7 [" in md and "| 8/30 / 2/30 |" in md
+
+
+def test_a_curve_evaluated_on_two_cpu_types_says_which_points_each_evaluated(tmp_path):
+    """Two EPYCs with the same model name and matmul route, told apart by their CPU ids: the 300k point (both its
+    policies) was evaluated on the second, and the table names the stretches; one CPU type writes no such line."""
+    folder, sweep = made_up(tmp_path)
+    md = (summary(tmp_path, folder, sweep), (sweep.parent / "table.md").read_text())[1]
+    assert "more than one CPU type" not in md
+    zen5 = {"cpus": 2, "cpu_model": "AMD EPYC", "instruction_set": "AVX-512, float32",
+            "cpu_id": "AuthenticAMD family 26 model 2 stepping 1"}
+    point(folder, 300_000, "gpdp", 4500.0, (2000.0, 1500.0), 12, machine=zen5)
+    point(folder, 300_000, "diffusion", 4000.0, (1000.0, 1000.0), 2, machine=zen5)
+    t = summary(tmp_path, folder, sweep)
+    z = "2 CPUs, AMD EPYC (AVX-512, float32) AuthenticAMD family 26 model 2 stepping 1"
+    assert t["evaluated_on"] == [{"cpus": ["2 CPUs, CPU B"], "first": 100_000, "last": 200_000},
+                                 {"cpus": [z], "first": 300_000, "last": 300_000}]
+    md = (sweep.parent / "table.md").read_text()
+    assert (f"These points were evaluated on more than one CPU type: 100,000-200,000 on 2 CPUs, CPU B; 300,000 on "
+            f"{z}.") in md
+    assert z in t["evaluated_on_machines"]
 
 
 def test_claim_1_against_the_recipe_baselines_on_the_same_episodes(tmp_path):
