@@ -168,12 +168,18 @@ def selected_markdown(doc: dict | None) -> list[str]:
 def markdown(checks: list[dict], prov: dict, selected: dict | None = None) -> str:
     m = prov["machine"]
     md = [f"# The free check on {m.get('cpu_model')} ({m.get('cpu_id') or 'CPU id not read'}, "
-          f"{m.get('instruction_set')})", "",
-          "A 2e6-update GPDP run's first 100k updates (recommended profile, training seed 0) against the recipe "
-          "campaign's 100k run on the same task (experiments/free_check.py), and what another CPU type does to "
-          f"one agent's evaluation. README written at commit {prov['git_commit'][:7]} on {ps._cpu(m)}. The runs "
-          "checked were trained here as the script's docstring shows, in local folders that git does not keep; "
-          "their snapshots' evaluations are the records in `TASK/curve/`.", ""]
+          f"{m.get('instruction_set')})", ""]
+    if checks:
+        md += ["A 2e6-update GPDP run's first 100k updates (recommended profile, training seed 0) against the "
+               "recipe campaign's 100k run on the same task (experiments/free_check.py), and what another CPU type "
+               f"does to one agent's evaluation. README written at commit {prov['git_commit'][:7]} on {ps._cpu(m)}. "
+               "The runs checked were trained here as the script's docstring shows, in local folders that git does "
+               "not keep; their snapshots' evaluations are the records in `TASK/curve/`.", ""]
+    else:
+        md += ["What another CPU type does to one agent's evaluation: the campaign's committed selected snapshots "
+               "evaluated again here (experiments/free_check.py --selected). The free check itself, a 2e6-update "
+               "run's first 100k updates against the recipe campaign's 100k run, was not made on this CPU type. "
+               f"README written at commit {prov['git_commit'][:7]} on {ps._cpu(m)}.", ""]
     for c in checks:
         md += [f"## {c['task']}", "", "Written by", "", f"    {c.get('command', '?')}", ""]
         rec_m = (c.get("machines") or {}).get("recipe") or {}

@@ -433,6 +433,26 @@ def test_a_signal_while_a_record_is_written_finishes_the_write(tmp_path, monkeyp
     assert json.loads((folder / "curve" / "step-0000100-gpdp.json").read_text())["updates"] == 100
 
 
+def test_a_free_check_readme_of_the_selected_snapshots_alone_says_the_check_itself_was_not_made():
+    """`free_check.py --selected` without --task: the README compares the selected snapshots' evaluations on the
+    two CPU types and does not describe a 100k check that was not made."""
+    import free_check
+
+    genoa = {"cpus": 2, "cpu_model": "AMD EPYC", "instruction_set": "AVX-512, float32",
+             "cpu_id": "AuthenticAMD family 25 model 17 stepping 1"}
+    zen5 = genoa | {"cpu_id": "AuthenticAMD family 26 model 2 stepping 1"}
+    cond = {"then": 2841.0, "now": 2774.7, "identical_episodes": 9, "episodes": 30,
+            "first_10": {"then": 3125.5, "now": 3011.7}, "other_20": {"then": 2698.7, "now": 2656.2}}
+    row = {"task": "authors-sac0", "point": "step-0400000", "updates": 400_000, "algorithm": "GPDP",
+           "then_machine": genoa, "now_machine": zen5, "walks_again": {"then": 20, "now": 18},
+           "normal": {"then": 4494.6, "now": 4493.5, "identical_episodes": 29, "episodes": 30}, "shifted": cond}
+    md = free_check.markdown([], {"machine": zen5, "git_commit": "1ba6ef5abc"}, {"command": "c", "rows": [row]})
+    assert md.startswith("# The free check on AMD EPYC (AuthenticAMD family 26 model 2 stepping 1, AVX-512")
+    assert "was not made on this CPU type" in md and "The runs checked were trained here" not in md
+    assert "first evaluated on 2 CPUs, AMD EPYC (AVX-512, float32) AuthenticAMD family 25 model 17" in md
+    assert "| authors-sac0 | 400,000 | GPDP | 4494.6 / 4493.5 | 2841.0 / 2774.7 |" in md and "29/30, 9/30" in md
+
+
 def test_free_check_names_the_cpu_and_finds_where_two_trainings_part(tmp_path, capsys):
     """experiments/free_check.py: a folder per CPU type, the logged losses compared step by step (equal rows, the
     first different one and its relative size), and a run without its 100k snapshot is one line and exit 2."""
