@@ -748,7 +748,8 @@ def _cpu(m: dict | None) -> str:
     m = m or {}
     isa = f" ({m['instruction_set']})" if m.get("instruction_set") else ""
     cpu_id = f" {m['cpu_id']}" if m.get("cpu_id") else ""
-    return f"{m.get('cpus', '?')} CPUs, {m.get('cpu_model') or m.get('processor', '?')}{isa}{cpu_id}"
+    blas = f", BLAS {m['blas']}" if m.get("blas") else ""  # the GP guidance is rebuilt with it (gpdp.checkpoint)
+    return f"{m.get('cpus', '?')} CPUs, {m.get('cpu_model') or m.get('processor', '?')}{isa}{cpu_id}{blas}"
 
 
 def _evaluated_on_lines(stretches: list[dict]) -> list[str]:

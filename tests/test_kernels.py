@@ -247,6 +247,21 @@ def test_auto_precision_is_bfloat16_only_where_accelerated():
     assert proc.stdout.strip().splitlines()[-1] == "float32"  # emulated bfloat16 would be slower: not chosen
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux") or os.uname().machine != "x86_64",
+                    reason="OpenBLAS's Haswell kernels are x86-64's")
+def test_every_record_names_the_blas_kernels_that_rebuild_the_gp_guidance():
+    """OpenBLAS picks its kernels by CPU type unless OPENBLAS_CORETYPE forces a set, and the GP guidance rebuilt
+    at load takes its last bits from them: the machine record names the set in effect, forced or not."""
+    code = "from gpdp.checkpoint import machine; print(machine()['blas'])"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("OPENBLAS_")}
+    forced = subprocess.run([sys.executable, "-c", code], env=env | {"OPENBLAS_CORETYPE": "Haswell"},
+                            capture_output=True, text=True, check=True).stdout.strip()
+    own = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert forced.startswith("openblas ") and forced.count("Haswell") == len(forced.split("; ")), forced
+    assert own.startswith("openblas ") and len(own.split("; ")) == len(forced.split("; ")), own
+
+
 def test_bench_names_the_machine_and_the_matmul_limit_and_refuses_unknown_keys(capsys):
     from gpdp.bench import format_bench, run_bench
     from gpdp.checkpoint import cpu_model, instruction_set_path

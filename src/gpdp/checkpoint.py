@@ -221,10 +221,30 @@ def cpu_id() -> str:
     return " ".join(p for p in parts if p).replace("cpu family", "family")
 
 
+def blas_kernels() -> str:
+    """The BLAS libraries numpy and scipy run here and the kernel set each picked, e.g. "openblas 0.3.31 SkylakeX".
+
+    OpenBLAS chooses its kernels by CPU type, and OPENBLAS_CORETYPE overrides the choice. The GP guidance is
+    rebuilt from guidance.npz with numpy and LAPACK whenever a policy loads, so two kernel sets give it other last
+    bits and a guided evaluation other episodes: on an AMD EPYC family 26 model 2, OpenBLAS's Haswell kernels
+    (forced there by OPENBLAS_CORETYPE) and its SkylakeX ones (its own choice) evaluated one GPDP snapshot
+    differently, and the SkylakeX ones as a family 25 model 17 did (results/walker2d-v5-paper-scale/README.md)."""
+    try:
+        import numpy  # noqa: F401  (maps the BLAS libraries that threadpoolctl reads)
+        import scipy.linalg  # noqa: F401
+        from threadpoolctl import threadpool_info
+
+        infos = [i for i in threadpool_info() if i.get("user_api") == "blas"]
+    except Exception:  # noqa: BLE001  (a record names what it can; the machine's BLAS is not worth a failure)
+        return ""
+    return "; ".join(sorted({" ".join(str(i[k]) for k in ("internal_api", "version", "architecture") if i.get(k))
+                             for i in infos}))
+
+
 def machine() -> dict[str, Any]:
     """The machine a number was made on: what `gpdp bench` and every record name."""
     return {"cpus": os.cpu_count(), "processor": platform.machine(), "cpu_model": cpu_model(),
-            "cpu_id": cpu_id(), "instruction_set": instruction_set_path()}
+            "cpu_id": cpu_id(), "instruction_set": instruction_set_path(), "blas": blas_kernels()}
 
 
 def last_machine(out: Path | str) -> dict[str, Any] | None:
@@ -237,7 +257,7 @@ def last_machine(out: Path | str) -> dict[str, Any] | None:
         return None
 
 
-def describe_machine(m: dict[str, Any]) -> str:
+def machine_phrase(m: dict[str, Any]) -> str:
     """A record's machine in one phrase that tells CPU types apart: model name, CPU id where the record has
     one (older records do not), matmul route; e.g. "AMD EPYC AuthenticAMD family 25 model 17, AVX-512, float32"."""
     cpu_id_part = f" {m['cpu_id']}" if m.get("cpu_id") else ""
@@ -251,8 +271,8 @@ def other_cpu_hint(out: Path | str, diff: dict[str, Any]) -> str:
     then = last_machine(out)
     if "dataset_hash" not in diff or then is None or same_cpu_type(then, now := machine()):
         return ""
-    return (f". The run last ran on another CPU type ({describe_machine(then)}; this machine: "
-            f"{describe_machine(now)}), and a dataset "
+    return (f". The run last ran on another CPU type ({machine_phrase(then)}; this machine: "
+            f"{machine_phrase(now)}), and a dataset "
             "made again by `gpdp collect dataset` on another CPU type can differ in its last bits and then in "
             "its trajectories: continue the run on the CPU type that made its dataset, or start a new one")
 

@@ -190,7 +190,7 @@ def other_cpu_runs(sweep: Sweep) -> list[str]:
     """Unfinished runs that last ran on another CPU type than this machine's and whose dataset is not on disk:
     the sweep would make their dataset again here, and a dataset rolled out on another CPU type has differed in
     its last bits (results/walker2d-v5-paper-scale/README.md), which makes the resume refuse it. One line each."""
-    from gpdp.checkpoint import describe_machine, last_machine, machine, same_cpu_type
+    from gpdp.checkpoint import last_machine, machine, machine_phrase, same_cpu_type
 
     here = machine()
     lines = []
@@ -199,8 +199,8 @@ def other_cpu_runs(sweep: Sweep) -> list[str]:
             continue
         then = last_machine(step.out)
         if then is not None and not same_cpu_type(then, here):
-            lines.append(f"{step.name} last ran on {describe_machine(then)}, this machine is "
-                         f"{describe_machine(here)}: its dataset "
+            lines.append(f"{step.name} last ran on {machine_phrase(then)}, this machine is "
+                         f"{machine_phrase(here)}: its dataset "
                          f"{_show(step.dataset)} is made again here first, and if it comes out different the "
                          "resume is refused; continue it on the CPU type that made its dataset")
     return lines
