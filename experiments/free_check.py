@@ -104,14 +104,22 @@ def check_task(label: str, run: Path, dataset: Path, out: Path, recipes: Path, e
     return check
 
 
-def reevaluate_selected(sweep: Path, out: Path, episodes: int, command: str) -> dict:
-    """Every committed selected snapshot of the campaign evaluated here, beside its committed record."""
+def reevaluate_selected(sweep: Path, out: Path, episodes: int, command: str, only: list[str] | None = None) -> dict:
+    """Every committed selected snapshot of the campaign evaluated here, beside its committed record; with `only`
+    (LABEL:UPDATES each) just those."""
     tasks, _ = ps.read_sweep(sweep)
     rows = []
     first, rest = ps.selection_seeds(episodes)
+    wanted = set(only or [])
+    found = {f"{t['label']}:{int(snap.name[5:])}" for t in tasks for snap in (t["folder"] / ps.SELECTED).glob("step-*")}
+    if wanted - found:
+        raise GPDPError(f"--only {', '.join(sorted(wanted - found))}: no such selected snapshot in {sweep}; "
+                        f"there are {', '.join(sorted(found)) or 'none'}")
     for t in tasks:
         for snap in sorted((t["folder"] / ps.SELECTED).glob("step-*")):
             updates = int(snap.name[5:])
+            if wanted and f"{t['label']}:{updates}" not in wanted:
+                continue
             here = {"label": t["label"], "folder": out / "selected" / t["label"], "env": t["env"]}
             with ps.stop_at_once():
                 for policy in ps.POLICIES:
@@ -221,6 +229,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="the dataset it was trained on (its guidance is fitted on it)")
     p.add_argument("--selected", action="store_true",
                    help="also evaluate the campaign's committed selected snapshots here, beside their records")
+    p.add_argument("--only", action="append", metavar="LABEL:UPDATES",
+                   help="with --selected, only this selected snapshot (e.g. authors-sac0:400000); repeatable")
     p.add_argument("--sweep", type=Path, default=ps.SWEEP, help="the campaign's sweep file (default: %(default)s)")
     p.add_argument("--recipes", type=Path, default=ps.RECIPES, help="the recipe campaign (default: %(default)s)")
     p.add_argument("--out", type=Path, help="where to write (default: results/walker2d-v5-paper-scale/free-check/CPU)")
@@ -228,6 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if not len(args.task) == len(args.run) == len(args.dataset):
         p.error("give one --run and one --dataset per --task")
+    if args.only and not args.selected:
+        p.error("--only picks among the selected snapshots: give --selected with it")
     if not args.task and not args.selected:
         p.error("give --task/--run/--dataset, --selected, or both")
     if args.episodes < 1:
@@ -240,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
                   for t, r, d in zip(args.task, args.run, args.dataset, strict=True)]
         if not checks:  # the checks written before stay in the README
             checks = [read_json(f, "check") for f in sorted(out.glob("*/check.json"))]
-        selected = reevaluate_selected(args.sweep, out, args.episodes, command) if args.selected else None
+        selected = reevaluate_selected(args.sweep, out, args.episodes, command, args.only) if args.selected else None
         if selected is None and (out / "selected" / "comparison.json").exists():
             selected = read_json(out / "selected" / "comparison.json", "comparison")
         with ps.whole(f"writing {out / 'README.md'}"):

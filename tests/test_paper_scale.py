@@ -453,6 +453,25 @@ def test_a_free_check_readme_of_the_selected_snapshots_alone_says_the_check_itse
     assert "| authors-sac0 | 400,000 | GPDP | 4494.6 / 4493.5 | 2841.0 / 2774.7 |" in md and "29/30, 9/30" in md
 
 
+def test_free_check_only_names_a_selected_snapshot_that_is_there(tmp_path, capsys):
+    """`--only LABEL:UPDATES` narrows `--selected` to one snapshot; one that is not selected is refused before any
+    evaluation, with the ones there are, and nothing is written; without `--selected` it is a usage error."""
+    import free_check
+
+    folder, sweep = made_up(tmp_path)
+    keep = folder / "selected" / "step-0200000"
+    keep.mkdir(parents=True)
+    out = tmp_path / "fc"
+    assert free_check.main(["--selected", "--only", f"{folder.name}:300000", "--sweep", str(sweep),
+                            "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"--only {folder.name}:300000: no such selected snapshot" in err and f"{folder.name}:200000" in err
+    assert not out.exists()
+    with pytest.raises(SystemExit):
+        free_check.main(["--only", f"{folder.name}:200000", "--out", str(out)])
+    assert "give --selected with it" in capsys.readouterr().err
+
+
 def test_free_check_names_the_cpu_and_finds_where_two_trainings_part(tmp_path, capsys):
     """experiments/free_check.py: a folder per CPU type, the logged losses compared step by step (equal rows, the
     first different one and its relative size), and a run without its 100k snapshot is one line and exit 2."""
