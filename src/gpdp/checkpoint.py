@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import functools
 import hashlib
 import json
 import os
@@ -221,6 +222,7 @@ def cpu_id() -> str:
     return " ".join(p for p in parts if p).replace("cpu family", "family")
 
 
+@functools.cache  # the kernel set is chosen when the libraries load and cannot change in a process
 def blas_kernels() -> str:
     """The BLAS libraries numpy and scipy run here and the kernel set each picked, e.g. "openblas 0.3.31 SkylakeX".
 
