@@ -81,6 +81,7 @@ SAME = "D-QL (same updates)"  # D-QL's own snapshot at the same updates as GPDP'
 SELECT = 10  # (c) selects on the protocol's first 10 episodes and reports the others
 FREE_CHECK_UPDATES = 100_000  # the recipe campaign's GPDP was trained for this many updates
 MIN_TREND = 3  # snapshots needed before the sentence on training length says anything
+MIN_HALVES = 4  # snapshots (with both policies) needed before the curve's halves are compared
 SELECTED = "selected"  # TASK/selected/step-N/: the snapshots selections (b) and (c) pick, tracked in git
 KEPT_FILES = ("agent.json", "agent.msgpack", "guidance.npz")  # what `gpdp evaluate --policy gpdp:DIR` loads
 
@@ -406,6 +407,76 @@ def trend(points: list[dict], policy: str) -> dict | None:
             "verdict": verdict}
 
 
+def _half_means(points: list[dict], policy: str, seeds: list[int]) -> np.ndarray:
+    """Per episode seed (in `seeds`' order) the shifted return averaged over `points`' snapshots of `policy`."""
+    rows = []
+    for p in points:
+        by_seed = dict(zip(p[policy]["shifted"]["seeds"], p[policy]["shifted"]["returns"], strict=True))
+        rows.append([by_seed[s] for s in seeds])
+    return np.mean(np.asarray(rows, np.float64), axis=0)
+
+
+def halves(points: list[dict]) -> dict | None:
+    """The curve's second half against its first: per episode seed, the shifted return averaged over the first
+    half of the snapshots and over the second (the middle one left out of an odd count), and the paired difference
+    second minus first over the seeds every snapshot shares, with its bootstrap interval, for the unguided
+    networks and for GPDP, and GPDP's change minus theirs. Where the two endpoints of `trend` rest on one snapshot
+    each, this uses every snapshot, so one lucky or unlucky snapshot moves it less. The agents are taken as
+    they are: the interval is the episode noise, not the spread over training seeds."""
+    have = [p for p in points if p["gpdp"] is not None and p["diffusion"] is not None]
+    if len(have) < MIN_HALVES:
+        return None
+    k = len(have) // 2
+    first, second = have[:k], have[len(have) - k:]
+    seeds = [s for s in have[0]["gpdp"]["shifted"]["seeds"]
+             if all(s in p[pol]["shifted"]["seeds"] for p in have for pol in ("gpdp", "diffusion"))]
+    if not seeds:
+        return None
+    out = {"first": {"from": first[0]["updates"], "to": first[-1]["updates"], "snapshots": k},
+           "second": {"from": second[0]["updates"], "to": second[-1]["updates"], "snapshots": k},
+           "episodes": len(seeds)}
+    change = {}
+    for pol, name in (("diffusion", "unguided"), ("gpdp", "gpdp")):
+        a, b = _half_means(first, pol, seeds), _half_means(second, pol, seeds)
+        change[name] = b - a
+        lo, hi = bootstrap_ci(b - a)
+        out[name] = {"first": float(a.mean()), "second": float(b.mean()), "difference": float((b - a).mean()),
+                     "difference_ci95": [lo, hi], "verdict": "falls" if hi < 0 else "rises" if lo > 0 else "no change"}
+    d = change["gpdp"] - change["unguided"]
+    lo, hi = bootstrap_ci(d)
+    out["gpdp_minus_unguided"] = {"difference": float(d.mean()), "difference_ci95": [lo, hi]}
+    u, g = out["unguided"]["verdict"], out["gpdp"]["verdict"]
+    if u == "falls":
+        if g != "falls":
+            out["verdict"] = ("the unguided networks fall and the guidance keeps GPDP from it" if lo > 0 else
+                              "the unguided networks fall; GPDP's change and its difference from theirs are both "
+                              "within the episode noise")
+        else:
+            out["verdict"] = ("the unguided networks fall and GPDP falls with them" if hi >= 0 and lo <= 0 else
+                              "the unguided networks fall and GPDP falls " + ("less" if lo > 0 else "more"))
+    elif g == "falls":
+        out["verdict"] = "GPDP falls while its unguided networks do not"
+    else:
+        out["verdict"] = "no fall"
+    return out
+
+
+def halves_sentence(label: str, h: dict | None) -> str | None:
+    if h is None:
+        return None
+    f, s = h["first"], h["second"]
+
+    def part(x):
+        return f"{x['first']:.0f} -> {x['second']:.0f}, {x['difference']:+.0f} {_ci(x['difference_ci95'])}"
+
+    gu = h["gpdp_minus_unguided"]
+    return (f"{label}, the second half of the curve against the first (every snapshot, not two): the shifted return "
+            f"averaged per episode over the snapshots at {s['from']:,}-{s['to']:,} updates against those at "
+            f"{f['from']:,}-{f['to']:,} ({f['snapshots']} each), paired over {h['episodes']} episodes: unguided "
+            f"{part(h['unguided'])}, GPDP {part(h['gpdp'])}; GPDP's change minus the unguided networks' "
+            f"{gu['difference']:+.0f} {_ci(gu['difference_ci95'])}: {h['verdict']}.")
+
+
 def paired_rows(points: list[dict], base: dict | None) -> list[dict]:
     """Per point GPDP's shifted return against each baseline, against D-QL at the same updates where the sweep
     trains it, and against its own unguided networks, paired over the same episodes: a claim (1) verdict on
@@ -697,6 +768,7 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
                    for k, v in selections(curve, None, episodes, "dql").items()}
     claims += matched_claims(curve, sel, dql_sel, base)
     text, trend_numbers = sentence(task["label"], curve, steps)
+    trend_numbers["halves"] = halves(curve)
     if dql_sel:
         trend_numbers["dql"] = trend(curve, "dql")
     seconds = [r["evaluated"]["seconds"] for p in points for r in p["records"].values()]
@@ -885,6 +957,9 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
             md.append(f"| {r['updates']:,}{' (final agent)' if r['final'] else ''} | " + " | ".join(
                 "—" if r[k] is None else f"{r[k]['difference']:+.0f} {_ci(r[k]['ci95'])}" for k in PHASES) + " |")
     md += ["", "Training length: " + t["sentence"], ""]
+    hs = halves_sentence(t["label"], (t.get("training_length") or {}).get("halves"))
+    if hs:
+        md += [hs, ""]
     q = (t.get("training_length") or {}).get("dql")
     if q:
         md += [f"D-QL's shifted average from {q['first_updates']:,} to {q['latest_updates']:,} updates: "

@@ -709,3 +709,40 @@ def test_follow_evaluates_each_snapshot_as_it_appears_until_the_final_agent(tmp_
             paper_scale.main(bad)
         assert exc.value.code == 2
     assert "--follow takes a positive number of seconds, and no --summary-only" in capsys.readouterr().err
+
+
+def test_the_curves_halves_are_compared_over_every_snapshot(tmp_path):
+    """Four snapshots: the first two against the last two, per episode seed averaged over each half. GPDP 3000,
+    3000 then 1000, 2000 on every shifted episode; the unguided networks 3000, 2000 then 1000, 1000: both fall by
+    1500 and the guidance changes nothing. The endpoints alone (3000 -> 2000 and 3000 -> 1000) say otherwise."""
+    folder = tmp_path / "task-sac0"
+    gpdp = {100_000: 3000.0, 200_000: 3000.0, 300_000: 1000.0, 400_000: 2000.0}
+    unguided = {100_000: 3000.0, 200_000: 2000.0, 300_000: 1000.0, 400_000: 1000.0}
+    for n in gpdp:
+        point(folder, n, "gpdp", 4000.0, (gpdp[n], gpdp[n]), 5)
+        point(folder, n, "diffusion", 4000.0, (unguided[n], unguided[n]), 2)
+    recipe(tmp_path / "recipes", folder.name, msgpack=b"weights")
+    sweep = sweep_file(tmp_path, {folder.name: folder}, 2_000_000)
+    t = summary(tmp_path, folder, sweep)
+    h = t["training_length"]["halves"]
+    assert h["first"] == {"from": 100_000, "to": 200_000, "snapshots": 2}
+    assert h["second"] == {"from": 300_000, "to": 400_000, "snapshots": 2} and h["episodes"] == 30
+    assert h["unguided"]["first"] == 2500.0 and h["unguided"]["second"] == 1000.0
+    assert h["unguided"]["difference"] == -1500.0 and h["unguided"]["verdict"] == "falls"
+    assert h["gpdp"]["first"] == 3000.0 and h["gpdp"]["second"] == 1500.0 and h["gpdp"]["verdict"] == "falls"
+    assert h["gpdp_minus_unguided"] == {"difference": 0.0, "difference_ci95": [0.0, 0.0]}
+    assert h["verdict"] == "the unguided networks fall and GPDP falls with them"
+    assert t["training_length"]["gpdp"]["difference"] == -1000.0  # the endpoints: 3000 -> 2000
+    md = (sweep.parent / "table.md").read_text()
+    assert ("task-sac0, the second half of the curve against the first (every snapshot, not two): the shifted return "
+            "averaged per episode over the snapshots at 300,000-400,000 updates against those at 100,000-200,000 "
+            "(2 each), paired over 30 episodes: unguided 2500 -> 1000, -1500 [-1500, -1500], GPDP 3000 -> 1500, "
+            "-1500 [-1500, -1500]; GPDP's change minus the unguided networks' +0 [0, 0]: the unguided networks fall "
+            "and GPDP falls with them.") in md
+
+
+def test_three_snapshots_have_no_halves(tmp_path):
+    folder, sweep = made_up(tmp_path)
+    t = summary(tmp_path, folder, sweep)
+    assert t["training_length"]["halves"] is None
+    assert "the second half of the curve" not in (sweep.parent / "table.md").read_text()
