@@ -416,6 +416,18 @@ def _half_means(points: list[dict], policy: str, seeds: list[int]) -> np.ndarray
     return np.mean(np.asarray(rows, np.float64), axis=0)
 
 
+def _snapshot_ci(first: list[float], second: list[float], num_resamples: int = 10_000) -> list[float]:
+    """Percentile bootstrap interval of mean(second) - mean(first), the snapshots resampled within each half: the
+    spread from one snapshot to the next (training noise and episode noise together), where the paired interval
+    over episodes holds the agents fixed."""
+    rng = np.random.default_rng(0)
+    a, b = np.asarray(first, np.float64), np.asarray(second, np.float64)
+    d = (b[rng.integers(0, b.size, (num_resamples, b.size))].mean(1)
+         - a[rng.integers(0, a.size, (num_resamples, a.size))].mean(1))
+    lo, hi = np.quantile(d, [0.025, 0.975])
+    return [float(lo), float(hi)]
+
+
 def halves(points: list[dict]) -> dict | None:
     """The curve's second half against its first: per episode seed, the shifted return averaged over the first
     half of the snapshots and over the second (the middle one left out of an odd count), and the paired difference
@@ -441,7 +453,9 @@ def halves(points: list[dict]) -> dict | None:
         change[name] = b - a
         lo, hi = bootstrap_ci(b - a)
         out[name] = {"first": float(a.mean()), "second": float(b.mean()), "difference": float((b - a).mean()),
-                     "difference_ci95": [lo, hi], "verdict": "falls" if hi < 0 else "rises" if lo > 0 else "no change"}
+                     "difference_ci95": [lo, hi], "verdict": "falls" if hi < 0 else "rises" if lo > 0 else "no change",
+                     "over_snapshots_ci95": _snapshot_ci([p[pol]["shifted"]["average"] for p in first],
+                                                         [p[pol]["shifted"]["average"] for p in second])}
     d = change["gpdp"] - change["unguided"]
     lo, hi = bootstrap_ci(d)
     out["gpdp_minus_unguided"] = {"difference": float(d.mean()), "difference_ci95": [lo, hi]}
@@ -467,14 +481,16 @@ def halves_sentence(label: str, h: dict | None) -> str | None:
     f, s = h["first"], h["second"]
 
     def part(x):
-        return f"{x['first']:.0f} -> {x['second']:.0f}, {x['difference']:+.0f} {_ci(x['difference_ci95'])}"
+        return (f"{x['first']:.0f} -> {x['second']:.0f}, {x['difference']:+.0f} {_ci(x['difference_ci95'])} "
+                f"({_ci(x['over_snapshots_ci95'])} over snapshots)")
 
     gu = h["gpdp_minus_unguided"]
     return (f"{label}, the second half of the curve against the first (every snapshot, not two): the shifted return "
             f"averaged per episode over the snapshots at {s['from']:,}-{s['to']:,} updates against those at "
             f"{f['from']:,}-{f['to']:,} ({f['snapshots']} each), paired over {h['episodes']} episodes: unguided "
             f"{part(h['unguided'])}, GPDP {part(h['gpdp'])}; GPDP's change minus the unguided networks' "
-            f"{gu['difference']:+.0f} {_ci(gu['difference_ci95'])}: {h['verdict']}.")
+            f"{gu['difference']:+.0f} {_ci(gu['difference_ci95'])}: {h['verdict']} (by the paired intervals; the "
+            f"intervals over snapshots resample each half's snapshot averages, training noise included).")
 
 
 def paired_rows(points: list[dict], base: dict | None) -> list[dict]:

@@ -736,9 +736,13 @@ def test_the_curves_halves_are_compared_over_every_snapshot(tmp_path):
     md = (sweep.parent / "table.md").read_text()
     assert ("task-sac0, the second half of the curve against the first (every snapshot, not two): the shifted return "
             "averaged per episode over the snapshots at 300,000-400,000 updates against those at 100,000-200,000 "
-            "(2 each), paired over 30 episodes: unguided 2500 -> 1000, -1500 [-1500, -1500], GPDP 3000 -> 1500, "
-            "-1500 [-1500, -1500]; GPDP's change minus the unguided networks' +0 [0, 0]: the unguided networks fall "
-            "and GPDP falls with them.") in md
+            "(2 each), paired over 30 episodes: unguided 2500 -> 1000, -1500 [-1500, -1500] ([-2000, -1000] over "
+            "snapshots), GPDP 3000 -> 1500, -1500 [-1500, -1500] ([-2000, -1000] over snapshots); GPDP's change minus "
+            "the unguided networks' +0 [0, 0]: the unguided networks fall and GPDP falls with them (by the paired "
+            "intervals;") in md
+    # over snapshots: the first half's unguided averages 3000 and 2000 resample to 2000-3000, the second's to 1000
+    assert h["unguided"]["over_snapshots_ci95"] == [-2000.0, -1000.0]
+    assert h["gpdp"]["over_snapshots_ci95"] == [-2000.0, -1000.0]
 
 
 def test_three_snapshots_have_no_halves(tmp_path):
