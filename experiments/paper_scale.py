@@ -428,6 +428,69 @@ def _snapshot_ci(first: list[float], second: list[float], num_resamples: int = 1
     return [float(lo), float(hi)]
 
 
+def _half_change(first: list[dict], second: list[dict], policy: str, seeds: list[int]) -> tuple[np.ndarray, dict]:
+    """One policy's per-episode change from the first half's snapshots to the second's, and its summary: both
+    halves' means, the paired difference with its interval and verdict, and the interval over snapshots."""
+    a, b = _half_means(first, policy, seeds), _half_means(second, policy, seeds)
+    lo, hi = bootstrap_ci(b - a)
+    return b - a, {"first": float(a.mean()), "second": float(b.mean()), "difference": float((b - a).mean()),
+                   "difference_ci95": [lo, hi], "verdict": "falls" if hi < 0 else "rises" if lo > 0 else "no change",
+                   "over_snapshots_ci95": _snapshot_ci([p[policy]["shifted"]["average"] for p in first],
+                                                       [p[policy]["shifted"]["average"] for p in second])}
+
+
+def dql_halves(points: list[dict]) -> dict | None:
+    """`halves` for D-QL trained as long as GPDP: over the snapshots both runs have, D-QL's second half against its
+    first, GPDP's over the same snapshots, and GPDP's change minus D-QL's, paired over the episodes both share. The
+    paper's premise in one number: a policy without the guidance falls with prolonged training and GPDP does not.
+    While D-QL trains, its halves cover the updates it has reached, and the result says how far that is."""
+    have = [p for p in points if p["gpdp"] is not None and p["dql"] is not None]
+    if len(have) < MIN_HALVES:
+        return None
+    k = len(have) // 2
+    first, second = have[:k], have[len(have) - k:]
+    seeds = [s for s in have[0]["dql"]["shifted"]["seeds"]
+             if all(s in p[pol]["shifted"]["seeds"] for p in have for pol in ("gpdp", "dql"))]
+    if not seeds:
+        return None
+    out = {"first": {"from": first[0]["updates"], "to": first[-1]["updates"], "snapshots": k},
+           "second": {"from": second[0]["updates"], "to": second[-1]["updates"], "snapshots": k},
+           "episodes": len(seeds)}
+    change = {}
+    for pol in ("dql", "gpdp"):
+        change[pol], out[pol] = _half_change(first, second, pol, seeds)
+    d = change["gpdp"] - change["dql"]
+    lo, hi = bootstrap_ci(d)
+    out["gpdp_minus_dql"] = {"difference": float(d.mean()), "difference_ci95": [lo, hi]}
+    q, g = out["dql"]["verdict"], out["gpdp"]["verdict"]
+    if q == "falls":
+        out["verdict"] = ("D-QL falls and GPDP holds better" if lo > 0 else
+                          "D-QL falls and GPDP falls more" if hi < 0 else
+                          "D-QL falls; GPDP's difference from it is within the episode noise")
+    elif g == "falls":
+        out["verdict"] = "GPDP falls while D-QL does not"
+    else:
+        out["verdict"] = "no fall"
+    return out
+
+
+def dql_halves_sentence(label: str, h: dict | None) -> str | None:
+    if h is None:
+        return None
+    f, s = h["first"], h["second"]
+
+    def part(x):
+        return (f"{x['first']:.0f} -> {x['second']:.0f}, {x['difference']:+.0f} {_ci(x['difference_ci95'])} "
+                f"({_ci(x['over_snapshots_ci95'])} over snapshots)")
+
+    gq = h["gpdp_minus_dql"]
+    return (f"{label}, D-QL trained as long, its second half against its first: the shifted return averaged per "
+            f"episode over the snapshots at {s['from']:,}-{s['to']:,} updates against those at {f['from']:,}-"
+            f"{f['to']:,} ({f['snapshots']} each), paired over {h['episodes']} episodes: D-QL {part(h['dql'])}, GPDP "
+            f"over the same snapshots {part(h['gpdp'])}; GPDP's change minus D-QL's {gq['difference']:+.0f} "
+            f"{_ci(gq['difference_ci95'])}: {h['verdict']}.")
+
+
 def halves(points: list[dict]) -> dict | None:
     """The curve's second half against its first: per episode seed, the shifted return averaged over the first
     half of the snapshots and over the second (the middle one left out of an odd count), and the paired difference
@@ -449,13 +512,7 @@ def halves(points: list[dict]) -> dict | None:
            "episodes": len(seeds)}
     change = {}
     for pol, name in (("diffusion", "unguided"), ("gpdp", "gpdp")):
-        a, b = _half_means(first, pol, seeds), _half_means(second, pol, seeds)
-        change[name] = b - a
-        lo, hi = bootstrap_ci(b - a)
-        out[name] = {"first": float(a.mean()), "second": float(b.mean()), "difference": float((b - a).mean()),
-                     "difference_ci95": [lo, hi], "verdict": "falls" if hi < 0 else "rises" if lo > 0 else "no change",
-                     "over_snapshots_ci95": _snapshot_ci([p[pol]["shifted"]["average"] for p in first],
-                                                         [p[pol]["shifted"]["average"] for p in second])}
+        change[name], out[name] = _half_change(first, second, pol, seeds)
     d = change["gpdp"] - change["unguided"]
     lo, hi = bootstrap_ci(d)
     out["gpdp_minus_unguided"] = {"difference": float(d.mean()), "difference_ci95": [lo, hi]}
@@ -787,6 +844,7 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
     trend_numbers["halves"] = halves(curve)
     if dql_sel:
         trend_numbers["dql"] = trend(curve, "dql")
+        trend_numbers["dql_halves"] = dql_halves(curve)
     seconds = [r["evaluated"]["seconds"] for p in points for r in p["records"].values()]
     fits = [r["guidance"]["fit_seconds"] for p in points for r in p["records"].values()
             if not r["final"] and (r.get("guidance") or {}).get("fit_seconds") is not None]
@@ -982,6 +1040,9 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
                f"{q['first']:.0f} {_ci(q['first_ci95'])} -> {q['latest']:.0f} {_ci(q['latest_ci95'])}, paired "
                f"difference {q['difference']:+.0f} {_ci(q['difference_ci95'])} over {q['paired_episodes']} episodes "
                f"({q['verdict']}).", ""]
+    qh = dql_halves_sentence(t["label"], (t.get("training_length") or {}).get("dql_halves"))
+    if qh:
+        md += [qh, ""]
     md += _free_check_lines(t["free_check"], "")
     if "dql_free_check" in t:
         md += _free_check_lines(t["dql_free_check"], "D-QL ")

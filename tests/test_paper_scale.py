@@ -750,3 +750,41 @@ def test_three_snapshots_have_no_halves(tmp_path):
     t = summary(tmp_path, folder, sweep)
     assert t["training_length"]["halves"] is None
     assert "the second half of the curve" not in (sweep.parent / "table.md").read_text()
+
+
+def test_d_ql_trained_as_long_has_its_halves_over_the_snapshots_both_runs_have(tmp_path):
+    """GPDP at five snapshots, D-QL at the first four only (still training): the halves are D-QL's 100k-200k
+    against 300k-400k, and GPDP's over the same four, not its fifth. D-QL 2000, 2000 then 1000, 1000 on every
+    shifted episode falls by 1000; GPDP 1500, 1500, 1500, 1500 holds: GPDP's change minus D-QL's is +1000."""
+    folder = tmp_path / "task-sac0"
+    for n in (100_000, 200_000, 300_000, 400_000, 500_000):
+        point(folder, n, "gpdp", 4000.0, (1500.0, 1500.0) if n < 500_000 else (500.0, 500.0), 5)
+        point(folder, n, "diffusion", 4000.0, (1200.0, 1200.0), 2)
+    for n, q in ((100_000, 2000.0), (200_000, 2000.0), (300_000, 1000.0), (400_000, 1000.0)):
+        point(folder, n, "dql", 4000.0, (q, q), 1)
+    recipe(tmp_path / "recipes", folder.name, msgpack=b"weights")
+    sweep = sweep_file(tmp_path, {folder.name: folder}, 2_000_000)
+    sweep.write_text(sweep.read_text() + '[[runs]]\nalgorithms = ["dql"]\nseeds = [0]\nsteps = 2000000\n')
+    t = summary(tmp_path, folder, sweep)
+    h = t["training_length"]["dql_halves"]
+    assert h["first"] == {"from": 100_000, "to": 200_000, "snapshots": 2}
+    assert h["second"] == {"from": 300_000, "to": 400_000, "snapshots": 2} and h["episodes"] == 30
+    assert h["dql"]["first"] == 2000.0 and h["dql"]["second"] == 1000.0 and h["dql"]["verdict"] == "falls"
+    assert h["gpdp"]["difference"] == 0.0 and h["gpdp"]["verdict"] == "no change"  # the 500k snapshot left out
+    assert h["gpdp_minus_dql"] == {"difference": 1000.0, "difference_ci95": [1000.0, 1000.0]}
+    assert h["verdict"] == "D-QL falls and GPDP holds better"
+    md = (sweep.parent / "table.md").read_text()
+    assert ("task-sac0, D-QL trained as long, its second half against its first: the shifted return averaged per "
+            "episode over the snapshots at 300,000-400,000 updates against those at 100,000-200,000 (2 each), paired "
+            "over 30 episodes: D-QL 2000 -> 1000, -1000 [-1000, -1000] ([-1000, -1000] over snapshots), GPDP over "
+            "the same snapshots 1500 -> 1500, +0 [0, 0] ([0, 0] over snapshots); GPDP's change minus D-QL's +1000 "
+            "[1000, 1000]: D-QL falls and GPDP holds better.") in md
+    # GPDP's own halves still use all five of its snapshots (the middle one left out)
+    assert t["training_length"]["halves"]["second"] == {"from": 400_000, "to": 500_000, "snapshots": 2}
+
+
+def test_d_ql_with_three_snapshots_has_no_halves(tmp_path):
+    folder, sweep = with_dql(tmp_path)
+    t = summary(tmp_path, folder, sweep)
+    assert t["training_length"]["dql_halves"] is None
+    assert "D-QL trained as long, its second half" not in (sweep.parent / "table.md").read_text()
