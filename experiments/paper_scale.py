@@ -439,29 +439,47 @@ def _half_change(first: list[dict], second: list[dict], policy: str, seeds: list
                                                        [p[policy]["shifted"]["average"] for p in second])}
 
 
-def dql_halves(points: list[dict]) -> dict | None:
-    """`halves` for D-QL trained as long as GPDP: over the snapshots both runs have, D-QL's second half against its
-    first, GPDP's over the same snapshots, and GPDP's change minus D-QL's, paired over the episodes both share. The
-    paper's premise in one number: a policy without the guidance falls with prolonged training and GPDP does not.
-    While D-QL trains, its halves cover the updates it has reached, and the result says how far that is."""
-    have = [p for p in points if p["gpdp"] is not None and p["dql"] is not None]
+def _compare_halves(points: list[dict], other: str, name: str) -> dict | None:
+    """The snapshots where GPDP and `other` were both evaluated, split into a first and a second half (the middle
+    one left out of an odd count); each policy's change from one to the other over the episode seeds every
+    snapshot shares (`_half_change`; `other` under `name`), and GPDP's change minus the other's. None with fewer
+    than MIN_HALVES such snapshots or no shared seed."""
+    have = [p for p in points if p["gpdp"] is not None and p[other] is not None]
     if len(have) < MIN_HALVES:
         return None
     k = len(have) // 2
     first, second = have[:k], have[len(have) - k:]
-    seeds = [s for s in have[0]["dql"]["shifted"]["seeds"]
-             if all(s in p[pol]["shifted"]["seeds"] for p in have for pol in ("gpdp", "dql"))]
+    seeds = [s for s in have[0]["gpdp"]["shifted"]["seeds"]
+             if all(s in p[pol]["shifted"]["seeds"] for p in have for pol in ("gpdp", other))]
     if not seeds:
         return None
     out = {"first": {"from": first[0]["updates"], "to": first[-1]["updates"], "snapshots": k},
            "second": {"from": second[0]["updates"], "to": second[-1]["updates"], "snapshots": k},
            "episodes": len(seeds)}
     change = {}
-    for pol in ("dql", "gpdp"):
-        change[pol], out[pol] = _half_change(first, second, pol, seeds)
-    d = change["gpdp"] - change["dql"]
+    for pol, key in ((other, name), ("gpdp", "gpdp")):
+        change[key], out[key] = _half_change(first, second, pol, seeds)
+    d = change["gpdp"] - change[name]
     lo, hi = bootstrap_ci(d)
-    out["gpdp_minus_dql"] = {"difference": float(d.mean()), "difference_ci95": [lo, hi]}
+    out[f"gpdp_minus_{name}"] = {"difference": float(d.mean()), "difference_ci95": [lo, hi]}
+    return out
+
+
+def _half_part(x: dict) -> str:
+    """One policy's halves as the table writes them: first -> second, the paired difference and both intervals."""
+    return (f"{x['first']:.0f} -> {x['second']:.0f}, {x['difference']:+.0f} {_ci(x['difference_ci95'])} "
+            f"({_ci(x['over_snapshots_ci95'])} over snapshots)")
+
+
+def dql_halves(points: list[dict]) -> dict | None:
+    """`halves` for D-QL trained as long as GPDP: over the snapshots both runs have, D-QL's second half against its
+    first, GPDP's over the same snapshots, and GPDP's change minus D-QL's, paired over the episodes both share. The
+    paper's premise in one number: a policy without the guidance falls with prolonged training and GPDP does not.
+    While D-QL trains, its halves cover the updates it has reached, and the result says how far that is."""
+    out = _compare_halves(points, "dql", "dql")
+    if out is None:
+        return None
+    lo, hi = out["gpdp_minus_dql"]["difference_ci95"]
     q, g = out["dql"]["verdict"], out["gpdp"]["verdict"]
     if q == "falls":
         out["verdict"] = ("D-QL falls and GPDP holds better" if lo > 0 else
@@ -478,16 +496,12 @@ def dql_halves_sentence(label: str, h: dict | None) -> str | None:
     if h is None:
         return None
     f, s = h["first"], h["second"]
-
-    def part(x):
-        return (f"{x['first']:.0f} -> {x['second']:.0f}, {x['difference']:+.0f} {_ci(x['difference_ci95'])} "
-                f"({_ci(x['over_snapshots_ci95'])} over snapshots)")
-
     gq = h["gpdp_minus_dql"]
     return (f"{label}, D-QL trained as long, its second half against its first: the shifted return averaged per "
             f"episode over the snapshots at {s['from']:,}-{s['to']:,} updates against those at {f['from']:,}-"
-            f"{f['to']:,} ({f['snapshots']} each), paired over {h['episodes']} episodes: D-QL {part(h['dql'])}, GPDP "
-            f"over the same snapshots {part(h['gpdp'])}; GPDP's change minus D-QL's {gq['difference']:+.0f} "
+            f"{f['to']:,} ({f['snapshots']} each), paired over {h['episodes']} episodes: D-QL "
+            f"{_half_part(h['dql'])}, GPDP over the same snapshots {_half_part(h['gpdp'])}; GPDP's change minus D-QL's "
+            f"{gq['difference']:+.0f} "
             f"{_ci(gq['difference_ci95'])}: {h['verdict']}.")
 
 
@@ -498,24 +512,10 @@ def halves(points: list[dict]) -> dict | None:
     networks and for GPDP, and GPDP's change minus theirs. Where the two endpoints of `trend` rest on one snapshot
     each, this uses every snapshot, so one lucky or unlucky snapshot moves it less. The agents are taken as
     they are: the interval is the episode noise, not the spread over training seeds."""
-    have = [p for p in points if p["gpdp"] is not None and p["diffusion"] is not None]
-    if len(have) < MIN_HALVES:
+    out = _compare_halves(points, "diffusion", "unguided")
+    if out is None:
         return None
-    k = len(have) // 2
-    first, second = have[:k], have[len(have) - k:]
-    seeds = [s for s in have[0]["gpdp"]["shifted"]["seeds"]
-             if all(s in p[pol]["shifted"]["seeds"] for p in have for pol in ("gpdp", "diffusion"))]
-    if not seeds:
-        return None
-    out = {"first": {"from": first[0]["updates"], "to": first[-1]["updates"], "snapshots": k},
-           "second": {"from": second[0]["updates"], "to": second[-1]["updates"], "snapshots": k},
-           "episodes": len(seeds)}
-    change = {}
-    for pol, name in (("diffusion", "unguided"), ("gpdp", "gpdp")):
-        change[name], out[name] = _half_change(first, second, pol, seeds)
-    d = change["gpdp"] - change["unguided"]
-    lo, hi = bootstrap_ci(d)
-    out["gpdp_minus_unguided"] = {"difference": float(d.mean()), "difference_ci95": [lo, hi]}
+    lo, hi = out["gpdp_minus_unguided"]["difference_ci95"]
     u, g = out["unguided"]["verdict"], out["gpdp"]["verdict"]
     if u == "falls":
         if g != "falls":
@@ -536,16 +536,11 @@ def halves_sentence(label: str, h: dict | None) -> str | None:
     if h is None:
         return None
     f, s = h["first"], h["second"]
-
-    def part(x):
-        return (f"{x['first']:.0f} -> {x['second']:.0f}, {x['difference']:+.0f} {_ci(x['difference_ci95'])} "
-                f"({_ci(x['over_snapshots_ci95'])} over snapshots)")
-
     gu = h["gpdp_minus_unguided"]
     return (f"{label}, the second half of the curve against the first (every snapshot, not two): the shifted return "
             f"averaged per episode over the snapshots at {s['from']:,}-{s['to']:,} updates against those at "
             f"{f['from']:,}-{f['to']:,} ({f['snapshots']} each), paired over {h['episodes']} episodes: unguided "
-            f"{part(h['unguided'])}, GPDP {part(h['gpdp'])}; GPDP's change minus the unguided networks' "
+            f"{_half_part(h['unguided'])}, GPDP {_half_part(h['gpdp'])}; GPDP's change minus the unguided networks' "
             f"{gu['difference']:+.0f} {_ci(gu['difference_ci95'])}: {h['verdict']} (by the paired intervals; the "
             f"intervals over snapshots resample each half's snapshot averages, training noise included).")
 
