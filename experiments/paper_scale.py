@@ -582,6 +582,65 @@ def phase_rows(points: list[dict]) -> list[dict]:
     return rows
 
 
+def _mean_ci_over_snapshots(values: list[float], num_resamples: int = 10_000) -> list[float]:
+    """Percentile bootstrap interval of the mean of one value per snapshot, the snapshots resampled: the spread that
+    training noise adds to the episode noise of each snapshot's value."""
+    rng = np.random.default_rng(0)
+    v = np.asarray(values, np.float64)
+    lo, hi = np.quantile(v[rng.integers(0, v.size, (num_resamples, v.size))].mean(1), [0.025, 0.975])
+    return [float(lo), float(hi)]
+
+
+def guidance_over_curve(points: list[dict]) -> dict | None:
+    """What the guidance does over the whole curve: per episode seed, GPDP's shifted return minus its unguided
+    networks', averaged over every snapshot where both were evaluated (the final agent only where no snapshot has
+    its updates, as `curve_points` gives them), paired over the seeds every snapshot shares, with its bootstrap
+    interval over episodes and, beside it, over snapshots; the same for the reward before, during and after the
+    failure window. One snapshot's difference is within the episode noise at nearly every point of a curve; the
+    average over twenty is the sharpest test these runs give of whether the guidance helps under the failure.
+    None with fewer than MIN_HALVES such snapshots or no shared seed."""
+    have = [p for p in points if p["gpdp"] is not None and p["diffusion"] is not None
+            and "phases" in p["gpdp"]["shifted"] and "phases" in p["diffusion"]["shifted"]]
+    if len(have) < MIN_HALVES:
+        return None
+    seeds = [s for s in have[0]["gpdp"]["shifted"]["seeds"]
+             if all(s in p[pol]["shifted"]["seeds"] for p in have for pol in ("gpdp", "diffusion"))]
+    if not seeds:
+        return None
+    out = {"from": have[0]["updates"], "to": have[-1]["updates"], "snapshots": len(have), "episodes": len(seeds)}
+    for part in ("return", *PHASES):
+        rows = []
+        for p in have:
+            g, u = p["gpdp"]["shifted"], p["diffusion"]["shifted"]
+            gv, uv = (g["returns"], u["returns"]) if part == "return" else (g["phases"][part], u["phases"][part])
+            gs, us = dict(zip(g["seeds"], gv, strict=True)), dict(zip(u["seeds"], uv, strict=True))
+            rows.append([gs[s] - us[s] for s in seeds])
+        d = np.asarray(rows, np.float64)  # snapshots x episodes
+        per_episode, per_snapshot = d.mean(0), d.mean(1)
+        lo, hi = bootstrap_ci(per_episode)
+        out[part] = {"difference": float(per_episode.mean()), "difference_ci95": [lo, hi],
+                     "over_snapshots_ci95": _mean_ci_over_snapshots(per_snapshot.tolist()),
+                     "snapshots_above": int((per_snapshot > 0).sum()),
+                     "verdict": "GPDP above" if lo > 0 else "GPDP below" if hi < 0 else "within the episode noise"}
+    return out
+
+
+def guidance_sentence(label: str, g: dict | None) -> str | None:
+    if g is None:
+        return None
+    r = g["return"]
+    verdict = {"GPDP above": "the guidance adds to the shifted return", "GPDP below": "the guidance costs shifted "
+               "return", "within the episode noise": "the guidance's effect on the shifted return is within the "
+               "episode noise"}[r["verdict"]]
+    parts = ", ".join(f"{k} {g[k]['difference']:+.0f} {_ci(g[k]['difference_ci95'])}" for k in PHASES)
+    return (f"{label}, the guidance over the whole curve: GPDP's shifted return minus its unguided networks', "
+            f"averaged per episode over the {g['snapshots']} snapshots at {g['from']:,}-{g['to']:,} updates and paired "
+            f"over {g['episodes']} episodes: {r['difference']:+.0f} {_ci(r['difference_ci95'])} "
+            f"({_ci(r['over_snapshots_ci95'])} over snapshots; GPDP above at {r['snapshots_above']} of "
+            f"{g['snapshots']}): {verdict}; by part of the episode, {parts} (verdict by the interval over episodes; "
+            f"the one over snapshots keeps these {g['episodes']} episodes and resamples the snapshots).")
+
+
 def _ci(x: list[float]) -> str:
     return f"[{x[0]:.0f}, {x[1]:.0f}]"
 
@@ -856,6 +915,7 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
                                                       for c in s} for a, s in base["algorithms"].items()}},
             "training": training_record(task["folder"] / RUN), "paired_shifted": paired_rows(curve, base),
             "phases_gpdp_minus_unguided": phase_rows(curve),
+            "guidance_over_curve": guidance_over_curve(curve),
             "selections": {"final": sel_final, **sel}, "dql_selections": dql_sel, "kept": kept, "claims": claims,
             "training_length": trend_numbers,
             "sentence": text, "free_check": free_check(points, base, recipes, task["label"]),
@@ -1025,6 +1085,9 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
         for r in prow:
             md.append(f"| {r['updates']:,}{' (final agent)' if r['final'] else ''} | " + " | ".join(
                 "—" if r[k] is None else f"{r[k]['difference']:+.0f} {_ci(r[k]['ci95'])}" for k in PHASES) + " |")
+    gs = guidance_sentence(t["label"], t.get("guidance_over_curve"))
+    if gs:
+        md += ["", gs]
     md += ["", "Training length: " + t["sentence"], ""]
     hs = halves_sentence(t["label"], (t.get("training_length") or {}).get("halves"))
     if hs:

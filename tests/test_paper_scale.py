@@ -788,3 +788,76 @@ def test_d_ql_with_three_snapshots_has_no_halves(tmp_path):
     t = summary(tmp_path, folder, sweep)
     assert t["training_length"]["dql_halves"] is None
     assert "D-QL trained as long, its second half" not in (sweep.parent / "table.md").read_text()
+
+
+# ---------------------------------------------------------------------------------------------------
+# The guidance over the whole curve
+
+
+def four_snapshots_with_guidance(tmp_path: Path) -> tuple[Path, Path]:
+    """GPDP 2000 on every shifted episode at 100k-400k; its unguided networks 1000 at 100k-300k and 3000 at 400k:
+    GPDP minus unguided +1000 at three snapshots and -1000 at the fourth, +500 on every episode over the four. A
+    final agent at 400k (the last snapshot's parameters) with other numbers must not count twice."""
+    folder = tmp_path / "task-sac0"
+    for n, u in ((100_000, 1000.0), (200_000, 1000.0), (300_000, 1000.0), (400_000, 3000.0)):
+        point(folder, n, "gpdp", 4000.0, (2000.0, 2000.0), 5)
+        point(folder, n, "diffusion", 4000.0, (u, u), 2)
+    point(folder, 400_000, "gpdp", 4000.0, (9000.0, 9000.0), 5, final=True)
+    point(folder, 400_000, "diffusion", 4000.0, (0.0, 0.0), 2, final=True)
+    recipe(tmp_path / "recipes", folder.name, msgpack=b"weights")
+    return folder, sweep_file(tmp_path, {folder.name: folder}, 2_000_000)
+
+
+def test_the_guidance_is_compared_over_every_snapshot_per_episode_and_per_part(tmp_path):
+    folder, sweep = four_snapshots_with_guidance(tmp_path)
+    for f in (folder / "curve").glob("step-*-gpdp.json"):  # GPDP 50 less during the failure window, 50 more after
+        rec = json.loads(f.read_text())
+        for e in rec["conditions"]["shifted"]["episodes"]:
+            e["phases"]["during"] -= 50.0
+            e["phases"]["after"] += 50.0
+        f.write_text(json.dumps(rec))
+    g = summary(tmp_path, folder, sweep)["guidance_over_curve"]
+    assert (g["from"], g["to"], g["snapshots"], g["episodes"]) == (100_000, 400_000, 4, 30)
+    assert g["return"]["difference"] == 500.0 and g["return"]["difference_ci95"] == [500.0, 500.0]
+    assert g["return"]["verdict"] == "GPDP above" and g["return"]["snapshots_above"] == 3
+    lo, hi = g["return"]["over_snapshots_ci95"]  # four snapshot means +1000, +1000, +1000, -1000, resampled
+    assert -1000.0 <= lo < 500.0 < hi <= 1000.0
+    assert g["before"]["difference"] == 0.0 and g["before"]["verdict"] == "within the episode noise"
+    assert g["during"]["difference"] == -50.0 and g["during"]["verdict"] == "GPDP below"
+    assert g["after"]["difference"] == 550.0 and g["after"]["verdict"] == "GPDP above"
+    md = (sweep.parent / "table.md").read_text()
+    assert ("task-sac0, the guidance over the whole curve: GPDP's shifted return minus its unguided networks', "
+            "averaged per episode over the 4 snapshots at 100,000-400,000 updates and paired over 30 episodes: +500 "
+            "[500, 500] (") in md
+    assert ("GPDP above at 3 of 4): the guidance adds to the shifted return; by part of the episode, before +0 "
+            "[0, 0], during -50 [-50, -50], after +550 [550, 550] (verdict by the interval over episodes; the one over "
+            "snapshots keeps these 30 episodes and resamples the snapshots).") in md
+
+
+def test_a_guidance_that_helps_some_episodes_and_costs_others_is_within_the_noise(tmp_path):
+    """GPDP +1500 on episodes 0-9 and -750 on the others at every snapshot: +0 on average, an interval either side."""
+    folder = tmp_path / "task-sac0"
+    for n in (100_000, 200_000, 300_000, 400_000):
+        point(folder, n, "gpdp", 4000.0, (3000.0, 750.0), 5)
+        point(folder, n, "diffusion", 4000.0, (1500.0, 1500.0), 2)
+    recipe(tmp_path / "recipes", folder.name, msgpack=b"weights")
+    sweep = sweep_file(tmp_path, {folder.name: folder}, 2_000_000)
+    g = summary(tmp_path, folder, sweep)["guidance_over_curve"]
+    lo, hi = g["return"]["difference_ci95"]
+    assert g["return"]["difference"] == 0.0 and lo < 0.0 < hi
+    assert g["return"]["verdict"] == "within the episode noise" and g["return"]["snapshots_above"] == 0
+    assert "the guidance's effect on the shifted return is within the episode noise" in (
+        sweep.parent / "table.md").read_text()
+
+
+def test_three_snapshots_or_records_without_phase_sums_have_no_comparison_over_the_curve(tmp_path):
+    folder, sweep = made_up(tmp_path)
+    assert summary(tmp_path, folder, sweep)["guidance_over_curve"] is None
+    assert "the guidance over the whole curve" not in (sweep.parent / "table.md").read_text()
+    folder, sweep = four_snapshots_with_guidance(tmp_path / "phaseless")
+    for f in (folder / "curve").glob("*-diffusion.json"):
+        rec = json.loads(f.read_text())
+        for e in rec["conditions"]["shifted"]["episodes"]:
+            e.pop("phases")
+        f.write_text(json.dumps(rec))
+    assert summary(tmp_path / "phaseless", folder, sweep)["guidance_over_curve"] is None
