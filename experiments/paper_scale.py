@@ -755,6 +755,51 @@ def matched_claims(points: list[dict], sel: dict, dql_sel: dict, base: dict | No
     return out
 
 
+def claim2(gpdp: float | None, base: dict[str, float | None], where: str) -> dict:
+    """Claim (2) at one point: GPDP's normal average within 5 % of the best baseline's (gpdp.report.claims' rule)."""
+    if gpdp is None or not base or any(v is None for v in base.values()):
+        return {"claim": "(2)", "where": where, "holds": None, "gpdp": gpdp, "baselines": base,
+                "detail": "undecided: " + ("no recipe record for the baselines" if not base else "episodes missing")}
+    best = max(base, key=lambda a: base[a])
+    return {"claim": "(2)", "where": where, "holds": gpdp >= 0.95 * base[best], "gpdp": gpdp, "baselines": base,
+            "best_baseline": best, "detail": f"GPDP {gpdp:.1f} vs {best} {base[best]:.1f} "
+                                             f"({100 * (gpdp / base[best] - 1):+.1f} %)"}
+
+
+def normal_claims(points: list[dict], final: dict | None, sel: dict, dql_sel: dict, base: dict | None) -> list[dict]:
+    """The paper's claims under normal conditions, as `gpdp.report.claims` states them: (2) GPDP's normal average
+    within 5 % of the best baseline's and (3) above SAC-S's, for the final agent (the latest point until there is
+    one) against the recipe campaign's baselines, and claim (2) with D-QL trained as long: at the latest point both
+    have and with each curve's own best normal snapshot (selection (b), the one a user choosing on normal return
+    would ship)."""
+    algos = (base or {}).get("algorithms", {})
+    if not all(a in algos for a in BASELINES):
+        return []
+    normal = {a: algos[a]["normal"]["average"] for a in BASELINES}
+    out = []
+    latest = next((p for p in reversed(points) if p["gpdp"] is not None), None)
+    at = final if final is not None else latest
+    if at is not None:
+        g = at["gpdp"]["normal"]["average"]
+        where = (f"(a) the final agent ({at['updates']:,} updates)" if final is not None else
+                 f"the latest point ({at['updates']:,} updates; no final agent yet)")
+        out.append(claim2(g, normal, where))
+        out.append({"claim": "(3)", "where": where, "holds": g > normal["SAC-S"], "gpdp": g,
+                    "baselines": {"SAC-S": normal["SAC-S"]}, "detail": f"GPDP {g:.1f} vs SAC-S {normal['SAC-S']:.1f}"})
+    sac = {a: normal[a] for a in ("SAC-S", "SAC-D")}
+    both = [p for p in points if p["gpdp"] is not None and p["dql"] is not None]
+    if both:
+        p = both[-1]
+        out.append(claim2(p["gpdp"]["normal"]["average"], {**sac, "D-QL": p["dql"]["normal"]["average"]},
+                          f"D-QL at the same length: the latest point with both ({p['updates']:,} updates)"))
+    g, q = sel.get("best_normal"), dql_sel.get("best_normal")
+    if g and q:
+        out.append(claim2(g["normal"], {**sac, "D-QL": q["normal"]},
+                          f"D-QL at the same length, (b) on each curve: GPDP at {g['updates']:,}, D-QL at "
+                          f"{q['updates']:,} updates (each its best normal average)"))
+    return out
+
+
 def _sha256(path: Path) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
 
@@ -894,6 +939,7 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
         dql_sel = {k: {kk: vv for kk, vv in v.items() if not kk.startswith("claim1")}
                    for k, v in selections(curve, None, episodes, "dql").items()}
     claims += matched_claims(curve, sel, dql_sel, base)
+    under_normal = normal_claims(curve, final, sel, dql_sel, base)
     text, trend_numbers = sentence(task["label"], curve, steps)
     trend_numbers["halves"] = halves(curve)
     if dql_sel:
@@ -917,6 +963,7 @@ def summarize_task(task: dict, recipes: Path, steps: int, episodes: int) -> dict
             "phases_gpdp_minus_unguided": phase_rows(curve),
             "guidance_over_curve": guidance_over_curve(curve),
             "selections": {"final": sel_final, **sel}, "dql_selections": dql_sel, "kept": kept, "claims": claims,
+            "normal_claims": under_normal,
             "training_length": trend_numbers,
             "sentence": text, "free_check": free_check(points, base, recipes, task["label"]),
             **({"dql_training": training_record(task["folder"] / DQL_RUN),
@@ -1063,6 +1110,11 @@ def task_markdown(t: dict, episodes: int) -> list[str]:
     md += ["", "Claim (1), GPDP's shifted average above SAC-S, SAC-D and D-QL's (the recipe campaign's, on the same "
            "episodes as GPDP's number; where it says so, D-QL trained as long as GPDP):", ""]
     md += [f"- {_verdict(c)}, {c['where']}: {c['detail']}" for c in t["claims"]] or ["- no point evaluated"]
+    if t.get("normal_claims"):
+        md += ["", "Claims (2) and (3) under normal conditions: (2) GPDP's normal average within 5 % of the best "
+               "baseline's, (3) above SAC-S's (the recipe campaign's baselines; where it says so, D-QL trained as long "
+               "as GPDP):", ""]
+        md += [f"- {_verdict(c)}, {c['claim']}, {c['where']}: {c['detail']}" for c in t["normal_claims"]]
     rows = t.get("paired_shifted") or []
     cols = [k for k in (*BASELINES, SAME, "unguided") if any(r["gpdp_minus"].get(k) for r in rows)]
     if cols:

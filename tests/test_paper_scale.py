@@ -861,3 +861,40 @@ def test_three_snapshots_or_records_without_phase_sums_have_no_comparison_over_t
             e.pop("phases")
         f.write_text(json.dumps(rec))
     assert summary(tmp_path / "phaseless", folder, sweep)["guidance_over_curve"] is None
+
+
+# ---------------------------------------------------------------------------------------------------
+# Claims (2) and (3), under normal conditions
+
+
+def test_claims_2_and_3_at_the_latest_point_then_at_the_final_agent_and_against_d_ql_trained_as_long(tmp_path):
+    """with_dql: GPDP normal 4000, 4100, 4500 at 100k-300k, D-QL 3000, 3500, 3200, every recipe baseline 4000.
+    Before a final agent the latest point (300k) stands in for it; a final agent at 3800 is exactly 5 % below
+    the best baseline (claim (2) holds, the rule is 'within 5 %') and below SAC-S (claim (3) fails)."""
+    folder, sweep = with_dql(tmp_path)
+    t = summary(tmp_path, folder, sweep)
+    c = {(x["claim"], x["where"].split(" (")[0].split(":")[0]): x for x in t["normal_claims"]}
+    assert [x["claim"] for x in t["normal_claims"]] == ["(2)", "(3)", "(2)", "(2)"]
+    two = c[("(2)", "the latest point")]
+    assert two["holds"] and two["gpdp"] == 4500.0 and two["detail"] == "GPDP 4500.0 vs SAC-S 4000.0 (+12.5 %)"
+    assert "no final agent yet" in two["where"] and c[("(3)", "the latest point")]["holds"]
+    same, b = [x for x in t["normal_claims"] if x["where"].startswith("D-QL at the same length")]
+    assert same["baselines"]["D-QL"] == 3200.0 and "(300,000 updates)" in same["where"] and same["holds"]
+    assert b["baselines"]["D-QL"] == 3500.0 and "GPDP at 300,000, D-QL at 200,000" in b["where"]
+    point(folder, 300_000, "gpdp", 3800.0, (1000.0, 1000.0), 1, final=True)
+    t = summary(tmp_path, folder, sweep)
+    two, three = t["normal_claims"][:2]
+    assert two["where"] == three["where"] == "(a) the final agent (300,000 updates)"
+    assert two["holds"] is True and two["detail"] == "GPDP 3800.0 vs SAC-S 4000.0 (-5.0 %)"
+    assert three["holds"] is False and three["detail"] == "GPDP 3800.0 vs SAC-S 4000.0"
+    md = (sweep.parent / "table.md").read_text()
+    assert "Claims (2) and (3) under normal conditions" in md
+    assert "- DOES NOT HOLD, (3), (a) the final agent (300,000 updates): GPDP 3800.0 vs SAC-S 4000.0" in md
+
+
+def test_no_recipe_baselines_no_claims_under_normal_conditions(tmp_path):
+    folder, sweep = made_up(tmp_path)
+    (tmp_path / "recipes" / folder.name / "results.json").unlink()
+    t = summary(tmp_path, folder, sweep)
+    assert t["normal_claims"] == []
+    assert "Claims (2) and (3)" not in (sweep.parent / "table.md").read_text()
