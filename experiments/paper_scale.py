@@ -63,7 +63,7 @@ from gpdp.errors import GPDPError
 from gpdp.evaluation import episode_seed
 from gpdp.interrupt import HANDLED, GracefulStop, Interrupted
 from gpdp.records import compact, read_record, write_record
-from gpdp.report import bootstrap_ci
+from gpdp.report import CLAIM2_WITHIN, bootstrap_ci
 
 SWEEP = Path("results/walker2d-v5-paper-scale/sweep.toml")
 RECIPES = Path("results/walker2d-v5-recipes")
@@ -416,14 +416,24 @@ def _half_means(points: list[dict], policy: str, seeds: list[int]) -> np.ndarray
     return np.mean(np.asarray(rows, np.float64), axis=0)
 
 
+def _shared_seeds(have: list[dict], other: str) -> list[int]:
+    """The shifted episodes' seeds (in GPDP's first record's order) that GPDP and `other` have at every point."""
+    return [s for s in have[0]["gpdp"]["shifted"]["seeds"]
+            if all(s in p[pol]["shifted"]["seeds"] for p in have for pol in ("gpdp", other))]
+
+
+def _resampled_means(values: list[float], rng: np.random.Generator, num_resamples: int) -> np.ndarray:
+    """`num_resamples` means of `values` resampled with replacement (one per snapshot: the snapshots resampled)."""
+    v = np.asarray(values, np.float64)
+    return v[rng.integers(0, v.size, (num_resamples, v.size))].mean(1)
+
+
 def _snapshot_ci(first: list[float], second: list[float], num_resamples: int = 10_000) -> list[float]:
     """Percentile bootstrap interval of mean(second) - mean(first), the snapshots resampled within each half: the
     spread from one snapshot to the next (training noise and episode noise together), where the paired interval
     over episodes holds the agents fixed."""
     rng = np.random.default_rng(0)
-    a, b = np.asarray(first, np.float64), np.asarray(second, np.float64)
-    d = (b[rng.integers(0, b.size, (num_resamples, b.size))].mean(1)
-         - a[rng.integers(0, a.size, (num_resamples, a.size))].mean(1))
+    d = _resampled_means(second, rng, num_resamples) - _resampled_means(first, rng, num_resamples)
     lo, hi = np.quantile(d, [0.025, 0.975])
     return [float(lo), float(hi)]
 
@@ -449,8 +459,7 @@ def _compare_halves(points: list[dict], other: str, name: str) -> dict | None:
         return None
     k = len(have) // 2
     first, second = have[:k], have[len(have) - k:]
-    seeds = [s for s in have[0]["gpdp"]["shifted"]["seeds"]
-             if all(s in p[pol]["shifted"]["seeds"] for p in have for pol in ("gpdp", other))]
+    seeds = _shared_seeds(have, other)
     if not seeds:
         return None
     out = {"first": {"from": first[0]["updates"], "to": first[-1]["updates"], "snapshots": k},
@@ -585,9 +594,7 @@ def phase_rows(points: list[dict]) -> list[dict]:
 def _mean_ci_over_snapshots(values: list[float], num_resamples: int = 10_000) -> list[float]:
     """Percentile bootstrap interval of the mean of one value per snapshot, the snapshots resampled: the spread that
     training noise adds to the episode noise of each snapshot's value."""
-    rng = np.random.default_rng(0)
-    v = np.asarray(values, np.float64)
-    lo, hi = np.quantile(v[rng.integers(0, v.size, (num_resamples, v.size))].mean(1), [0.025, 0.975])
+    lo, hi = np.quantile(_resampled_means(values, np.random.default_rng(0), num_resamples), [0.025, 0.975])
     return [float(lo), float(hi)]
 
 
@@ -603,8 +610,7 @@ def guidance_over_curve(points: list[dict]) -> dict | None:
             and "phases" in p["gpdp"]["shifted"] and "phases" in p["diffusion"]["shifted"]]
     if len(have) < MIN_HALVES:
         return None
-    seeds = [s for s in have[0]["gpdp"]["shifted"]["seeds"]
-             if all(s in p[pol]["shifted"]["seeds"] for p in have for pol in ("gpdp", "diffusion"))]
+    seeds = _shared_seeds(have, "diffusion")
     if not seeds:
         return None
     out = {"from": have[0]["updates"], "to": have[-1]["updates"], "snapshots": len(have), "episodes": len(seeds)}
@@ -755,15 +761,12 @@ def matched_claims(points: list[dict], sel: dict, dql_sel: dict, base: dict | No
     return out
 
 
-def claim2(gpdp: float | None, base: dict[str, float | None], where: str) -> dict:
+def claim2(gpdp: float, base: dict[str, float], where: str) -> dict:
     """Claim (2) at one point: GPDP's normal average within 5 % of the best baseline's (gpdp.report.claims' rule)."""
-    if gpdp is None or not base or any(v is None for v in base.values()):
-        return {"claim": "(2)", "where": where, "holds": None, "gpdp": gpdp, "baselines": base,
-                "detail": "undecided: " + ("no recipe record for the baselines" if not base else "episodes missing")}
     best = max(base, key=lambda a: base[a])
-    return {"claim": "(2)", "where": where, "holds": gpdp >= 0.95 * base[best], "gpdp": gpdp, "baselines": base,
-            "best_baseline": best, "detail": f"GPDP {gpdp:.1f} vs {best} {base[best]:.1f} "
-                                             f"({100 * (gpdp / base[best] - 1):+.1f} %)"}
+    return {"claim": "(2)", "where": where, "holds": gpdp >= (1 - CLAIM2_WITHIN) * base[best], "gpdp": gpdp,
+            "baselines": base, "best_baseline": best,
+            "detail": f"GPDP {gpdp:.1f} vs {best} {base[best]:.1f} ({100 * (gpdp / base[best] - 1):+.1f} %)"}
 
 
 def normal_claims(points: list[dict], final: dict | None, sel: dict, dql_sel: dict, base: dict | None) -> list[dict]:

@@ -103,6 +103,9 @@ def aggregate(runs: list[dict]) -> dict[str, Any]:
     return out
 
 
+CLAIM2_WITHIN = 0.05  # claim (2): GPDP's normal average at most this fraction below the best baseline's
+
+
 def claims(agg: dict[str, dict[str, dict]]) -> list[dict]:
     """The paper's three claims, checked on the across-seed averages."""
     out = []
@@ -119,7 +122,7 @@ def claims(agg: dict[str, dict[str, dict]]) -> list[dict]:
         best_b = max(base, key=lambda b: agg[b]["normal"]["average"])
         best = agg[best_b]["normal"]["average"]
         out.append({"claim": "(2) GPDP within 5 % of the best baseline under normal conditions",
-                    "holds": g["normal"]["average"] >= 0.95 * best,
+                    "holds": g["normal"]["average"] >= (1 - CLAIM2_WITHIN) * best,
                     "detail": f"GPDP {g['normal']['average']:.1f} vs {best_b} {best:.1f} "
                               f"({100 * (g['normal']['average'] / best - 1):+.1f} %)"})
     if "SAC-S" in agg and "normal" in g:
