@@ -1,7 +1,24 @@
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# One XLA compilation cache for the whole test run, shared by the two pytest workers and every process they
+# start (the `gpdp` commands of the CLI tests, the sweep's `--jobs` steps, Ray's workers), and removed at the
+# end. Most tests train the same tiny networks in a new process or with new closures, and compiling them took
+# most of each one's time (a tiny GPDP run: ~11 s compiling, <1 s for its 1000 updates). A cached executable
+# is the one XLA compiled, so the parameters are the same (test_kill_9_then_resume_is_bit_identical trains its
+# reference with the cache off). The folder is made per run, never reused: an executable compiled for one CPU
+# must not be loaded on another.
+_XLA_CACHE_VAR = "GPDP_TESTS_XLA_CACHE"
+_OWN_XLA_CACHE = _XLA_CACHE_VAR not in os.environ  # the controller (or a run without workers) makes it
+if _OWN_XLA_CACHE:
+    os.environ[_XLA_CACHE_VAR] = tempfile.mkdtemp(prefix="gpdp-tests-xla-cache-")
+os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_XLA_CACHE_VAR]
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"  # the default, 1 s, would leave out the tiny nets
+os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -21,6 +38,11 @@ def pytest_collection_modifyitems(config, items):
         slow[file_of(item)] = slow.get(file_of(item), 0) + (item.get_closest_marker("slow") is not None)
     rank = {f: i for i, f in enumerate(sorted(slow, key=lambda f: -slow[f]))}  # sorted() is stable
     items.sort(key=lambda item: rank[file_of(item)])
+
+
+def pytest_unconfigure(config):
+    if _OWN_XLA_CACHE:
+        shutil.rmtree(os.environ[_XLA_CACHE_VAR], ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

@@ -1,5 +1,6 @@
 import errno
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -219,7 +220,10 @@ def test_kill_9_then_resume_is_bit_identical(tmp_path):
                 "--hidden", "16,16,16", "--gp-points", "30", "--num-action-samples", "3", "--gp-max-iter", "20",
                 "--out", str(out), "--quiet", *extra]
 
-    subprocess.run(cmd(tmp_path / "a"), check=True, env=env, capture_output=True)
+    # the reference compiles everything itself; the killed and resumed run may load the tests' compilation cache
+    # (tests/conftest.py): a cached executable must train the same parameters as a fresh compile
+    fresh = {k: v for k, v in env.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    subprocess.run(cmd(tmp_path / "a"), check=True, env=fresh, capture_output=True)
     proc = subprocess.Popen(cmd(tmp_path / "b"), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     loop = tmp_path / "b" / "loop.json"
     deadline = time.time() + 120
@@ -239,6 +243,8 @@ def test_kill_9_then_resume_is_bit_identical(tmp_path):
         return [ln for ln in out.splitlines() if ln.startswith("params-hash:")]
 
     assert hash_line(tmp_path / "a") == hash_line(tmp_path / "b") != []
+    # and the cache is in use (JAX read its folder from the environment), or the suite would be compiling again
+    assert any(p.name.endswith("-cache") for p in Path(env["JAX_COMPILATION_CACHE_DIR"]).iterdir())
 
 
 def test_unbounded_dataset_outside_unit_box_is_rejected_before_any_output(tmp_path, capsys):
