@@ -484,10 +484,15 @@ def dql_halves(points: list[dict]) -> dict | None:
     """`halves` for D-QL trained as long as GPDP: over the snapshots both runs have, D-QL's second half against its
     first, GPDP's over the same snapshots, and GPDP's change minus D-QL's, paired over the episodes both share. The
     paper's premise in one number: a policy without the guidance falls with prolonged training and GPDP does not.
-    While D-QL trains, its halves cover the updates it has reached, and the result says how far that is."""
+    While D-QL trains, its halves cover the updates it has reached, and the result says how far that is. Beside
+    them, `unguided`: GPDP's own networks without the guidance over the same snapshots, the control that says
+    whether the guidance is what makes GPDP's change differ from D-QL's."""
     out = _compare_halves(points, "dql", "dql")
     if out is None:
         return None
+    control = _compare_halves([p for p in points if p["dql"] is not None], "diffusion", "unguided")
+    if control is not None and (control["first"], control["second"]) == (out["first"], out["second"]):
+        out["unguided"] = control["unguided"] | {"episodes": control["episodes"]}
     lo, hi = out["gpdp_minus_dql"]["difference_ci95"]
     q, g = out["dql"]["verdict"], out["gpdp"]["verdict"]
     if q == "falls":
@@ -511,7 +516,9 @@ def dql_halves_sentence(label: str, h: dict | None) -> str | None:
             f"{f['to']:,} ({f['snapshots']} each), paired over {h['episodes']} episodes: D-QL "
             f"{_half_part(h['dql'])}, GPDP over the same snapshots {_half_part(h['gpdp'])}; GPDP's change minus D-QL's "
             f"{gq['difference']:+.0f} "
-            f"{_ci(gq['difference_ci95'])}: {h['verdict']}.")
+            f"{_ci(gq['difference_ci95'])}: {h['verdict']}."
+            + (f" GPDP's networks unguided over the same snapshots: {_half_part(h['unguided'])}."
+               if "unguided" in h else ""))
 
 
 def halves(points: list[dict]) -> dict | None:

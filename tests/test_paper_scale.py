@@ -755,11 +755,12 @@ def test_three_snapshots_have_no_halves(tmp_path):
 def test_d_ql_trained_as_long_has_its_halves_over_the_snapshots_both_runs_have(tmp_path):
     """GPDP at five snapshots, D-QL at the first four only (still training): the halves are D-QL's 100k-200k
     against 300k-400k, and GPDP's over the same four, not its fifth. D-QL 2000, 2000 then 1000, 1000 on every
-    shifted episode falls by 1000; GPDP 1500, 1500, 1500, 1500 holds: GPDP's change minus D-QL's is +1000."""
+    shifted episode falls by 1000; GPDP 1500, 1500, 1500, 1500 holds: GPDP's change minus D-QL's is +1000. Its
+    unguided networks over the same four, 1200, 1200, 900, 900, fall by 300 (the 500k snapshot left out again)."""
     folder = tmp_path / "task-sac0"
     for n in (100_000, 200_000, 300_000, 400_000, 500_000):
         point(folder, n, "gpdp", 4000.0, (1500.0, 1500.0) if n < 500_000 else (500.0, 500.0), 5)
-        point(folder, n, "diffusion", 4000.0, (1200.0, 1200.0), 2)
+        point(folder, n, "diffusion", 4000.0, (1200.0, 1200.0) if n < 300_000 else (900.0, 900.0), 2)
     for n, q in ((100_000, 2000.0), (200_000, 2000.0), (300_000, 1000.0), (400_000, 1000.0)):
         point(folder, n, "dql", 4000.0, (q, q), 1)
     recipe(tmp_path / "recipes", folder.name, msgpack=b"weights")
@@ -778,7 +779,10 @@ def test_d_ql_trained_as_long_has_its_halves_over_the_snapshots_both_runs_have(t
             "episode over the snapshots at 300,000-400,000 updates against those at 100,000-200,000 (2 each), paired "
             "over 30 episodes: D-QL 2000 -> 1000, -1000 [-1000, -1000] ([-1000, -1000] over snapshots), GPDP over "
             "the same snapshots 1500 -> 1500, +0 [0, 0] ([0, 0] over snapshots); GPDP's change minus D-QL's +1000 "
-            "[1000, 1000]: D-QL falls and GPDP holds better.") in md
+            "[1000, 1000]: D-QL falls and GPDP holds better. GPDP's networks unguided over the same snapshots: "
+            "1200 -> 900, -300 [-300, -300] ([-300, -300] over snapshots).") in md
+    assert h["unguided"]["difference"] == -300.0 and h["unguided"]["verdict"] == "falls"
+    assert h["unguided"]["episodes"] == 30
     # GPDP's own halves still use all five of its snapshots (the middle one left out)
     assert t["training_length"]["halves"]["second"] == {"from": 400_000, "to": 500_000, "snapshots": 2}
 
