@@ -261,11 +261,8 @@ def test_a_stopped_ray_driver_lets_its_tasks_checkpoint_before_it_exits(local_sw
     text = TINY.replace("curves = false", "curves = false\ntables = false").replace(
         "checkpoint_every = 20\nlog_every = 100", "checkpoint_every = 1000\nlog_every = 20")
     f = write_sweep(tmp_path, out, text)
-    # without the tests' compilation cache (tests/conftest.py): compiled from it, a tiny run trains its 1000
-    # updates before the driver's cancel reaches it, and the test could only skip
-    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     proc = subprocess.Popen([sys.executable, "-m", "gpdp.cli", "sweep", str(f), "--ray", "auto"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     run, t0 = None, time.time()
     while run is None and time.time() - t0 < 600 and proc.poll() is None:
         for d in out.glob("*/runs/*"):
