@@ -250,49 +250,51 @@ def _wait_for_a_checkpointed_unfinished_run(out: Path, proc, not_pids=(), timeou
 
 
 @pytest.mark.slow
-def test_a_stopped_ray_driver_lets_its_tasks_checkpoint_before_it_exits(local_sweep, tmp_path):
+def test_a_stopped_ray_driver_lets_its_tasks_checkpoint_before_it_exits(tmp_path):
     """SIGTERM to `gpdp sweep --ray auto` (its own local cluster): the driver cancels its tasks without force, so
     each running step finishes its dispatch and writes its checkpoint before the driver exits 143; the sweep
     called again resumes it and ends with the parameters of the one-at-a-time sweep. (SIGTERM, not Ctrl-C's
     SIGINT, which is handled alike: a background shell, as CI's, starts its children with SIGINT ignored.)"""
+    # one task, one seed, 5000 updates: the tiny sweep's 1000 updates take about a second from the compilation
+    # cache, less than the cancel takes to reach a Ray task, so its run could end before any stop reached it. No
+    # periodic checkpoint before the end (checkpoint_every = steps) and a progress row every dispatch: a run's
+    # checkpoint can then only come from the stop.
+    text = (TINY.replace('tasks = ["Walker2d-v5", "Hopper-v5"]', 'tasks = ["Walker2d-v5"]')
+            .replace("seeds = [0, 1]\nsteps = 1000", "seeds = [0]\nsteps = 5000")
+            .replace("checkpoint_every = 20\nlog_every = 100", "checkpoint_every = 5000\nlog_every = 20")
+            .replace("curves = false", "curves = false\ntables = false"))
+    assert "steps = 5000" in text and "checkpoint_every = 5000" in text and "Hopper" not in text
+    reference = sweep_main(write_sweep(tmp_path, tmp_path / "one-at-a-time", text), run_command, quiet=True)
+    assert len(reference["records"]) == 3 and not any(r["skipped"] for r in reference["records"])
     out = tmp_path / "ray-stop"
-    # no periodic checkpoint before the end (checkpoint_every = steps), a progress row every dispatch: a run's
-    # checkpoint can then only come from the stop
-    text = TINY.replace("curves = false", "curves = false\ntables = false").replace(
-        "checkpoint_every = 20\nlog_every = 100", "checkpoint_every = 1000\nlog_every = 20")
     f = write_sweep(tmp_path, out, text)
     proc = subprocess.Popen([sys.executable, "-m", "gpdp.cli", "sweep", str(f), "--ray", "auto"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    run, t0 = None, time.time()
-    while run is None and time.time() - t0 < 600 and proc.poll() is None:
-        for d in out.glob("*/runs/*"):
-            rows = (d / "progress.csv").read_text().splitlines() if (d / "progress.csv").exists() else []
-            # the first progress rows, far from the end: a run near its last update would reach it and fit its
-            # guidance before the stop reaches it
-            if (len(rows) >= 2 and rows[-1].split(",")[0].isdigit() and int(rows[-1].split(",")[0]) <= 100
-                    and not (d / "agent.json").exists()):
-                run = d
+    run, t0 = out / "walker2d-v5" / "runs" / "gpdp-seed0", time.time()
+    progress = run / "progress.csv"
+
+    def trained() -> int:
+        rows = progress.read_text().splitlines() if progress.exists() else []
+        return int(rows[-1].split(",")[0]) if len(rows) >= 2 and rows[-1].split(",")[0].isdigit() else 0
+
+    while trained() == 0 and time.time() - t0 < 600 and proc.poll() is None:
         time.sleep(0.02)
-    assert run is not None, f"no run trained long enough (sweep exit status {proc.poll()})"
+    at_stop = trained()
+    # far from the end: the run's remaining 4000 updates take several seconds, the cancel a fraction of one
+    assert 0 < at_stop <= 1000, f"the run did not start, or was found late (at {at_stop}; exit {proc.poll()})"
     assert not (run / "loop.json").exists()
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 143, stderr[-3000:]
     assert stderr.strip().splitlines()[-1].startswith("gpdp: interrupted: the sweep interrupted by SIGTERM"), stderr
-    assert "asking the" in stdout and "to stop at their next checkpoint" in stdout, stdout
-    kept = json.loads((run / "loop.json").read_text())["step"] if (run / "loop.json").exists() else None
-    # the tiny run trains 1000 updates in about a second: if it reached its end before the cancel reached it,
-    # the test cannot see the stop's checkpoint, and says so below instead of passing
-    raced = (run / "agent.json").exists() or kept == 1000
-    if not raced:
-        assert kept is not None and 20 <= kept < 1000, f"the stopped task kept no checkpoint before its end ({kept})"
+    assert "asking the 1 unfinished Ray tasks to stop at their next checkpoint" in stdout, stdout
+    assert not (run / "agent.json").exists(), "the stopped run reached its end"
+    kept = json.loads((run / "loop.json").read_text())["step"]
+    assert at_stop <= kept < 5000 and kept % 20 == 0, f"the stop's checkpoint is at {kept}"
     res = sweep_main(f, run_command, quiet=True)
-    if not raced:
-        assert json.loads((run / "history.json").read_text())["resumed"]
-    assert len(res["records"]) == 8 and hashes(out) == hashes(local_sweep["out"])
-    if raced:
-        pytest.skip(f"{run.name} reached its last update before the stop reached it (kept: {kept}); the driver's "
-                    "exit status, message and the resumed parameters were checked")
+    assert json.loads((run / "history.json").read_text())["resumed"]
+    assert [r["skipped"] for r in res["records"]] == [True, True, False]
+    assert hashes(out) == hashes(tmp_path / "one-at-a-time")
 
 
 @pytest.mark.slow
