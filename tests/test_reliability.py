@@ -129,6 +129,31 @@ def test_unwritable_destination_is_a_clear_error(tmp_path, capsys):
     assert code == 2 and "gpdp: error: cannot create output folder" in capsys.readouterr().err
 
 
+
+def test_a_file_named_as_the_output_folder_is_a_clear_error(tmp_path, capsys):
+    """Each command that writes a folder (a training run, a behaviour agent, reproduce's tables, a sweep's tree)
+    refuses a file of that name with one line, before anything runs, and leaves the file as it was."""
+    from gpdp.cli import main
+
+    make_dataset(n_episodes=4, ep_len=20).save(tmp_path / "ds.npz")
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(f'out = "{blocker}"\ntasks = ["Walker2d-v5"]\n\n[[runs]]\nalgorithms = ["gpdp"]\nseeds = [0]\n'
+                     'steps = 10\n')
+    for argv in (["train", "gpdp", "--dataset", str(tmp_path / "ds.npz"), "--steps", "10", "--out", str(blocker)],
+                 ["train", "dql", "--dataset", str(tmp_path / "ds.npz"), "--steps", "10", "--out", str(blocker)],
+                 ["collect", "sac", "--env", "Walker2d-v5", "--steps", "10", "--out", str(blocker)],
+                 ["reproduce", "--out", str(blocker)],
+                 ["reproduce", "--out", str(blocker / "sub")],
+                 ["sweep", str(sweep)]):
+        code = main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and err[0].startswith("gpdp: error: "), (argv, err)
+        assert "is a file" in err[0] or "cannot create output folder" in err[0], (argv, err)
+        assert "Traceback" not in err[0] and blocker.read_text() == "x", argv
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds.npz", "file", "sweep.toml"]
+
 def test_interrupted_write_leaves_nothing(tmp_path):
     from gpdp.checkpoint import atomic_write
 

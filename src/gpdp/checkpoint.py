@@ -42,6 +42,20 @@ def check_output(path: str | os.PathLike, force: bool) -> Path:
     return path
 
 
+def output_folder(path: str | os.PathLike, create: bool = True) -> Path:
+    """The folder a command writes into: a file of that name is an error, not an OSError from deep inside (as is a
+    folder that cannot be made); `create=False` only checks, for a command that makes it after more checks."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise GPDPError(f"{path} is a file, not a folder: name a folder for the output")
+    if create:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise GPDPError(f"cannot create output folder {path}: {exc.strerror}") from None
+    return path
+
+
 @contextlib.contextmanager
 def training_lock(out: str | os.PathLike):
     """Hold an exclusive lock on the run folder `out` while training into it: a second trainer of the same

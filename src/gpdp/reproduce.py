@@ -20,7 +20,7 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, provenance
+from gpdp.checkpoint import atomic_write_bytes, atomic_write_json, output_folder, provenance
 from gpdp.errors import GPDPError
 from gpdp.records import same_record, write_record
 from gpdp.rows import POLICY_ROWS
@@ -81,7 +81,7 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
         import matplotlib  # noqa: F401
     except ImportError:
         raise GPDPError("reproduce draws figures with matplotlib: pip install 'gpdp[plots]'") from None
-    out = Path(out)
+    out = output_folder(out, create=False)
     if preset.shipped and behaviour is not None:
         raise GPDPError("the shipped preset evaluates the shipped agents; --behaviour is for the training presets")
     if preset.shipped and dql_select_on_test:
@@ -95,7 +95,7 @@ def reproduce(preset: Preset, out: Path, env_id: str = "Walker2d-v5", behaviour:
         _shipped_dirs(env_id)  # fail before touching --out when there is nothing to evaluate
     if force and out.exists():
         shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
+    output_folder(out)
     t_start = time.perf_counter()
     if preset.shipped:
         return reproduce_shipped(preset, out, env_id, t_start, progress, log, profile, episode_seeds)

@@ -33,6 +33,7 @@ from gpdp.checkpoint import (
     atomic_write_json,
     drop_log_rows_after,
     other_cpu_hint,
+    output_folder,
     params_hash,
     read_json,
     record_run_start,
@@ -152,7 +153,7 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
     """
     from tqdm.auto import tqdm
 
-    out = Path(out)
+    out = output_folder(out, create=False)
     if checkpoint_every % updates_per_dispatch or log_every % updates_per_dispatch or (
             snapshot_every and snapshot_every % updates_per_dispatch):
         raise GPDPError("checkpoint_every, log_every and snapshot_every must be multiples of updates_per_dispatch")
@@ -162,7 +163,7 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
     data = device_data(dataset)  # before anything is written: a dataset it cannot train on leaves no run folder
     if out.exists() and any(out.iterdir()) and not resume and not force:
         raise GPDPError(f"{out} already holds a run; pass --resume to continue it or --force to start over")
-    out.mkdir(parents=True, exist_ok=True)
+    output_folder(out)
     with training_lock(out):  # one trainer per run folder: a second one stops with an error
 
         state = init_state

@@ -41,6 +41,7 @@ from gpdp.checkpoint import (
     atomic_write_json,
     drop_log_rows_after,
     load_params,
+    output_folder,
     params_hash,
     provenance,
     read_json,
@@ -495,13 +496,13 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
 
     from gpdp.evaluation import evaluate
 
-    out = Path(out)
+    out = output_folder(out, create=False)
     check_sac_config(config)
     ckpt_file = out / "loop.json"
     if out.exists() and any(out.iterdir()) and not resume:
         if not force:
             raise GPDPError(f"{out} already holds a run; pass --resume to continue it or --force to start over")
-    out.mkdir(parents=True, exist_ok=True)
+    output_folder(out)
     with training_lock(out):  # one trainer per run folder: a second one stops with an error
 
         env = make_env(config.env_id, seed=config.seed)

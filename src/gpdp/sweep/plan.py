@@ -183,7 +183,19 @@ def check_inputs(sweep: Sweep) -> None:
             raise GPDPError(f"{task.name}: the behaviour agent {_show(Path(task.behaviour))} is not a SAC "
                             "checkpoint folder (no policy.json); train it first or set behaviour agent = 'train'")
     for step in sweep.steps:
+        _check_folders(step)
         is_finished(step)
+
+
+def _check_folders(step: Step) -> None:
+    """A file where the sweep would make a folder (its `out`, a task's, a run's) is an error before anything runs."""
+    folders = list(step.out.parents) if isinstance(step, DatasetStep) else [step.out, *step.out.parents]
+    for folder in folders:
+        if folder.exists():
+            if not folder.is_dir():
+                raise GPDPError(f"{step.name}: {_show(folder)} is a file where the sweep makes a folder; move it "
+                                "or set another out")
+            return
 
 
 def other_cpu_runs(sweep: Sweep) -> list[str]:
