@@ -209,3 +209,56 @@ def test_fit_and_factorisation_do_not_depend_on_the_processes_blas_threads():
                                   "MKL_NUM_THREADS": str(n)}).stdout
            for n in (1, 2, 4)}
     assert out[1] == out[2] == out[4] and out[1].count("0x") == 4
+
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "sched_setaffinity"), reason="needs sched_setaffinity (Linux)")
+def test_the_short_blas_wait_fits_the_same_gp_and_a_users_setting_wins():
+    """On one core the GP's second BLAS thread spun after every call (a 1000-point fit 27x slower; gpdp/blas.py).
+    A process that has not loaded NumPy sets OPENBLAS_THREAD_TIMEOUT, as every `gpdp` command does, a user's
+    value wins, and the GP fitted with the short wait, here on one core, is bit for bit the one fitted with
+    OpenBLAS's default spinning."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import os, sys\n"
+            "os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})\n"
+            "from gpdp.blas import prefer_short_blas_wait\n"
+            "set_here = prefer_short_blas_wait() if sys.argv[1] == 'prefer' else None\n"
+            "import numpy as np\n"
+            "from gpdp.gp import ExactGP\n"
+            "again = prefer_short_blas_wait()\n"
+            "rng = np.random.default_rng(0)\n"
+            "x = rng.normal(size=(150, 17))\n"
+            "y = np.tanh(x[:, :6] + 0.3 * x[:, 6:12]) + 0.05 * rng.normal(size=(150, 6))\n"
+            "gp = ExactGP.fit(x, y, max_iter=30)\n"
+            "print(set_here, again, os.environ.get('OPENBLAS_THREAD_TIMEOUT'), float(gp.hyper.noise_variance).hex(),"
+            " gp.alpha.sum().hex(), gp.chol_inv.sum().hex(), float(np.abs(gp.chol_inv).sum()).hex())\n")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"}
+
+    def run(mode, **extra):
+        proc = subprocess.run([sys.executable, "-c", code, mode], capture_output=True, text=True,
+                              env={**env, **extra})
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout.split()
+
+    short, spinning, users = run("prefer"), run("default"), run("prefer", OPENBLAS_THREAD_TIMEOUT="12")
+    # after NumPy has loaded, the setting could no longer act, and is not made
+    assert short[:3] == ["True", "False", "4"] and spinning[:3] == ["None", "False", "None"]
+    assert users[:3] == ["False", "False", "12"]
+    assert short[3:] == spinning[3:] == users[3:] and len(short) == 7
+
+
+def test_every_gpdp_command_sets_the_short_blas_wait():
+    import subprocess
+    import sys
+
+    code = ("import os, sys\n"
+            "from gpdp.cli import main\n"
+            "assert 'numpy' not in sys.modules and 'OPENBLAS_THREAD_TIMEOUT' not in os.environ\n"
+            "main(['info', '/nonexistent'])\n"
+            "print(os.environ.get('OPENBLAS_THREAD_TIMEOUT'))\n")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0 and proc.stdout.split() == ["4"], proc.stdout + proc.stderr

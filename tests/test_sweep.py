@@ -392,8 +392,11 @@ def test_ray_tasks_get_the_single_core_settings_of_jobs_workers_and_no_gpu_preal
     env = ray_task_env(run, {"JAX_PLATFORMS": "cpu"})
     assert SINGLE_THREAD_MATMUL in env["XLA_FLAGS"] and env["GPDP_AMX_THREADS"] == "1"
     assert env["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false" and env["JAX_PLATFORMS"] == "cpu"
+    assert env["OPENBLAS_THREAD_TIMEOUT"] == "4"  # the short BLAS wait of every gpdp command (gpdp/blas.py)
     wide = ray_task_env(dataclasses_replace(run, num_cpus=4, num_gpus=1), {})
     assert "XLA_FLAGS" not in wide and "XLA_PYTHON_CLIENT_PREALLOCATE" not in wide
+    assert wide["OPENBLAS_THREAD_TIMEOUT"] == "4"
+    assert ray_task_env(run, {"OPENBLAS_THREAD_TIMEOUT": "12"})["OPENBLAS_THREAD_TIMEOUT"] == "12"
     assert ray_task_env(run, {"GPDP_AMX_THREADS": "2"})["GPDP_AMX_THREADS"] == "2"  # the user's setting wins
 
 

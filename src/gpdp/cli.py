@@ -668,6 +668,9 @@ def run_command(argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    from gpdp.blas import prefer_short_blas_wait
+
+    prefer_short_blas_wait()  # the GP's second BLAS thread sleeps after each call (gpdp/blas.py)
     parser = build_parser()
     args = parser.parse_args(argv)
     from gpdp.interrupt import Interrupted

@@ -36,7 +36,8 @@ LOG_LENGTHSCALE_BOUNDS = (np.log(1e-2), np.log(1e3))
 # Cholesky or a product into one block per thread, so the last bits of K^-1 depend on the thread count: a sweep
 # worker pinned to one core and a plain process on the same machine gave guidance posteriors that differ in
 # hundreds of float32 entries, and a GP refitted in one differed from the same GP fitted in the other (the
-# returns of one agent differed by 5 %). Two is the count every committed result was evaluated with.
+# returns of one agent differed by 5 %). Two is the count every committed result was evaluated with. (On one
+# core the second thread's spinning made a fit 27x slower; gpdp/blas.py shortens the wait, same bits.)
 GP_BLAS_THREADS = 2
 
 

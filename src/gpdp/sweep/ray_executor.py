@@ -14,7 +14,8 @@ from gpdp.sweep.plan import is_finished
 from gpdp.sweep.spec import Runner, Step, Sweep
 
 # environment variables that change how a step computes: a Ray worker gets the driver's values
-WORKER_ENV_PREFIXES = ("XLA_", "JAX_", "GPDP_", "TF_CPP_MIN_LOG_LEVEL", "MUJOCO_GL", "OMP_NUM_THREADS")
+WORKER_ENV_PREFIXES = ("XLA_", "JAX_", "GPDP_", "TF_CPP_MIN_LOG_LEVEL", "MUJOCO_GL", "OMP_NUM_THREADS",
+                       "OPENBLAS_THREAD_TIMEOUT")
 
 
 class RunInterrupted(Exception):
@@ -78,9 +79,13 @@ def _check_reachable(address: str) -> None:
 def ray_task_env(step: Step, driver: dict[str, str] | None = None) -> dict[str, str]:
     """The environment of a step's Ray task: the driver's XLA / JAX / GPDP variables, then what a `--jobs` worker
     of the same size gets (one CPU: single-threaded XLA matmuls and one thread in the bfloat16 kernel, measured
-    2.2-3.1x faster per core in docs/sweeps.md), and JAX's GPU memory preallocation off for a fraction of a GPU
-    (the default takes 75 % of the device, so two tasks sharing one would fail). A variable the driver sets wins."""
+    2.2-3.1x faster per core in docs/sweeps.md), the short BLAS wait of every `gpdp` command (gpdp/blas.py), and
+    JAX's GPU memory preallocation off for a fraction of a GPU (the default takes 75 % of the device, so two tasks
+    sharing one would fail). A variable the driver sets wins."""
+    from gpdp.blas import add_short_blas_wait
+
     env = dict(worker_env() if driver is None else driver)
+    add_short_blas_wait(env)  # the short wait of every `gpdp` command (gpdp/blas.py)
     if step.num_cpus <= 1:
         env.setdefault("GPDP_AMX_THREADS", "1")
         env.setdefault("OMP_NUM_THREADS", "1")
