@@ -130,3 +130,18 @@ def test_bad_reset_seeds_is_one_error_line_and_writes_nothing(tiny_sac_dir, tmp_
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("gpdp: error:") and "--reset-seeds" in err[0]
     assert not out.exists()
+
+
+def test_a_kind_path_policy_names_the_behaviour_agent_to_pass_instead(tmp_path, capsys):
+    """`gpdp evaluate`'s KIND:PATH (sac-d:Walker2d-v5) as the behaviour policy: one line that says what to pass,
+    not "no SAC checkpoint folder at 'sac-d:Walker2d-v5'" beside a list of names in that very syntax."""
+    out = tmp_path / "x.npz"
+    for spec, hint in (("sac-d:Walker2d-v5", "pass 'Walker2d-v5'"),
+                       ("sac-s:Walker2d-v5@authors", "pass 'Walker2d-v5@authors'"),
+                       ("gpdp:Walker2d-v5", "a dataset is rolled out by a SAC agent")):
+        assert main(["collect", "dataset", "--policy", spec, "--size", "100", "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"gpdp: error: the behaviour policy is an env id or a SAC "
+                                                   f"checkpoint folder, not {spec!r}"), err
+        assert hint in err[0] and "shipped: " in err[0] and "Walker2d-v5@authors" in err[0]
+    assert not out.exists()

@@ -156,3 +156,35 @@ def test_minari_round_trip(tmp_path):
     assert back.metadata["env_id"] == "Walker2d-v5"
     with pytest.raises(DatasetError, match="already exists"):
         ds.to_minari("gpdp/test/round-trip-v0", root=root)
+
+
+def test_minari_write_checks_the_id_first_and_leaves_nothing_half_written(tmp_path, monkeypatch, capsys):
+    """Minari made the dataset's folder before it checked the id (an absolute path, here): `dataset convert` then
+    ended in a ValueError traceback and left a folder that the next try called an existing dataset. A write that
+    fails half-way (here after Minari wrote the episodes) leaves no folder either."""
+    pytest.importorskip("minari", reason="the optional 'minari' extra is not installed")
+    import minari.utils
+
+    from gpdp.cli import main
+
+    ds = make_dataset(n_episodes=3, ep_len=4, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    ds.save(tmp_path / "ds.npz")
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    for bad in (str(tmp_path / "ds-minari"), "no-version", "gpdp/two words-v0"):
+        assert main(["dataset", "convert", str(tmp_path / "ds.npz"), f"minari:{bad}"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"gpdp: error: {bad!r} is not a Minari dataset id: one of the form (namespace/)name-vN, "
+                       "e.g. gpdp/walker2d-medium-expert-v0"], err
+    assert not (tmp_path / "ds-minari").exists() and not any(root.rglob("*-v*"))
+
+    def broken(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(minari.utils, "MinariDataset", broken)  # after the episodes are on disk
+    with pytest.raises(DatasetError, match="cannot write Minari dataset gpdp/test/broken-v0: disk full"):
+        ds.to_minari("gpdp/test/broken-v0", root=root)
+    assert not (root / "gpdp" / "test" / "broken-v0").exists()
+    monkeypatch.undo()
+    ds.to_minari("gpdp/test/broken-v0", root=root)  # the id is free again
+    np.testing.assert_array_equal(OfflineDataset.from_minari("gpdp/test/broken-v0", root=root).actions, ds.actions)

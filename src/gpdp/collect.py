@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -108,8 +109,14 @@ class BehaviourPolicy:
 
 def load_behaviour_policy(spec: str) -> BehaviourPolicy:
     from gpdp.checkpoint import load_params
-    from gpdp.policies import resolve_sac_path
+    from gpdp.policies import KINDS, resolve_sac_path, shipped_env_ids
 
+    kind, sep, rest = str(spec).partition(":")
+    if sep and kind in KINDS and not Path(spec).exists():
+        # `gpdp evaluate`'s KIND:PATH: the dataset's recipe, not a kind, decides how the behaviour agent acts
+        hint = f"pass {rest!r}" if kind.startswith("sac") else "a dataset is rolled out by a SAC agent"
+        raise GPDPError(f"the behaviour policy is an env id or a SAC checkpoint folder, not {spec!r} (a KIND:PATH "
+                        f"of gpdp evaluate): {hint}; shipped: {', '.join(shipped_env_ids('sac-d'))}")
     params, meta = load_params(resolve_sac_path(spec), "policy", kind="sac")
     return BehaviourPolicy(params, meta)
 

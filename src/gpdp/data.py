@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -317,13 +318,25 @@ class OfflineDataset:
         """
         minari = _import_minari()
         from minari.data_collector import EpisodeBuffer
+        from minari.dataset.minari_dataset import parse_dataset_id
+        from minari.storage import get_dataset_path
 
+        try:  # before Minari makes the dataset's folder: it checks the id only after
+            parse_dataset_id(dataset_id)
+        except (ValueError, TypeError):  # TypeError: Minari 0.5 parses an id without -vN, then fails on it
+            raise DatasetError(f"{dataset_id!r} is not a Minari dataset id: one of the form (namespace/)name-vN, "
+                               "e.g. gpdp/walker2d-medium-expert-v0") from None
         with _minari_root(root):
-            existing = minari.list_local_datasets()
-            if dataset_id in existing:
+            path = Path(get_dataset_path(dataset_id))
+            listed = dataset_id in minari.list_local_datasets()
+            if listed or path.exists():  # a folder Minari does not list: a write that stopped half-way
                 if not force:
-                    raise DatasetError(f"Minari dataset {dataset_id} already exists; pass --force to replace it")
-                minari.delete_dataset(dataset_id)
+                    raise DatasetError(f"Minari dataset {dataset_id} already exists ({path}); pass --force to "
+                                       "replace it")
+                if listed:
+                    minari.delete_dataset(dataset_id)
+                else:
+                    shutil.rmtree(path)
             buffers = []
             for ep in self.episodes():
                 if len(ep) > 1 and not np.array_equal(ep.next_observations[:-1], ep.observations[1:]):
@@ -352,10 +365,16 @@ class OfflineDataset:
                 kwargs["action_space"] = gym.spaces.Box(np.broadcast_to(lo, (act_dim,)),
                                                         np.broadcast_to(hi, (act_dim,)), dtype=np.float32)
             desc = json.dumps({k: v for k, v in self.metadata.items() if k != "content_hash"}, default=_json_default)
-            return minari.create_dataset_from_buffers(
-                dataset_id=dataset_id, buffer=buffers, algorithm_name=str(self.metadata.get("made_by", "gpdp")),
-                description=desc, author="gpdp", author_email="gpdp@localhost", code_permalink="https://pypi.org/project/gpdp",
-                **kwargs)
+            try:
+                return minari.create_dataset_from_buffers(
+                    dataset_id=dataset_id, buffer=buffers, algorithm_name=str(self.metadata.get("made_by", "gpdp")),
+                    description=desc, author="gpdp", author_email="gpdp@localhost",
+                    code_permalink="https://pypi.org/project/gpdp", **kwargs)
+            except BaseException as exc:  # an error or Ctrl-C half-way: no half-written dataset stays behind
+                shutil.rmtree(path, ignore_errors=True)
+                if isinstance(exc, Exception):
+                    raise DatasetError(f"cannot write Minari dataset {dataset_id}: {exc}") from None
+                raise
 
     @classmethod
     def from_minari(cls, dataset_or_id, root: str | os.PathLike | None = None) -> OfflineDataset:
