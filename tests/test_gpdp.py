@@ -212,6 +212,19 @@ def test_resume_gives_identical_parameters(tmp_path):
     assert json.loads((tmp_path / "a" / "agent.json").read_text())["run_history"]["resumed"] == []
 
 
+
+def test_a_short_run_extended_with_more_steps_is_told_its_updates_per_dispatch(tmp_path):
+    """A run of fewer updates than the default per dispatch runs them in one dispatch (min(500, steps)), so
+    `--steps 40 --resume` after 20 asked for another dispatch size; the refusal says which to pass, and with it
+    the run goes on to 40."""
+    ds = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    train_gpdp(TINY, ds, tmp_path / "r", steps=20, progress=False)
+    with pytest.raises(CheckpointError, match=r"\{'updates_per_dispatch': \(20, 40\)\}\. A run of fewer updates "
+                                              r"than the default .* pass --updates-per-dispatch 20 to resume this one"):
+        train_gpdp(TINY, ds, tmp_path / "r", steps=40, resume=True, progress=False)
+    res = train_gpdp(TINY, ds, tmp_path / "r", steps=40, resume=True, updates_per_dispatch=20, progress=False)
+    assert res["done"] and res["step"] == 40 and res["steps_this_call"] == 20
+
 def test_a_run_killed_after_logging_past_its_checkpoint_resumes_with_each_row_once(tmp_path):
     """A process killed without SIGTERM may have logged steps after its last checkpoint: the resume logs them
     again, so the log must drop the stale rows, and the rows it ends with are the uninterrupted run's."""

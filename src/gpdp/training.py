@@ -137,6 +137,17 @@ def chunk_fn(update: Callable, batch_size: int, num_updates: int):
     return chunk
 
 
+def _dispatch_hint(diff: dict) -> str:
+    """What to add to a refused resume whose updates per dispatch differ: a run shorter than the default
+    dispatches all its updates at once (the agents take min(updates_per_dispatch, steps)), so another --steps
+    changes it, and the dispatch size is part of the run (it changes the parameters)."""
+    if "updates_per_dispatch" not in diff:
+        return ""
+    saved = diff["updates_per_dispatch"][0]
+    return (f". A run of fewer updates than the default per dispatch runs them all in one, so a new --steps changes "
+            f"its updates per dispatch; pass --updates-per-dispatch {saved} to resume this one")
+
+
 def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_state, update: Callable,
                  total_steps: int, batch_size: int, updates_per_dispatch: int, checkpoint_every: int,
                  log_every: int, seed: int, resume: bool, force: bool, progress: bool | None,
@@ -177,7 +188,7 @@ def run_training(*, name: str, config, out: Path, dataset: OfflineDataset, init_
                     if k not in ("total_steps", "steps", *resume_ignore) and saved.get(k, defaults.get(k)) != v}
             if diff:
                 raise CheckpointError(f"cannot resume {out}: configuration differs (saved, requested): {diff}"
-                                      + other_cpu_hint(out, diff))
+                                      + other_cpu_hint(out, diff) + _dispatch_hint(diff))
             meta = read_json(loop_file, "loop state")
             restored = tree_from_bytes((out / "state.msgpack").read_bytes(), out / "state.msgpack")
             try:
