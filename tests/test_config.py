@@ -2,6 +2,7 @@
 
 import argparse
 import dataclasses
+import re
 
 import pytest
 
@@ -39,6 +40,66 @@ def test_shared_checks_and_checkpoint_dicts(cls):
     with pytest.raises(CheckpointError, match="does not know"):
         cls.from_dict({**dataclasses.asdict(cfg), "from_the_future": 1})
 
+
+
+BAD_SETTINGS = [  # (setting, value, what the one-line error says)
+    ("learning_rate", "fast", "GPDPConfig.learning_rate must be a number, got 'fast'"),
+    ("learning_rate", -1e-3, "learning_rate must be a positive number"),
+    ("learning_rate", float("nan"), "learning_rate must be a positive number"),
+    ("batch_size", True, "GPDPConfig.batch_size must be an integer, got True"),
+    ("batch_size", 25.6, "GPDPConfig.batch_size must be an integer, got 25.6"),
+    ("hidden", "8,8", "GPDPConfig.hidden must be a list of integers, got '8,8'"),
+    ("hidden", (8, 2.5), "GPDPConfig.hidden must be a list of integers"),
+    ("activation", "swish", "unknown activation 'swish'; choose one of mish, relu"),
+    ("discount", 1.5, "discount must be in [0, 1], got 1.5"),
+    ("target_update_rate", 0.0, "target_update_rate must be in (0, 1], got 0.0"),
+    ("beta_min", -0.1, "the VP schedule needs 0 < beta_min <= beta_max"),
+    ("beta_max", 0.05, "the VP schedule needs 0 < beta_min <= beta_max"),
+    ("time_embed_dim", 0, "time_embed_dim must be >= 1"),
+    ("gp_max_iter", 0, "gp_max_iter must be >= 1"),
+    ("gp_ard", "yes", "GPDPConfig.gp_ard must be true or false, got 'yes'"),
+]
+
+
+@pytest.mark.parametrize("name,value,says", BAD_SETTINGS, ids=[f"{n}={v!r}" for n, v, _ in BAD_SETTINGS])
+def test_a_bad_setting_is_one_error_before_any_folder(name, value, says, tmp_path):
+    """Through the API: a wrong kind or range of a setting is a GPDPError naming it, before the run's folder is
+    made (a string learning rate failed inside Optax after the folder and config.json were written; a negative
+    one, a discount of 2 or a target rate of 5 trained without a word)."""
+    from conftest import make_dataset
+
+    from gpdp.api import train_gpdp
+
+    ds = make_dataset(n_episodes=2, ep_len=10, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    with pytest.raises(GPDPError) as exc:
+        train_gpdp(ds, tmp_path / "run", steps=10, **{name: value})
+    assert says in str(exc.value) and "\n" not in str(exc.value), str(exc.value)
+    assert not (tmp_path / "run").exists()
+
+
+def test_diffusion_ql_settings_and_seeds_are_checked_too(tmp_path):
+    from gpdp.api import collect_dataset, evaluate, load_policy, train_dql
+
+    for settings, says in (({"eta": -1.0}, "eta and grad_norm must be >= 0"),
+                           ({"ema_decay": 1.5}, "ema_decay must be in [0, 1]"),
+                           ({"num_candidates": 0}, "ema_every and num_candidates must be >= 1"),
+                           ({"selection": "best"}, "unknown selection 'best'")):
+        with pytest.raises(GPDPError, match=re.escape(says)):
+            DQLConfig(**settings)
+    with pytest.raises(GPDPError, match="seed must be an integer, got '0'"):
+        train_dql(_tiny_dataset(), tmp_path / "run", steps=10, seed="0")
+    assert not (tmp_path / "run").exists()
+    with pytest.raises(GPDPError, match="seed must be an integer, got 1.5"):
+        evaluate(load_policy("random", env_id="Walker2d-v5"), episodes=1, seed=1.5)
+    with pytest.raises(GPDPError, match="size must be a positive integer, got 0"):
+        collect_dataset(size=0)
+    assert GPDPConfig(hidden=[8, 8]).hidden == (8, 8)  # a list, as JSON gives it, is kept as a tuple
+
+
+def _tiny_dataset():
+    from conftest import make_dataset
+
+    return make_dataset(n_episodes=2, ep_len=10, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
 
 def _subparsers(parser):
     for action in parser._actions:

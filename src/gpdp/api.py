@@ -16,6 +16,7 @@ single setting given as a keyword argument, which wins.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from pathlib import Path
 from typing import Any
 
@@ -48,8 +49,8 @@ def collect_dataset(behaviour: str | Path = "Walker2d-v5", size: int = 1_000_000
     from gpdp.collect import collect_dataset as _collect
     from gpdp.collect import load_behaviour_policy
 
-    return _collect(load_behaviour_policy(str(behaviour)), size, seed, num_envs=num_envs, progress=progress,
-                    reset_seeds=reset_seeds)
+    return _collect(load_behaviour_policy(str(behaviour)), _positive(size, "size"), _seed(seed),
+                    num_envs=_positive(num_envs, "num_envs"), progress=progress, reset_seeds=reset_seeds)
 
 
 def _dataset(dataset: OfflineDataset | str | Path) -> tuple[OfflineDataset, str | None]:
@@ -74,6 +75,12 @@ def _positive(value: Any, name: str) -> int:
 
 def _steps(steps: Any) -> int:
     return _positive(steps, "steps")
+
+
+def _seed(seed: Any) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+        raise GPDPError(f"seed must be an integer, got {seed!r}")
+    return int(seed)
 
 
 def _loop(algorithm: str, updates_per_dispatch, checkpoint_every, log_every) -> dict[str, int]:
@@ -113,7 +120,7 @@ def train_gpdp(dataset: OfflineDataset | str | Path, out: str | Path, steps: int
 
     ds, path = _dataset(dataset)
     loop = _loop("gpdp", updates_per_dispatch, checkpoint_every, log_every)
-    return _train(_config(GPDPConfig, profile, settings), ds, out, steps=_steps(steps), seed=seed, resume=resume,
+    return _train(_config(GPDPConfig, profile, settings), ds, out, steps=_steps(steps), seed=_seed(seed), resume=resume,
                   force=force, progress=progress, dataset_path=path, snapshot_every=snapshot_every, profile=profile,
                   **loop)
 
@@ -129,7 +136,7 @@ def train_dql(dataset: OfflineDataset | str | Path, out: str | Path, steps: int 
 
     ds, path = _dataset(dataset)
     loop = _loop("dql", updates_per_dispatch, checkpoint_every, log_every)
-    return _train(_config(DQLConfig, profile, settings), ds, out, steps=_steps(steps), seed=seed, resume=resume,
+    return _train(_config(DQLConfig, profile, settings), ds, out, steps=_steps(steps), seed=_seed(seed), resume=resume,
                   force=force, progress=progress, dataset_path=path, snapshot_every=snapshot_every, profile=profile,
                   **loop)
 
@@ -147,7 +154,7 @@ def train_sac(out: str | Path, env_id: str = "Walker2d-v5", steps: int = 1_000_0
     from gpdp.agents.sac import behaviour_config
     from gpdp.agents.sac import train_sac as _train
 
-    cfg = behaviour_config(profile, **{**settings, "env_id": env_id, "total_steps": _steps(steps), "seed": seed})
+    cfg = behaviour_config(profile, **{**settings, "env_id": env_id, "total_steps": _steps(steps), "seed": _seed(seed)})
     return _train(cfg, out, resume=resume, force=force, progress=progress, profile=profile)
 
 
@@ -167,7 +174,7 @@ def load_policy(spec: str, env_id: str | None = None, seed: int = 0, guidance: b
         env_id = trained_env_id(spec)
         if env_id is None:
             raise GPDPError("the random policy needs env_id")
-    policy = _load(spec, env_id, seed=seed, guidance=guidance, **options)
+    policy = _load(spec, env_id, seed=_seed(seed), guidance=guidance, **options)
     policy.env_id = env_id
     return policy
 
@@ -187,6 +194,7 @@ def evaluate(policy, env_id: str | None = None, condition: str = "normal", episo
     env_id = env_id or getattr(policy, "env_id", None)
     if not env_id:
         raise GPDPError("evaluate needs env_id for a policy that does not carry one")
+    seed = _seed(seed)
     if condition == "both":
         return {c: _evaluate(policy, env_id, c, episodes, seed, progress=progress, episode_seeds=episode_seeds)
                 for c in CONDITIONS}

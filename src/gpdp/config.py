@@ -6,8 +6,11 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import numbers
 import textwrap
 import typing
+
+from gpdp.errors import GPDPError
 
 # The offline training loop's settings (gpdp.training.run_training), one table for the API (`gpdp.train_gpdp`,
 # `gpdp.train_dql`), `gpdp train` and `gpdp sweep`, so a run started by one resumes by another. Diffusion-QL's
@@ -17,6 +20,33 @@ LOOP_DEFAULTS: dict[str, dict[str, int]] = {
     "dql": {"updates_per_dispatch": 100, "checkpoint_every": 50_000, "log_every": 5_000},
 }
 
+
+
+_KINDS_OF_VALUE = {"int": (numbers.Integral, "an integer"), "float": (numbers.Real, "a number"),
+                   "str": (str, "a string"), "bool": (bool, "true or false")}
+
+
+def check_field_types(config) -> None:
+    """Every field of a config dataclass holds a value of its annotated kind (int, float, str, bool, a tuple of
+    ints, each optionally `| None`), else a GPDPError naming it: a string learning rate or a boolean batch size
+    would otherwise fail deep inside JAX or Optax, after the run's folder was made. Other annotations: unchecked."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        annotation = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+        base = annotation.removesuffix("| None").strip()
+        if value is None and base != annotation:
+            continue
+        if base in _KINDS_OF_VALUE:
+            kind, words = _KINDS_OF_VALUE[base]
+            ok = isinstance(value, kind) and (base == "bool" or not isinstance(value, bool))
+        elif base == "tuple[int, ...]":
+            words = "a list of integers"
+            ok = isinstance(value, (tuple, list)) and all(
+                isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in value)
+        else:
+            continue
+        if not ok:
+            raise GPDPError(f"{type(config).__name__}.{f.name} must be {words}, got {value!r}")
 
 def loop_settings(algorithm: str, **given: int | None) -> dict[str, int]:
     """The loop settings of `algorithm` (gpdp | dql): its defaults, with those given (not None) replacing them."""

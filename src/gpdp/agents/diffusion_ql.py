@@ -68,6 +68,13 @@ class DQLConfig(DiffusionAgentConfig):
         super().__post_init__()
         if self.selection not in SELECTIONS:
             raise GPDPError(f"unknown selection {self.selection!r}; choose one of {', '.join(SELECTIONS)}")
+        if self.eta < 0 or self.grad_norm < 0:
+            raise GPDPError(f"eta and grad_norm must be >= 0 (grad_norm 0: no clipping), got {self.eta}, "
+                            f"{self.grad_norm}")
+        if not 0.0 <= self.ema_decay <= 1.0:
+            raise GPDPError(f"ema_decay must be in [0, 1], got {self.ema_decay}")
+        if self.ema_every < 1 or self.ema_start < 0 or self.num_candidates < 1:
+            raise GPDPError("ema_every and num_candidates must be >= 1, ema_start >= 0")
 
 
 register_config_loader(KIND, lambda saved: asdict(DQLConfig.from_dict(saved)))

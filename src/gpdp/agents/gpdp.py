@@ -113,6 +113,8 @@ class GPDPConfig(DiffusionAgentConfig):
             raise GPDPError("gp_points, gp_episodes and num_action_samples must be >= 1")
         if self.gp_inducing < 0:
             raise GPDPError("gp_inducing must be >= 0 (0: the exact GP)")
+        if self.gp_max_iter < 1:
+            raise GPDPError("gp_max_iter must be >= 1")
 
     @property
     def fixed_signal_variance(self) -> float | None:

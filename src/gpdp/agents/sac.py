@@ -428,6 +428,9 @@ def behaviour_config(profile: str | None = None, *, alpha: float | str | None = 
 
 def check_sac_config(config: SACConfig) -> None:
     """Reject settings that would train something else than asked, before anything is written."""
+    from gpdp.config import check_field_types
+
+    check_field_types(config)
     if config.reset_seeds not in RESET_SEEDS:
         raise GPDPError(f"unknown reset seeds {config.reset_seeds!r}; choose one of {', '.join(RESET_SEEDS)}")
     if config.alpha is not None and not (np.isfinite(config.alpha) and config.alpha > 0):
