@@ -104,6 +104,25 @@ def test_resume_is_bit_identical(tmp_path):
     assert history["resumed"][0]["from_step"] == 900 - rest["steps_this_call"]
 
 
+
+@pytest.mark.parametrize("setting,says", [
+    ({"learning_rate": 0.0}, "learning_rate must be a positive number"),
+    ({"learning_rate": "3e-4"}, "SACConfig.learning_rate must be a number, got '3e-4'"),
+    ({"discount": -0.1}, "discount must be in [0, 1]"),
+    ({"polyak": 0.0}, "polyak must be in (0, 1]"),
+    ({"init_temperature": -1.0}, "init_temperature must be a positive number"),
+    ({"batch_size": 0}, "batch_size, buffer_size, total_steps"),
+    ({"hidden": ()}, "every hidden width must be >= 1"),
+    ({"alpha": -0.2}, "--alpha must be 'auto' or a positive number"),
+    ({"total_steps": 1e6}, "SACConfig.total_steps must be an integer, got 1000000.0"),
+])
+def test_a_bad_sac_setting_is_an_error_when_the_config_is_made(setting, says):
+    """The config is checked when made, as the diffusion agents' are (before, only when a SAC agent was built)."""
+    with pytest.raises(GPDPError) as exc:
+        SACConfig(**setting)
+    assert says in str(exc.value), str(exc.value)
+    assert SACConfig(hidden=[32, 32]).hidden == (32, 32)
+
 def test_resume_refuses_other_config(tmp_path):
     cfg = SACConfig(total_steps=300, warmup_steps=100, hidden=(16, 16), batch_size=16, eval_every=300,
                     eval_episodes=1, checkpoint_every=100)

@@ -166,7 +166,15 @@ def test_committed_walker2d_sweep_lists_the_campaign(capsys, monkeypatch):
 def test_bad_values_at_dry_run_are_one_error_line_and_write_nothing(tmp_path, capsys):
     out = tmp_path / "never"
     for text, said in ((TINY.replace("steps = 1000\n", "steps = 30\n"), "30 is not a multiple of updates_per_dispatch"),
-                       (TINY.replace("gp_points = 50", 'gp_points = "many"'), "gp_points: expected int, got 'many'")):
+                       (TINY.replace("gp_points = 50", 'gp_points = "many"'), "gp_points: expected int, got 'many'"),
+                       # the behaviour agent's SACConfig, built as its step builds it (this passed, and failed
+                       # only when the step trained)
+                       (TINY.replace("config = {{hidden = [16, 16], batch_size = 32}}",
+                                     "config = {{hidden = [16, 16], batch_size = 32, learning_rate = -3}}"),
+                        "[behaviour][config]: learning_rate must be a positive number, got -3"),
+                       (TINY.replace("config = {{hidden = [16, 16], batch_size = 32}}",
+                                     "config = {{hidden = [16, 16], batch_size = 32, polyak = 2.0}}"),
+                        "[behaviour][config]: polyak must be in (0, 1], got 2.0")):
         f = write_sweep(tmp_path, out, text)
         assert main(["sweep", str(f), "--dry-run"]) == 2
         err = capsys.readouterr().err.strip().splitlines()

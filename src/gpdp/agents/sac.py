@@ -22,6 +22,7 @@ import csv
 import dataclasses
 import hashlib
 import json
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -101,6 +102,11 @@ class SACConfig:
     """Episodes per periodic evaluation."""
     checkpoint_every: int = 50_000
     """Checkpoint (params, optimiser, replay buffer, RNG) at the first episode end after this many steps."""
+
+    def __post_init__(self):
+        if isinstance(self.hidden, list):  # from JSON or a user's list: the frozen config keeps a tuple
+            object.__setattr__(self, "hidden", tuple(self.hidden))
+        check_sac_config(self)
 
 
 class Batch(NamedTuple):
@@ -431,6 +437,18 @@ def check_sac_config(config: SACConfig) -> None:
     from gpdp.config import check_field_types
 
     check_field_types(config)
+    if not (math.isfinite(config.learning_rate) and config.learning_rate > 0):
+        raise GPDPError(f"learning_rate must be a positive number, got {config.learning_rate}")
+    if not 0.0 <= config.discount <= 1.0:
+        raise GPDPError(f"discount must be in [0, 1], got {config.discount}")
+    if not 0.0 < config.polyak <= 1.0:
+        raise GPDPError(f"polyak must be in (0, 1], got {config.polyak}")
+    if not (math.isfinite(config.init_temperature) and config.init_temperature > 0):
+        raise GPDPError(f"init_temperature must be a positive number, got {config.init_temperature}")
+    if min(config.batch_size, config.buffer_size, config.total_steps, config.eval_every, config.eval_episodes,
+           config.checkpoint_every, *config.hidden, 1) < 1 or not config.hidden:
+        raise GPDPError("batch_size, buffer_size, total_steps, eval_every, eval_episodes, checkpoint_every and every "
+                        "hidden width must be >= 1")
     if config.reset_seeds not in RESET_SEEDS:
         raise GPDPError(f"unknown reset seeds {config.reset_seeds!r}; choose one of {', '.join(RESET_SEEDS)}")
     if config.alpha is not None and not (np.isfinite(config.alpha) and config.alpha > 0):

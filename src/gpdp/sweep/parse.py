@@ -229,7 +229,7 @@ def _behaviour(spec: dict, task: str, env: str, out: Path, where: _Where) -> Beh
     if alpha is not None and alpha != "auto":
         _number(alpha, "alpha", where)
     reset = spec.get("reset_seeds")
-    return BehaviourStep(
+    step = BehaviourStep(
         name=f"{task} behaviour", task=task, env=env, out=out / "sac",
         steps=_int(spec.get("steps", 1_000_000), "steps", where),
         seed=_seed(spec.get("seed", 0), "seed", where),
@@ -242,6 +242,14 @@ def _behaviour(spec: dict, task: str, env: str, out: Path, where: _Where) -> Beh
         checkpoint_every=_int(spec.get("checkpoint_every", 50_000), "checkpoint_every", where),
         config=tuple(config.items()), num_cpus=_number(spec.get("num_cpus", 1), "num_cpus", where),
         num_gpus=_number(spec.get("num_gpus", 0), "num_gpus", where))
+    try:  # the SACConfig it trains, as the step makes it: a bad value is an error here, not when the step runs
+        sac.behaviour_config(step.profile, alpha=step.alpha, reset_seeds=step.reset_seeds,
+                             warmup_steps=step.warmup_steps, env_id=env, total_steps=step.steps, seed=step.seed,
+                             eval_every=step.eval_every, eval_episodes=step.eval_episodes,
+                             checkpoint_every=step.checkpoint_every, **config)
+    except GPDPError as exc:
+        raise where.at("[config]").error("", str(exc)) from None
+    return step
 
 
 def _dataset(spec: dict, task: str, env: str, out: Path, policy: str, needs: tuple[str, ...],
