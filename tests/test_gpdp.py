@@ -1,4 +1,5 @@
 import json
+import re
 import time
 
 import jax
@@ -271,6 +272,9 @@ def test_snapshots_survive_resume_and_load_as_agents(tmp_path):
     _, final = load_params(tmp_path / "a", "agent", kind="gpdp")
     assert final["params_hash"] == ma["params_hash"]
     snap = tmp_path / "a" / "snapshots" / "step-0000100"
+    with pytest.raises(CheckpointError, match=re.escape(f"--refit-guidance --dataset DATASET --out {snap}`, or "
+                                                        f"evaluate the unguided policy as diffusion:{snap})")):
+        GPDPPolicy.load(snap)  # a snapshot has no guidance: the error says how to fit it, or what to load instead
     refit_guidance(snap, dataset=ds, overrides={})  # as experiments/paper_scale.py fits a snapshot's guidance
     GPDPPolicy.load(snap).act(np.zeros((2, 17), np.float32))
     # a run trained only to a snapshot's updates is that snapshot, its guidance fitted at its end included: a

@@ -298,7 +298,10 @@ class Guidance:
                            int(z["episode_index"]), float(z["episode_return"]), float(z["fit_seconds"]), source,
                            standardized, candidates, episodes)
         except FileNotFoundError:
-            raise CheckpointError(f"guidance file not found: {path} (was the run finished?)") from None
+            folder = Path(path).parent
+            raise CheckpointError(f"guidance file not found: {path} (a run's snapshots and an unfinished run have "
+                                  f"none: fit it with `gpdp train gpdp --refit-guidance --dataset DATASET --out "
+                                  f"{folder}`, or evaluate the unguided policy as diffusion:{folder})") from None
         except (KeyError, ValueError, OSError) as exc:
             raise CheckpointError(f"cannot read guidance {path}: {type(exc).__name__}: {exc}") from None
 
