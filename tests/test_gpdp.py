@@ -214,6 +214,27 @@ def test_resume_gives_identical_parameters(tmp_path):
 
 
 
+
+def test_info_on_a_stopped_run_says_how_far_it_got_and_whether_its_state_is_whole(tmp_path, capsys):
+    """`gpdp info RUN` on a run stopped before its end (no agent yet, only its resumable state): its step of the
+    total, whether state.msgpack is the state loop.json names (what a resume checks first), its snapshots."""
+    from gpdp.cli import main
+
+    ds = make_dataset(n_episodes=4, ep_len=30, obs_dim=17, act_dim=6, env_id="Walker2d-v5")
+    run = tmp_path / "run"
+    train_gpdp(TINY, ds, run, steps=300, updates_per_dispatch=50, log_every=100, checkpoint_every=100,
+               snapshot_every=100, stop_after=250, progress=False)
+    assert main(["info", str(run)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == f"unfinished run: {run}" and out[1] == "kind: gpdp  step: 200 of 300  seed: 0", out
+    assert out[2].startswith("state: state.msgpack is the state loop.json names (hash ") and \
+        out[2].endswith("a resume continues from step 200"), out
+    assert "snapshots: 2 (step-0000100 ... step-0000200)" in out and out[-1].startswith("resume: ")
+    loop = json.loads((run / "loop.json").read_text())
+    (run / "loop.json").write_text(json.dumps({**loop, "state_hash": "0" * 64}))
+    assert main(["info", str(run)]) == 0
+    assert "state: state.msgpack does NOT match loop.json" in capsys.readouterr().out
+
 def test_a_short_run_extended_with_more_steps_is_told_its_updates_per_dispatch(tmp_path):
     """A run of fewer updates than the default per dispatch runs them in one dispatch (min(500, steps)), so
     `--steps 40 --resume` after 20 asked for another dispatch size; the refusal says which to pass, and with it

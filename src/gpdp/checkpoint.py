@@ -459,6 +459,8 @@ def describe_checkpoint(directory: str | os.PathLike) -> str:
     headers = sorted(p for p in directory.glob("*.json")
                      if p.with_suffix(".msgpack").exists())
     if not headers:
+        if (directory / "loop.json").exists() and (directory / "state.msgpack").exists():
+            return _describe_unfinished_run(directory)
         raise CheckpointError(f"{directory} holds no checkpoint (no NAME.json beside a NAME.msgpack)")
     lines = [f"checkpoint: {directory}"]
     for header in headers:
@@ -500,6 +502,42 @@ def describe_checkpoint(directory: str | os.PathLike) -> str:
         lines += _describe_shipped(read_json(shipped, "shipped-agent record"))
     return "\n".join(lines)
 
+
+
+def _describe_unfinished_run(directory: Path) -> str:
+    """A training run stopped before its end (its resumable state, no agent yet): how far it got, whether its
+    state file is the one its loop.json names (what a resume checks first), where it last ran, its snapshots."""
+    config = read_json(directory / "config.json", "run config") if (directory / "config.json").exists() else {}
+    for _ in range(2):  # a run still training may write its next checkpoint between the two reads: read again
+        loop = read_json(directory / "loop.json", "loop state")
+        state_hash = params_hash(tree_from_bytes((directory / "state.msgpack").read_bytes(),
+                                                 directory / "state.msgpack"))
+        if state_hash == loop.get("state_hash"):
+            break
+    total = config.get("steps", config.get("total_steps"))
+    snapshots = sorted(p.name for p in (directory / "snapshots").glob("step-*")) if (directory / "snapshots").is_dir() \
+        else []
+    kinds = {read_json(directory / "snapshots" / n / "agent.json", "snapshot header").get("kind")
+             for n in snapshots[-1:] if (directory / "snapshots" / n / "agent.json").exists()}
+    kind = kinds.pop() if kinds else ("dql" if "eta" in config else "gpdp" if "expectile" in config else "sac"
+                                      if "polyak" in config else "unknown")
+    lines = [f"unfinished run: {directory}",
+             f"kind: {kind}  step: {int(loop['step']):,} of {f'{int(total):,}' if total else '?'}  "
+             f"seed: {config.get('seed', '?')}"]
+    if state_hash == loop.get("state_hash"):
+        lines.append(f"state: state.msgpack is the state loop.json names (hash {state_hash[:12]}); a resume continues "
+                     f"from step {int(loop['step']):,}")
+    else:
+        lines.append(f"state: state.msgpack does NOT match loop.json (hash {state_hash[:12]}, loop.json names "
+                     f"{str(loop.get('state_hash'))[:12]}): a resume refuses it")
+    then = last_machine(directory)
+    if then is not None:
+        lines.append(f"last ran on: {machine_phrase(then)}")
+    if snapshots:
+        lines.append(f"snapshots: {len(snapshots)} ({snapshots[0]} ... {snapshots[-1]})")
+    lines.append(f"resume: the command that started it, with --resume (gpdp train {kind} ... --out {directory} "
+                 "--resume), or the sweep that runs it again")
+    return "\n".join(lines)
 
 def _describe_shipped(rec: dict) -> list[str]:
     """The provenance lines of an agent shipped with the package (its `shipped.json`)."""
