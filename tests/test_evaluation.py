@@ -157,3 +157,14 @@ def test_run_episodes_records_the_observation_each_action_was_taken_in():
     np.testing.assert_array_equal(eps[0].observations[0], first.astype(np.float32))
     assert not np.array_equal(eps[0].observations[0], eps[1].observations[0])
     assert run_episodes(Zero(), "Hopper-v5", [5])[0].observations is None
+
+
+def test_a_policy_evaluated_on_another_task_of_the_same_sizes_is_warned_about(tmp_path, capsys):
+    """Walker2d-v5 and HalfCheetah-v5 both have 17 observations and 6 actions, so a Walker2d agent runs there
+    without any size error: the evaluation says on stderr which task it was trained on, and still runs."""
+    argv = ["evaluate", "--policy", "sac-d:Walker2d-v5", "--episodes", "1", "--condition", "normal", "--quiet"]
+    assert main([*argv, "--env", "HalfCheetah-v5", "--out", str(tmp_path / "a.json")]) == 0
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "gpdp: warning: sac-d:Walker2d-v5 was trained on Walker2d-v5; evaluating it on HalfCheetah-v5"]
+    assert main([*argv, "--out", str(tmp_path / "b.json")]) == 0
+    assert "warning" not in capsys.readouterr().err
