@@ -129,7 +129,10 @@ def load_policy(spec: str, env_id: str, seed: int = 0, guidance: bool = True, **
     if policy.obs_dim != es.obs_dim or policy.action_dim != es.action_dim:
         raise GPDPError(f"{spec} was trained for observations of dim {policy.obs_dim} and actions of dim "
                         f"{policy.action_dim}, but {env_id} has {es.obs_dim} and {es.action_dim}")
-    trained = trained_env_id(spec)
+    try:
+        trained = trained_env_id(spec)
+    except GPDPError:  # a header that names no environment (a dataset without env_id): nothing to compare
+        trained = None
     if trained and trained != env_id:  # the same dimensions (Walker2d-v5 and HalfCheetah-v5: 17 and 6) run silently
         import sys
 
