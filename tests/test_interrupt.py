@@ -178,3 +178,26 @@ def test_nested_stops_share_the_first_signal():
             time.sleep(0.01)
             assert inner.requested and inner.first_signal == signal.SIGINT
         assert outer.requested
+
+
+@pytest.mark.parametrize("argv,says", [
+    (["evaluate", "--policy", "random", "--episodes", "1"],
+     "gpdp: aborted by Ctrl-C: gpdp evaluate wrote nothing; run it again"),
+    (["sweep", "no-such.toml"],
+     "gpdp: aborted by Ctrl-C: run the same gpdp sweep again to go on from the steps it finished and the "
+     "checkpoints it kept"),
+    (["train", "gpdp", "--dataset", "no-such.npz"],
+     "gpdp: aborted by Ctrl-C: what was computed since the last checkpoint is lost; run the same command with "
+     "--resume to continue from that checkpoint"),
+])
+def test_an_abort_says_what_to_do_for_the_command_it_stopped(argv, says, monkeypatch, capsys):
+    """A Ctrl-C outside a checkpointed step: only the commands that take --resume are told to pass it (evaluate
+    was told to, and has no such option)."""
+    from gpdp import cli
+
+    def ctrl_c(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setitem(cli.HANDLERS, argv[0], ctrl_c)
+    assert cli.main(argv) == 130
+    assert capsys.readouterr().err.strip().splitlines() == [says]

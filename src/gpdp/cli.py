@@ -684,8 +684,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"gpdp: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # outside a long step's checkpointing, or a second Ctrl-C inside one
-        print("gpdp: aborted by Ctrl-C: what was computed since the last checkpoint is lost; run the same command "
-              "with --resume to continue from that checkpoint", file=sys.stderr)
+        if hasattr(args, "resume"):
+            print("gpdp: aborted by Ctrl-C: what was computed since the last checkpoint is lost; run the same "
+                  "command with --resume to continue from that checkpoint", file=sys.stderr)
+        elif args.command in ("sweep", "reproduce"):  # each step skipped when its output exists
+            print(f"gpdp: aborted by Ctrl-C: run the same gpdp {args.command} again to go on from the steps it "
+                  "finished and the checkpoints it kept", file=sys.stderr)
+        else:  # evaluate, render, dataset, ...: no checkpoint, and their output is written whole at the end
+            print(f"gpdp: aborted by Ctrl-C: gpdp {args.command} wrote nothing; run it again", file=sys.stderr)
         return 130
 
 
