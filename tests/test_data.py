@@ -188,3 +188,12 @@ def test_minari_write_checks_the_id_first_and_leaves_nothing_half_written(tmp_pa
     monkeypatch.undo()
     ds.to_minari("gpdp/test/broken-v0", root=root)  # the id is free again
     np.testing.assert_array_equal(OfflineDataset.from_minari("gpdp/test/broken-v0", root=root).actions, ds.actions)
+
+
+def test_a_minari_dataset_not_on_this_machine_says_how_to_fetch_it(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("minari", reason="the optional 'minari' extra is not installed")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    assert main(["dataset", "info", "minari:gpdp/none-v0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("gpdp: error: cannot load Minari dataset 'gpdp/none-v0': "), err
+    assert "download=True" not in err[0] and "`minari download ID` fetches a published one" in err[0], err

@@ -385,7 +385,10 @@ class OfflineDataset:
                 try:
                     ds = minari.load_dataset(dataset_or_id, download=False)
                 except Exception as exc:  # minari raises FileNotFoundError, ValueError, KeyError...
-                    raise DatasetError(f"cannot load Minari dataset {dataset_or_id!r}: {exc}") from None
+                    said = str(exc).replace(" Use download=True to download the dataset.", "")
+                    hint = (" (gpdp reads local Minari datasets; `minari download ID` fetches a published one)"
+                            if isinstance(exc, FileNotFoundError) else "")
+                    raise DatasetError(f"cannot load Minari dataset {dataset_or_id!r}: {said}{hint}") from None
             else:
                 ds = dataset_or_id
             parts: dict[str, list] = {k: [] for k in FIELDS}
