@@ -517,10 +517,12 @@ def _describe_unfinished_run(directory: Path) -> str:
     total = config.get("steps", config.get("total_steps"))
     snapshots = sorted(p.name for p in (directory / "snapshots").glob("step-*")) if (directory / "snapshots").is_dir() \
         else []
-    kinds = {read_json(directory / "snapshots" / n / "agent.json", "snapshot header").get("kind")
-             for n in snapshots[-1:] if (directory / "snapshots" / n / "agent.json").exists()}
-    kind = kinds.pop() if kinds else ("dql" if "eta" in config else "gpdp" if "expectile" in config else "sac"
-                                      if "polyak" in config else "unknown")
+    last = directory / "snapshots" / snapshots[-1] / "agent.json" if snapshots else None
+    if last is not None and last.exists():
+        kind = read_json(last, "snapshot header").get("kind")
+    else:  # no snapshot yet: a field only that agent's config has
+        kind = next((k for field, k in (("eta", "dql"), ("expectile", "gpdp"), ("polyak", "sac")) if field in config),
+                    "unknown")
     lines = [f"unfinished run: {directory}",
              f"kind: {kind}  step: {int(loop['step']):,} of {f'{int(total):,}' if total else '?'}  "
              f"seed: {config.get('seed', '?')}"]

@@ -6,6 +6,7 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import math
 import numbers
 import textwrap
 import typing
@@ -29,7 +30,8 @@ _KINDS_OF_VALUE = {"int": (numbers.Integral, "an integer"), "float": (numbers.Re
 def check_field_types(config) -> None:
     """Every field of a config dataclass holds a value of its annotated kind (int, float, str, bool, a tuple of
     ints, each optionally `| None`), else a GPDPError naming it: a string learning rate or a boolean batch size
-    would otherwise fail deep inside JAX or Optax, after the run's folder was made. Other annotations: unchecked."""
+    would otherwise fail deep inside JAX or Optax, after the run's folder was made. Other annotations: unchecked.
+    A tuple field given as a list (from JSON, or a user's) is stored as a tuple: the configs are frozen."""
     for f in dataclasses.fields(config):
         value = getattr(config, f.name)
         annotation = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
@@ -43,10 +45,24 @@ def check_field_types(config) -> None:
             words = "a list of integers"
             ok = isinstance(value, (tuple, list)) and all(
                 isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in value)
+            if ok and isinstance(value, list):
+                object.__setattr__(config, f.name, tuple(value))
         else:
             continue
         if not ok:
             raise GPDPError(f"{type(config).__name__}.{f.name} must be {words}, got {value!r}")
+
+def check_optimisation(config, target_rate: str) -> None:
+    """The settings every agent's optimisation shares: a positive learning rate, a discount in [0, 1], and the
+    Polyak rate of its target network (the field `target_rate`) in (0, 1]."""
+    if not (math.isfinite(config.learning_rate) and config.learning_rate > 0):
+        raise GPDPError(f"learning_rate must be a positive number, got {config.learning_rate}")
+    if not 0.0 <= config.discount <= 1.0:
+        raise GPDPError(f"discount must be in [0, 1], got {config.discount}")
+    rate = getattr(config, target_rate)
+    if not 0.0 < rate <= 1.0:
+        raise GPDPError(f"{target_rate} must be in (0, 1], got {rate}")
+
 
 def loop_settings(algorithm: str, **given: int | None) -> dict[str, int]:
     """The loop settings of `algorithm` (gpdp | dql): its defaults, with those given (not None) replacing them."""

@@ -52,20 +52,13 @@ class DiffusionAgentConfig:
     samples with; the recommended profile) or beta (Sigma_theta = beta_i, paper eq. 3); training is unaffected."""
 
     def __post_init__(self):
-        from gpdp.config import check_field_types
+        from gpdp.config import check_field_types, check_optimisation
         from gpdp.nets import ACTIVATIONS
 
         check_field_types(self)
-        if isinstance(self.hidden, list):  # from JSON or a user's list: the frozen config keeps a tuple
-            object.__setattr__(self, "hidden", tuple(self.hidden))
         if self.activation not in ACTIVATIONS:
             raise GPDPError(f"unknown activation {self.activation!r}; choose one of {', '.join(ACTIVATIONS)}")
-        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
-            raise GPDPError(f"learning_rate must be a positive number, got {self.learning_rate}")
-        if not 0.0 <= self.discount <= 1.0:
-            raise GPDPError(f"discount must be in [0, 1], got {self.discount}")
-        if not 0.0 < self.target_update_rate <= 1.0:
-            raise GPDPError(f"target_update_rate must be in (0, 1], got {self.target_update_rate}")
+        check_optimisation(self, "target_update_rate")
         if not (0.0 < self.beta_min <= self.beta_max and math.isfinite(self.beta_max)):
             raise GPDPError(f"the VP schedule needs 0 < beta_min <= beta_max, got {self.beta_min}, {self.beta_max}")
         if self.time_embed_dim < 1:

@@ -104,8 +104,6 @@ class SACConfig:
     """Checkpoint (params, optimiser, replay buffer, RNG) at the first episode end after this many steps."""
 
     def __post_init__(self):
-        if isinstance(self.hidden, list):  # from JSON or a user's list: the frozen config keeps a tuple
-            object.__setattr__(self, "hidden", tuple(self.hidden))
         check_sac_config(self)
 
 
@@ -192,7 +190,6 @@ class SAC:
     """Networks, optimiser and the pure update/act functions for one configuration."""
 
     def __init__(self, config: SACConfig, obs_dim: int, action_dim: int):
-        check_sac_config(config)
         self.config = config
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.actor_net = Actor(tuple(config.hidden), action_dim)
@@ -434,15 +431,10 @@ def behaviour_config(profile: str | None = None, *, alpha: float | str | None = 
 
 def check_sac_config(config: SACConfig) -> None:
     """Reject settings that would train something else than asked, before anything is written."""
-    from gpdp.config import check_field_types
+    from gpdp.config import check_field_types, check_optimisation
 
     check_field_types(config)
-    if not (math.isfinite(config.learning_rate) and config.learning_rate > 0):
-        raise GPDPError(f"learning_rate must be a positive number, got {config.learning_rate}")
-    if not 0.0 <= config.discount <= 1.0:
-        raise GPDPError(f"discount must be in [0, 1], got {config.discount}")
-    if not 0.0 < config.polyak <= 1.0:
-        raise GPDPError(f"polyak must be in (0, 1], got {config.polyak}")
+    check_optimisation(config, "polyak")
     if not (math.isfinite(config.init_temperature) and config.init_temperature > 0):
         raise GPDPError(f"init_temperature must be a positive number, got {config.init_temperature}")
     if min(config.batch_size, config.buffer_size, config.total_steps, config.eval_every, config.eval_episodes,
@@ -518,7 +510,6 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     from gpdp.evaluation import evaluate
 
     out = output_folder(out, create=False)
-    check_sac_config(config)
     ckpt_file = out / "loop.json"
     if out.exists() and any(out.iterdir()) and not resume:
         if not force:

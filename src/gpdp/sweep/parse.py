@@ -199,6 +199,13 @@ def _merged_behaviour(defaults: dict, override: Any, where: _Where) -> dict:
     return {**defaults, **own}
 
 
+def _behaviour_config(step: BehaviourStep):
+    """The SACConfig a behaviour step trains (its profile's settings, then the file's)."""
+    return _sac().behaviour_config(step.profile, alpha=step.alpha, reset_seeds=step.reset_seeds,
+                                   warmup_steps=step.warmup_steps, env_id=step.env, total_steps=step.steps,
+                                   seed=step.seed, eval_every=step.eval_every, eval_episodes=step.eval_episodes,
+                                   checkpoint_every=step.checkpoint_every, **dict(step.config))
+
 def _behaviour(spec: dict, task: str, env: str, out: Path, where: _Where) -> BehaviourStep | str:
     """A BehaviourStep when the sweep trains the agent, else the agent's folder (or the env id: shipped)."""
     from gpdp.policies import shipped_agent_dir
@@ -242,11 +249,8 @@ def _behaviour(spec: dict, task: str, env: str, out: Path, where: _Where) -> Beh
         checkpoint_every=_int(spec.get("checkpoint_every", 50_000), "checkpoint_every", where),
         config=tuple(config.items()), num_cpus=_number(spec.get("num_cpus", 1), "num_cpus", where),
         num_gpus=_number(spec.get("num_gpus", 0), "num_gpus", where))
-    try:  # the SACConfig it trains, as the step makes it: a bad value is an error here, not when the step runs
-        sac.behaviour_config(step.profile, alpha=step.alpha, reset_seeds=step.reset_seeds,
-                             warmup_steps=step.warmup_steps, env_id=env, total_steps=step.steps, seed=step.seed,
-                             eval_every=step.eval_every, eval_episodes=step.eval_episodes,
-                             checkpoint_every=step.checkpoint_every, **config)
+    try:  # the SACConfig it trains, made here: a bad value is an error now, not when the step runs
+        _behaviour_config(step)
     except GPDPError as exc:
         raise where.at("[config]").error("", str(exc)) from None
     return step

@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 
 from gpdp.errors import GPDPError
-from gpdp.sweep.parse import _option_value, _Where
+from gpdp.sweep.parse import _behaviour_config, _option_value, _Where
 from gpdp.sweep.spec import BehaviourStep, DatasetStep, RunStep, Step, Sweep, _sac, agent_config_class
 
 
@@ -126,14 +126,6 @@ def _agent_defaults(algorithm: str) -> dict:
 
 def _behaviour_defaults() -> dict:
     return json.loads(json.dumps(dataclasses.asdict(_sac().SACConfig())))
-
-
-def _behaviour_config(step: BehaviourStep):
-    """The SACConfig a behaviour step trains (its profile's settings, then the file's)."""
-    return _sac().behaviour_config(step.profile, alpha=step.alpha, reset_seeds=step.reset_seeds,
-                                   warmup_steps=step.warmup_steps, env_id=step.env, total_steps=step.steps,
-                                   seed=step.seed, eval_every=step.eval_every, eval_episodes=step.eval_episodes,
-                                   checkpoint_every=step.checkpoint_every, **dict(step.config))
 
 
 def _behaviour_wanted(step: BehaviourStep) -> dict:
