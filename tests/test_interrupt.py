@@ -201,3 +201,65 @@ def test_an_abort_says_what_to_do_for_the_command_it_stopped(argv, says, monkeyp
     monkeypatch.setitem(cli.HANDLERS, argv[0], ctrl_c)
     assert cli.main(argv) == 130
     assert capsys.readouterr().err.strip().splitlines() == [says]
+
+
+@pytest.mark.parametrize("argv,says", [
+    (["evaluate", "--policy", "random", "--episodes", "1"],
+     "gpdp: aborted by SIGTERM: gpdp evaluate wrote nothing; run it again"),
+    (["sweep", "no-such.toml"],
+     "gpdp: aborted by SIGTERM: run the same gpdp sweep again to go on from the steps it finished and the "
+     "checkpoints it kept"),
+])
+def test_sigterm_outside_a_long_step_aborts_as_ctrl_c_does_with_exit_143(argv, says, monkeypatch, capsys):
+    from gpdp import cli
+
+    def terminated(args):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.5)
+        raise AssertionError("SIGTERM did not reach the command")
+
+    monkeypatch.setitem(cli.HANDLERS, argv[0], terminated)
+    before = signal.getsignal(signal.SIGTERM)
+    assert cli.main(argv) == 143
+    assert capsys.readouterr().err.strip().splitlines() == [says]
+    assert signal.getsignal(signal.SIGTERM) is before  # put back when the command returns
+
+
+def test_an_ignored_sigterm_stays_ignored_by_the_command_line(monkeypatch):
+    from gpdp import cli
+
+    seen = []
+    monkeypatch.setitem(cli.HANDLERS, "info", lambda args: seen.append(signal.getsignal(signal.SIGTERM)) or 0)
+    old = signal.signal(signal.SIGTERM, signal.SIG_IGN)  # as under nohup
+    try:
+        assert cli.main(["info", "x"]) == 0
+        assert seen == [signal.SIG_IGN] and signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _catches(pid: int, signum: int) -> bool:
+    """Whether process `pid` has a handler for `signum` (Linux: the SigCgt mask of /proc/PID/status)."""
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signum - 1) & 1)
+    return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/PID/status")
+def test_an_evaluation_stopped_by_sigterm_says_so_exits_143_and_writes_nothing(tmp_path):
+    """`timeout` or a scheduler stopping `gpdp evaluate`: it used to end silently by the signal's default."""
+    out = tmp_path / "eval.json"
+    argv = [sys.executable, "-m", "gpdp.cli", "evaluate", "--policy", "random", "--env", "HalfCheetah-v5",
+            "--episodes", "100", "--quiet", "--out", str(out)]  # about 14 s on 1 core, far longer than the wait
+    proc = subprocess.Popen(argv, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while proc.poll() is None and not _catches(proc.pid, signal.SIGTERM) and time.time() < deadline:
+        time.sleep(0.02)
+    time.sleep(1.0)  # into the imports and the evaluation
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines()[-1] == "gpdp: aborted by SIGTERM: gpdp evaluate wrote nothing; run it again"
+    assert list(tmp_path.iterdir()) == []
