@@ -209,6 +209,13 @@ def test_bad_sac_settings_are_one_error_line_and_write_nothing(tmp_path, capsys)
     with pytest.raises(GPDPError, match="unknown reset seeds"):
         train_sac(SACConfig(reset_seeds="other"), tmp_path / "run2", progress=False)
     assert not (tmp_path / "run2").exists()
+    for env_id, says in (("CartPole-v1", "CartPole-v1 is not a continuous-control task"),
+                          ("NoSuchEnv-v0", "cannot make environment 'NoSuchEnv-v0'")):
+        # the environment was made after the run folder, which stayed behind empty
+        assert main(["collect", "sac", "--env", env_id, "--out", str(tmp_path / "run3"), "--steps", "10"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"gpdp: error: {says}"), err
+        assert not (tmp_path / "run3").exists()
 
 
 # small runs whose action log spans several chunks of 64 steps: an uninterrupted one and one stopped between

@@ -514,16 +514,17 @@ def train_sac(config: SACConfig, out: str | Path, resume: bool = False, force: b
     if out.exists() and any(out.iterdir()) and not resume:
         if not force:
             raise GPDPError(f"{out} already holds a run; pass --resume to continue it or --force to start over")
+    # a bad env id or a task SAC cannot act in stops here, before the run folder is made
+    env = make_env(config.env_id, seed=config.seed)
+    obs_dim = int(np.prod(env.observation_space.shape))
+    action_dim = int(env.action_space.shape[0])
+    low = env.action_space.low.astype(np.float32)
+    high = env.action_space.high.astype(np.float32)
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        env.close()
+        raise GPDPError(f"{config.env_id} has unbounded actions; SAC here needs a bounded action space")
     output_folder(out)
     with training_lock(out):  # one trainer per run folder: a second one stops with an error
-
-        env = make_env(config.env_id, seed=config.seed)
-        obs_dim = int(np.prod(env.observation_space.shape))
-        action_dim = int(env.action_space.shape[0])
-        low = env.action_space.low.astype(np.float32)
-        high = env.action_space.high.astype(np.float32)
-        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
-            raise GPDPError(f"{config.env_id} has unbounded actions; SAC here needs a bounded action space")
 
         agent = SAC(config, obs_dim, action_dim)
         root = jax.random.PRNGKey(config.seed)
