@@ -1,5 +1,8 @@
+import importlib.util
+
 import numpy as np
 import pytest
+from conftest import make_dataset
 
 from gpdp.cli import main
 from gpdp.collect import (
@@ -145,3 +148,27 @@ def test_a_kind_path_policy_names_the_behaviour_agent_to_pass_instead(tmp_path, 
                                                    f"checkpoint folder, not {spec!r}"), err
         assert hint in err[0] and "shipped: " in err[0] and "Walker2d-v5@authors" in err[0]
     assert not out.exists()
+
+
+def test_an_output_the_write_would_refuse_is_refused_before_collecting(tiny_sac_dir, tmp_path, monkeypatch,
+                                                                        capsys):
+    """A name not ending in .npz, a malformed Minari id or an existing Minari dataset failed only at the write,
+    after the whole rollout (an hour for the paper's 1e6 transitions)."""
+    import gpdp.collect
+
+    def collected(*args, **kwargs):
+        raise AssertionError("collected before the output was checked")
+
+    monkeypatch.setattr(gpdp.collect, "collect_dataset", collected)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    cases = [([str(tmp_path / "x.h5")], f"{str(tmp_path / 'x.h5')!r}: a dataset file is a .npz archive")]
+    if importlib.util.find_spec("minari") is not None:  # the optional 'minari' extra
+        cases.append((["no-version", "--format", "minari"], "'no-version' is not a Minari dataset id"))
+        make_dataset(n_episodes=2, ep_len=4, obs_dim=17, act_dim=6).to_minari("gpdp/test/there-v0")
+        cases.append((["gpdp/test/there-v0", "--format", "minari"], "Minari dataset gpdp/test/there-v0 already "
+                      "exists"))
+    for out, says in cases:
+        assert main(["collect", "dataset", "--policy", str(tiny_sac_dir), "--size", "100", "--out", *out]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"gpdp: error: {says}"), err
+    assert not (tmp_path / "x.h5").exists()

@@ -56,6 +56,17 @@ def test_save_refuses_overwrite(tmp_path):
     assert p.read_bytes() != before
 
 
+def test_a_dataset_file_not_named_npz_is_refused_before_anything_is_written(tmp_path, capsys):
+    """`dataset convert d.npz out.h5` wrote a zip archive named .h5."""
+    make_dataset().save(tmp_path / "d.npz")
+    for dest in ("out.h5", "out", "out.npz.tmp"):
+        assert main(["dataset", "convert", str(tmp_path / "d.npz"), str(tmp_path / dest)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"gpdp: error: {str(tmp_path / dest)!r}: a dataset file is a .npz archive and its name must "
+                       "end in .npz (Minari's HDF5 format: minari:DATASET_ID)"], err
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["d.npz"]
+
+
 def _write_npz(path, arrays, meta=None):
     payload = dict(arrays)
     if meta is not None:

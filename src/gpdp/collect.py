@@ -281,14 +281,15 @@ def collect_dataset(policy: BehaviourPolicy, size: int, seed: int, env_id: str |
 
 
 def collect_dataset_cli(args) -> int:
-    from gpdp.checkpoint import check_output
-    from gpdp.data import format_summary
+    from gpdp.data import format_summary, minari_destination, npz_destination
     from gpdp.profiles import DATASET_SETTINGS, behaviour_options
 
     reset_seeds = behaviour_options(args.profile, {"reset_seeds": args.reset_seeds}, DATASET_SETTINGS)["reset_seeds"]
     policy = load_behaviour_policy(args.policy)
-    if args.format == "npz":
-        check_output(args.out, args.force)
+    if args.format == "npz":  # what the write at the end would refuse, before the rollouts
+        npz_destination(args.out, args.force)
+    else:
+        minari_destination(str(args.out), force=args.force)
     t0 = time.perf_counter()
     ds = collect_dataset(policy, args.size, args.seed, env_id=args.env, num_envs=args.num_envs,
                          progress=False if args.quiet else None, reset_seeds=reset_seeds)

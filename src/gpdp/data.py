@@ -34,6 +34,40 @@ _METADATA_KEY = "__metadata__"
 _ACTION_TOLERANCE = 1e-5
 
 
+def npz_destination(path: str | os.PathLike, force: bool = False) -> Path:
+    """Where `OfflineDataset.save` may write: a name ending in .npz (an `out.h5` held a zip archive that HDF5
+    readers, Minari's among them, refuse) and no existing file unless `force`. `gpdp collect dataset` asks before
+    it collects."""
+    from gpdp.checkpoint import check_output
+
+    if Path(path).suffix != ".npz":
+        raise DatasetError(f"{os.fspath(path)!r}: a dataset file is a .npz archive and its name must end in .npz "
+                           "(Minari's HDF5 format: minari:DATASET_ID)")
+    return check_output(path, force)
+
+
+def minari_destination(dataset_id: str, root: str | os.PathLike | None = None,
+                       force: bool = False) -> tuple[Path, bool]:
+    """Where `OfflineDataset.to_minari` would write `dataset_id` and whether Minari lists it there: a well-formed
+    id (Minari makes the dataset's folder before it checks the id) and, unless `force`, no dataset or folder of a
+    write that stopped half-way under it. `gpdp collect dataset --format minari` asks before it collects."""
+    minari = _import_minari()
+    from minari.dataset.minari_dataset import parse_dataset_id
+    from minari.storage import get_dataset_path
+
+    try:
+        parse_dataset_id(dataset_id)
+    except (ValueError, TypeError):  # TypeError: Minari 0.5 parses an id without -vN, then fails on it
+        raise DatasetError(f"{dataset_id!r} is not a Minari dataset id: one of the form (namespace/)name-vN, "
+                           "e.g. gpdp/walker2d-medium-expert-v0") from None
+    with _minari_root(root):
+        path = Path(get_dataset_path(dataset_id))
+        listed = dataset_id in minari.list_local_datasets()
+    if (listed or path.exists()) and not force:
+        raise DatasetError(f"Minari dataset {dataset_id} already exists ({path}); pass --force to replace it")
+    return path, listed
+
+
 @dataclass(frozen=True)
 class Episode:
     """A view of one episode: `start <= t < stop` in the flat arrays."""
@@ -256,10 +290,11 @@ class OfflineDataset:
     # --- I/O -----------------------------------------------------------------------------------------
 
     def save(self, path: str | os.PathLike, force: bool = False) -> Path:
-        """Write a compressed `.npz` atomically; refuse to overwrite an existing file unless `force`."""
-        from gpdp.checkpoint import atomic_write, check_output
+        """Write a compressed `.npz` atomically; refuse to overwrite an existing file unless `force`, and a name
+        that does not end in .npz (an `out.h5` held a zip archive that HDF5 readers, Minari's among them, refuse)."""
+        from gpdp.checkpoint import atomic_write
 
-        path = check_output(path, force)
+        path = npz_destination(path, force)
         meta = dict(self.metadata)
         meta["schema_version"] = SCHEMA_VERSION
         meta["content_hash"] = self.content_hash()
@@ -318,21 +353,10 @@ class OfflineDataset:
         """
         minari = _import_minari()
         from minari.data_collector import EpisodeBuffer
-        from minari.dataset.minari_dataset import parse_dataset_id
-        from minari.storage import get_dataset_path
 
-        try:  # before Minari makes the dataset's folder: it checks the id only after
-            parse_dataset_id(dataset_id)
-        except (ValueError, TypeError):  # TypeError: Minari 0.5 parses an id without -vN, then fails on it
-            raise DatasetError(f"{dataset_id!r} is not a Minari dataset id: one of the form (namespace/)name-vN, "
-                               "e.g. gpdp/walker2d-medium-expert-v0") from None
+        path, listed = minari_destination(dataset_id, root, force)  # before Minari makes the dataset's folder
         with _minari_root(root):
-            path = Path(get_dataset_path(dataset_id))
-            listed = dataset_id in minari.list_local_datasets()
             if listed or path.exists():  # a folder Minari does not list: a write that stopped half-way
-                if not force:
-                    raise DatasetError(f"Minari dataset {dataset_id} already exists ({path}); pass --force to "
-                                       "replace it")
                 if listed:
                     minari.delete_dataset(dataset_id)
                 else:
