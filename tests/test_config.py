@@ -96,6 +96,45 @@ def test_diffusion_ql_settings_and_seeds_are_checked_too(tmp_path):
     assert GPDPConfig(hidden=[8, 8]).hidden == (8, 8)  # a list, as JSON gives it, is kept as a tuple
 
 
+def test_the_api_names_a_wrong_policy_out_or_episodes_and_evaluate_reads_a_spec(tmp_path):
+    """None as a run folder, a non-string spec, a string episode count or an object without act() ended in a
+    TypeError or AttributeError from pathlib, policies or the evaluation loop."""
+    from gpdp.api import evaluate, load_policy, train_dql, train_gpdp, train_sac
+
+    for train in (train_gpdp, train_dql):
+        with pytest.raises(GPDPError, match=re.escape("out must be the path of the run's folder, got None")):
+            train(_tiny_dataset(), None, steps=10)
+    with pytest.raises(GPDPError, match=re.escape("out must be the path of the run's folder, got ''")):
+        train_sac("", steps=10)
+    with pytest.raises(GPDPError, match="a policy spec is a string, KIND:PATH or random"):
+        load_policy(None)
+    random = load_policy("random", env_id="Walker2d-v5")
+    with pytest.raises(GPDPError, match="episodes must be a positive integer, got '3'"):
+        evaluate(random, episodes="3")
+    with pytest.raises(GPDPError, match="evaluate needs a policy with an act"):
+        evaluate(object(), env_id="Walker2d-v5", episodes=1)
+    by_spec = evaluate("random", env_id="Walker2d-v5", episodes=2, seed=3)  # a spec, loaded with the run seed
+    by_object = evaluate(load_policy("random", env_id="Walker2d-v5", seed=3), episodes=2, seed=3)
+    assert [e["return"] for e in by_spec["episodes"]] == [e["return"] for e in by_object["episodes"]]
+
+
+@pytest.mark.parametrize("settings,says", [
+    ({"joints": ("3",)}, "ActuatorFailureConfig.joints must be a list of integers, got ('3',)"),
+    ({"joints": (3, 3)}, "actuator failure joints must be distinct action indices >= 0, got [3, 3]"),
+    ({"joints": (-1,)}, "actuator failure joints must be distinct action indices >= 0, got [-1]"),
+    ({"first_step": 1.5}, "ActuatorFailureConfig.first_step must be an integer, got 1.5"),
+    ({"num_steps": -1}, "actuator failure first_step and num_steps must be >= 0"),
+    ({"value": float("nan")}, "actuator failure value must be a finite number, got nan"),
+    ({"ignore_termination": 1}, "ActuatorFailureConfig.ignore_termination must be true or false, got 1"),
+])
+def test_a_bad_actuator_failure_is_named_when_it_is_made(settings, says):
+    from gpdp.envs import ActuatorFailureConfig
+
+    with pytest.raises(GPDPError, match=re.escape(says)):
+        ActuatorFailureConfig(**settings)
+    assert ActuatorFailureConfig(joints=[0, 2]).joints == (0, 2)
+
+
 def _tiny_dataset():
     from conftest import make_dataset
 

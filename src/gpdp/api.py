@@ -73,6 +73,12 @@ def _positive(value: Any, name: str) -> int:
     return value
 
 
+def _out(out: Any) -> Path:
+    if isinstance(out, (str, Path)) and str(out):
+        return Path(out)
+    raise GPDPError(f"out must be the path of the run's folder, got {out!r}")
+
+
 def _steps(steps: Any) -> int:
     return _positive(steps, "steps")
 
@@ -118,6 +124,7 @@ def train_gpdp(dataset: OfflineDataset | str | Path, out: str | Path, steps: int
     from gpdp.agents.gpdp import GPDPConfig
     from gpdp.agents.gpdp import train_gpdp as _train
 
+    out = _out(out)
     ds, path = _dataset(dataset)
     loop = _loop("gpdp", updates_per_dispatch, checkpoint_every, log_every)
     return _train(_config(GPDPConfig, profile, settings), ds, out, steps=_steps(steps), seed=_seed(seed), resume=resume,
@@ -134,6 +141,7 @@ def train_dql(dataset: OfflineDataset | str | Path, out: str | Path, steps: int 
     from gpdp.agents.diffusion_ql import DQLConfig
     from gpdp.agents.diffusion_ql import train_dql as _train
 
+    out = _out(out)
     ds, path = _dataset(dataset)
     loop = _loop("dql", updates_per_dispatch, checkpoint_every, log_every)
     return _train(_config(DQLConfig, profile, settings), ds, out, steps=_steps(steps), seed=_seed(seed), resume=resume,
@@ -155,7 +163,7 @@ def train_sac(out: str | Path, env_id: str = "Walker2d-v5", steps: int = 1_000_0
     from gpdp.agents.sac import train_sac as _train
 
     cfg = behaviour_config(profile, **{**settings, "env_id": env_id, "total_steps": _steps(steps), "seed": _seed(seed)})
-    return _train(cfg, out, resume=resume, force=force, progress=progress, profile=profile)
+    return _train(cfg, _out(out), resume=resume, force=force, progress=progress, profile=profile)
 
 
 def load_policy(spec: str, env_id: str | None = None, seed: int = 0, guidance: bool = True, **options: Any):
@@ -170,6 +178,8 @@ def load_policy(spec: str, env_id: str | None = None, seed: int = 0, guidance: b
     from gpdp.policies import load_policy as _load
     from gpdp.policies import trained_env_id
 
+    if not isinstance(spec, str):
+        raise GPDPError(f"a policy spec is a string, KIND:PATH or random (e.g. 'gpdp:Walker2d-v5'), got {spec!r}")
     if env_id is None:
         env_id = trained_env_id(spec)
         if env_id is None:
@@ -183,6 +193,9 @@ def evaluate(policy, env_id: str | None = None, condition: str = "normal", episo
              episode_seeds: str = "protocol", progress: bool | None = False) -> dict:
     """Run the evaluation protocol: `episodes` episodes of `condition` ("normal", "shifted" or "both").
 
+    policy: what `load_policy` returns (or any object with `act(obs (batch, obs_dim)) -> actions` and, unless
+    `env_id` is given, `.env_id`), or a spec it reads ("gpdp:Walker2d-v5"), loaded with `seed`.
+
     Episode n resets with `seed + 2203 + n * 7**n` (episode_seeds="protocol") or `seed + 2203` for every
     episode ("authors", one start state). "shifted" zeroes the task's failing joints (gpdp.envs) for steps
     301..399 and runs every episode to the time limit. Returns one condition's record (`average`, `maximum`,
@@ -191,10 +204,16 @@ def evaluate(policy, env_id: str | None = None, condition: str = "normal", episo
     from gpdp.evaluation import CONDITIONS
     from gpdp.evaluation import evaluate as _evaluate
 
+    seed = _seed(seed)
+    episodes = _positive(episodes, "episodes")
+    if isinstance(policy, str):
+        policy = load_policy(policy, env_id, seed=seed)
+    if not callable(getattr(policy, "act", None)):
+        raise GPDPError(f"evaluate needs a policy with an act(obs) method (gpdp.load_policy gives one), got "
+                        f"{type(policy).__name__}")
     env_id = env_id or getattr(policy, "env_id", None)
     if not env_id:
         raise GPDPError("evaluate needs env_id for a policy that does not carry one")
-    seed = _seed(seed)
     if condition == "both":
         return {c: _evaluate(policy, env_id, c, episodes, seed, progress=progress, episode_seeds=episode_seeds)
                 for c in CONDITIONS}

@@ -33,6 +33,17 @@ class ActuatorFailureConfig:
     value: float = 0.0
     """Value the failed actuators receive."""
 
+    def __post_init__(self):
+        from gpdp.config import check_field_types
+
+        check_field_types(self)  # joints=("3",) failed in the wrapper with a TypeError
+        if any(j < 0 for j in self.joints) or len(set(self.joints)) != len(self.joints):
+            raise GPDPError(f"actuator failure joints must be distinct action indices >= 0, got {list(self.joints)}")
+        if self.first_step < 0 or self.num_steps < 0:
+            raise GPDPError("actuator failure first_step and num_steps must be >= 0")
+        if not np.isfinite(self.value):
+            raise GPDPError(f"actuator failure value must be a finite number, got {self.value}")
+
     def failed(self, t: int) -> bool:
         """Whether step t (0-based) lies inside the failure window."""
         return self.first_step <= t < self.first_step + self.num_steps
