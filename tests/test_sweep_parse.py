@@ -214,3 +214,18 @@ def test_the_two_paper_scale_sweeps_differ_only_in_their_folders(capsys, monkeyp
     b = [s for s in b if s.get("algorithm") != "dql"]
     assert a == b and len(a) >= 4
     assert {s["policy"] for s in a if "policy" in s} == {"src/gpdp/assets/Walker2d-v5/sac-authors", "Walker2d-v5"}
+
+
+def test_dry_run_names_a_missing_behaviour_agent_as_the_run_would(tmp_path, capsys):
+    """--dry-run listed a plan whose first step could not start (the run itself refused it at once)."""
+    f = tmp_path / "sweep.toml"
+    f.write_text(f'tasks = ["a"]\n[task.a]\nenv = "Walker2d-v5"\nout = "{tmp_path / "out"}"\n'
+                 f'behaviour = {{agent = "{tmp_path / "no-agent"}"}}\n'
+                 '[[runs]]\nalgorithms = ["gpdp"]\nseeds = [0]\nsteps = 10\n')
+    assert main(["sweep", str(f), "--dry-run"]) == 2
+    captured = capsys.readouterr()
+    assert "a dataset [to run]" in captured.out  # the plan first
+    assert captured.err.strip().splitlines() == [
+        f"gpdp: error: a: the behaviour agent {tmp_path / 'no-agent'} is not a SAC checkpoint folder (no "
+        "policy.json); train it first or set behaviour agent = 'train'"]
+    assert not (tmp_path / "out").exists()

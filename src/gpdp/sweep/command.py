@@ -16,6 +16,7 @@ from gpdp.sweep.plan import (
     _show,
     behaviour_command,
     chain_seconds,
+    check_behaviour_agents,
     check_inputs,
     is_finished,
     other_cpu_runs,
@@ -68,6 +69,7 @@ def sweep_main(path: str | Path, runner: Runner, ray_address: str | None = None,
     sweep = load_sweep(path)
     if dry_run:
         print(describe(sweep))
+        check_behaviour_agents(sweep)  # a plan whose first step could not start: an error here too
         return {"records": [], "tables": []}
     if ray_address is not None and jobs != 1:
         raise GPDPError("--jobs runs the steps on this machine; with --ray, Ray decides how many run at once")

@@ -166,14 +166,19 @@ def _show(path: Path) -> str:
     return str(path)
 
 
-def check_inputs(sweep: Sweep) -> None:
-    """Before anything runs: behaviour agents named by path exist, and no output on disk was made with other
-    settings than the file's (is_finished raises, naming them)."""
+def check_behaviour_agents(sweep: Sweep) -> None:
+    """Behaviour agents named by path exist (`--dry-run` checks this too: its plan could not start otherwise)."""
     for task in sweep.tasks:
         trained = any(isinstance(s, BehaviourStep) and s.task == task.name for s in sweep.steps)
         if not trained and task.behaviour != task.env_id and not (Path(task.behaviour) / "policy.json").exists():
             raise GPDPError(f"{task.name}: the behaviour agent {_show(Path(task.behaviour))} is not a SAC "
                             "checkpoint folder (no policy.json); train it first or set behaviour agent = 'train'")
+
+
+def check_inputs(sweep: Sweep) -> None:
+    """Before anything runs: behaviour agents named by path exist, and no output on disk was made with other
+    settings than the file's (is_finished raises, naming them; `--dry-run` lists those differences instead)."""
+    check_behaviour_agents(sweep)
     for step in sweep.steps:
         _check_folders(step)
         is_finished(step)
