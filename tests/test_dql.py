@@ -1,3 +1,5 @@
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -90,6 +92,10 @@ def test_cli_train_and_evaluate_dql(tmp_path, capsys):
     assert main(["train", "dql", "--dataset", str(p), "--steps", "20", "--updates-per-dispatch", "10",
                  "--log-every", "10", "--checkpoint-every", "10", "--out", str(out), "--hidden", "16,16,16",
                  "--num-candidates", "4", "--quiet"]) == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    summary = json.loads(printed[-1])  # one line: every package's version is in history.json, not on the screen
+    assert len(printed) == 1 and summary["step"] == 20 and summary["done"] and "history" not in summary, printed
+    assert json.loads((out / "history.json").read_text())["started"]["versions"]["jax"]
     assert main(["evaluate", "--policy", f"dql:{out}", "--episodes", "1", "--condition", "normal", "--quiet"]) == 0
     assert "dql:" in capsys.readouterr().out
 

@@ -589,7 +589,8 @@ def cmd_train(args) -> int:
         from gpdp.agents.diffusion_ql import train_dql
 
         res = train_dql(train_config(args), ds, args.out, **common)
-    print(json.dumps(res, default=str))
+    # the run's summary on one line; its history (versions, every package, machine) is the run's history.json
+    print(json.dumps({k: v for k, v in res.items() if k != "history"}, default=str))
     return 0
 
 
