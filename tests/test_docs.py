@@ -43,6 +43,23 @@ def test_readme_is_a_front_page_whose_first_command_is_the_main_job():
     assert blocks[1].strip().endswith("python -m pytest")
 
 
+RETURN = re.compile(r"(?<![\w.])-?\d{3,5}\.\d(?!\d)")  # a return or score as the tables print it: 2405.7
+
+
+def test_every_return_the_front_page_quotes_is_in_a_committed_results_file():
+    """The README's numbers are copied from the tables the experiments write: each one (one decimal, as the
+    tables print them) is in a tracked results/ table or record other than a README, so a mistyped or
+    hand-made number on the front page fails here."""
+    recorded = set()  # every number in the records, as written and rounded to one decimal (a JSON record's 2405.73)
+    for p, text in tracked_text_files():
+        if p.is_relative_to(ROOT / "results") and p.name != "README.md" and p.suffix in (".md", ".json", ".csv"):
+            for number in re.findall(r"(?<![\w.])-?\d+\.\d+", text):
+                recorded.update((number, f"{float(number):.1f}"))
+    quoted = set(RETURN.findall(README.read_text()))
+    assert len(quoted) > 20, "the README quotes fewer results than it did: is the pattern still right?"
+    assert not sorted(n for n in quoted if n not in recorded)
+
+
 def test_every_relative_link_in_readme_and_docs_resolves():
     pages = [README, *sorted((ROOT / "docs").glob("*.md"))]
     assert len(pages) >= 5
