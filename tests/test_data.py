@@ -144,6 +144,9 @@ def test_dataset_info_cli(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "transitions: 20" in out and "episodes: 5" in out
     assert "source expert: 8 transitions, 2 episodes" in out
+    assert main(["info", str(p)]) == 2  # `gpdp info` is for checkpoints: it said "folder not found" of the file
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"gpdp: error: {p} is a file, not a checkpoint folder; a dataset is described by gpdp dataset info {p}"]
     assert f"hash: {ds.content_hash()}" in out
 
 

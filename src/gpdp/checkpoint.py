@@ -454,6 +454,9 @@ def describe_checkpoint(directory: str | os.PathLike) -> str:
     compared by this line alone.
     """
     directory = Path(directory)
+    if directory.is_file() and directory.suffix == ".npz":
+        raise CheckpointError(f"{directory} is a file, not a checkpoint folder; a dataset is described by "
+                              f"gpdp dataset info {directory}")
     if not directory.is_dir():
         raise CheckpointError(f"checkpoint folder not found: {directory}")
     headers = sorted(p for p in directory.glob("*.json")
