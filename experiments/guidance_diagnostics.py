@@ -193,12 +193,17 @@ def table(diags: list[dict], command: str) -> str:
         said = ("no record of these agent files" if cmp is None else
                 "; ".join(f"{cond} {cmp[cond]['same_return']}/{cmp[cond]['episodes']} the same"
                           for cond in ("normal", "shifted"))
-                + f" (record evaluated on {cmp['machine'].get('cpu_id', cmp['machine'].get('cpu_model'))})")
+                + f" (record evaluated on {_machine(cmp['machine'])})")
         rows.append(f"| {label(d)} | {c['normal']['average']:.1f} | {c['shifted']['average']:.1f} | "
                     f"{c['shifted']['walks_again']}/{d['episodes']} | {said} |")
-    m = diags[0]["evaluated"]["machine"]
-    rows += ["", f"Evaluated on {m.get('cpu_model')} {m.get('cpu_id', '')} ({m.get('instruction_set')}).", ""]
+    rows += ["", f"Evaluated on {_machine(diags[0]['evaluated']['machine'])}. A guided evaluation depends on the "
+             "CPU type and on the BLAS kernels that rebuild the GP when the agent loads: episodes agree with a record "
+             "made on the same CPU type and kernels, and may part from one made elsewhere.", ""]
     return "\n".join(rows)
+
+
+def _machine(m: dict) -> str:
+    return ", ".join(str(m[k]) for k in ("cpu_id", "instruction_set", "blas") if m.get(k)) or str(m.get("cpu_model"))
 
 
 def main(argv: list[str] | None = None) -> int:
