@@ -47,8 +47,10 @@ class Recorder:
     """The guided policy as evaluation calls it, recording the guidance's reach at every call. The unguided
     networks are called with the same key and step count, so the two actions differ by the guidance alone."""
 
-    def __init__(self, guided: GPDPPolicy, plain: GPDPPolicy, signal_variance: float):
+    def __init__(self, guided: GPDPPolicy, plain: GPDPPolicy, signal_variance: float,
+                 guide_at: tuple[int, int | None] = (0, None)):
         self.guided, self.plain = guided, plain
+        self.guide_at = guide_at  # the episode steps [first, end) that act guided; the others act unguided
         cfg, schedule = guided.agent.config, guided.agent.schedule
         sig = np.asarray(guidance_variances(schedule, cfg))
         self.sigmas = sig if cfg.guide_last_step else sig[1:]  # the reverse steps the sampler guides
@@ -71,7 +73,22 @@ class Recorder:
         self.steps.append({"var_ratio": var / self.sp2, "weight": np.mean(weights, axis=0),
                            "dist_to_gp_mean": np.linalg.norm(a_n - mu, axis=1),
                            "dist_to_unguided": np.linalg.norm((a - a_plain) / self.half, axis=1)})
-        return a
+        first, end = self.guide_at
+        t = len(self.steps) - 1
+        return a if first <= t and (end is None or t < end) else a_plain
+
+
+def parse_guide_at(text: str) -> tuple[int, int | None]:
+    """FIRST:END (either side may be empty) -> the steps [FIRST, END) of each episode that act guided."""
+    first, sep, end = text.partition(":")
+    try:
+        window = (int(first) if first else 0, int(end) if end else None)
+    except ValueError:
+        window = None
+    if not sep or window is None or window[0] < 0 or (window[1] is not None and window[1] <= window[0]):
+        raise GPDPError(f"--guide-at takes FIRST:END, steps of the episode with FIRST < END (e.g. 0:400 or 400:), "
+                        f"got {text!r}")
+    return window
 
 
 def _phase_of(t: np.ndarray, window: tuple[int, int] | None) -> np.ndarray:
@@ -90,20 +107,23 @@ def _summary(values: dict[str, list[np.ndarray]]) -> dict:
 
 
 def run(path: str | Path, episodes: int, mode: str | None = None, variance: str | None = None,
-        env_id: str | None = None, seed: int = 0) -> dict:
+        env_id: str | None = None, seed: int = 0, guide_at: tuple[int, int | None] = (0, None)) -> dict:
+    """`guide_at`: the steps [first, end) of each episode where the agent acts guided, unguided elsewhere (an
+    intervention; the default guides every step, as the agent acts)."""
     path = Path(path)
     meta = read_json(path / "agent.json", "agent record")
     env_id = env_id or meta.get("env_id", "Walker2d-v5")
     guided = GPDPPolicy.load(path, guidance=True, seed=seed, guidance_mode=mode, sampler_variance=variance)
     plain = GPDPPolicy.load(path, guidance=False, seed=seed, sampler_variance=variance)
     guidance = Guidance.load(path / "guidance.npz")
-    rec = Recorder(guided, plain, float(guidance.gp.hyper.signal_variance))
+    rec = Recorder(guided, plain, float(guidance.gp.hyper.signal_variance), guide_at)
     out: dict = {"kind": "gpdp-guidance-diagnostics", "agent": str(path), "env_id": env_id,
                  "trained_steps": meta.get("trained_steps"), "params_hash": meta.get("params_hash"),
                  "agent_files": {f: hashlib.sha256((path / f).read_bytes()).hexdigest()
                                  for f in ("agent.json", "agent.msgpack", "guidance.npz")},
                  "sampler": guided.sampler_settings(), "signal_variance": rec.sp2,
                  "guided_step_variances": rec.sigmas.tolist(), "episodes": episodes, "seed": seed,
+                 "guide_at": list(guide_at),
                  "guidance": guidance.summary(), "conditions": {}}
     t0 = time.perf_counter()
     for cond in ("normal", "shifted"):
@@ -143,8 +163,14 @@ def run(path: str | Path, episodes: int, mode: str | None = None, variance: str 
 
 def compare_with_record(diag: dict, records: Path) -> dict | None:
     """The diagnostic's returns against a protocol record of the same agent files in `records` (a
-    paper_scale curve folder), episode by episode; None when there is none."""
-    for f in sorted(records.glob("*-gpdp.json")):
+    paper_scale curve folder), episode by episode: the guided record where every step acts guided, the unguided
+    one where none does (`guide_at` past the episodes' end); None when there is none, or for an intervention."""
+    first, end = diag.get("guide_at", (0, None))
+    longest = max(e["length"] for c in diag["conditions"].values() for e in c["episodes"])
+    policy = "gpdp" if (first, end) == (0, None) else "diffusion" if first >= longest else None
+    if policy is None:
+        return None
+    for f in sorted(records.glob(f"*-{policy}.json")):
         rec = json.loads(f.read_text())
         files = (rec.get("evaluated_on") or {}).get("agent_files") or {}
         if files != diag["agent_files"] or rec.get("episode_seeds") != "protocol":
@@ -165,7 +191,10 @@ def label(diag: dict) -> str:
     parts = Path(diag["agent"]).parts
     up = [i for i, p in enumerate(parts) if p in ("runs", "selected", "snapshots")]
     task = parts[up[0] - 1] if up and up[0] > 0 else parts[-1]
-    return f"{task}, {diag['trained_steps']:,} updates"
+    first, end = diag.get("guide_at", (0, None))
+    how = "" if (first, end) == (0, None) else (f", guided at steps {first}-{end - 1}" if end is not None else
+                                                f", guided from step {first}")
+    return f"{task}, {diag['trained_steps']:,} updates{how}"
 
 
 def table(diags: list[dict], command: str) -> str:
@@ -206,9 +235,61 @@ def _machine(m: dict) -> str:
     return ", ".join(str(m[k]) for k in ("cpu_id", "instruction_set", "blas") if m.get(k)) or str(m.get("cpu_model"))
 
 
+def _variant(d: dict) -> str:
+    first, end = d.get("guide_at", (0, None))
+    longest = max(e["length"] for c in d["conditions"].values() for e in c["episodes"])
+    if (first, end) == (0, None):
+        return "guided at every step"
+    if first >= longest:
+        return "unguided at every step"
+    return f"guided at steps {first}-{end - 1}" if end is not None else f"guided from step {first}"
+
+
+def paired_table(folders: list[Path], command: str, num_resamples: int = 10_000) -> str:
+    """Each agent's interventions (`--guide-at`) under the failure against the agent guided at every step and
+    unguided at every step, paired over the episodes (the same reset seeds), with 95 % percentile bootstrap
+    intervals over them (seed 0)."""
+    groups: dict[str, dict[str, dict]] = {}
+    for folder in folders:
+        for f in sorted(Path(folder).glob("*.json")):
+            d = json.loads(f.read_text())
+            if d.get("kind") == "gpdp-guidance-diagnostics":
+                base = label({**d, "guide_at": [0, None]})
+                groups.setdefault(base, {"_order": (base.split(",")[0], d["trained_steps"])})
+                groups[base][_variant(d)] = d
+    rng = np.random.default_rng(0)
+
+    def diff(a: dict, b: dict) -> str:
+        ra = {e["seed"]: e["return"] for e in a["conditions"]["shifted"]["episodes"]}
+        rb = {e["seed"]: e["return"] for e in b["conditions"]["shifted"]["episodes"]}
+        x = np.array([ra[k] - rb[k] for k in ra if k in rb])
+        if not len(x) or not np.any(x):
+            return "0"
+        lo, hi = np.percentile(rng.choice(x, (num_resamples, len(x))).mean(axis=1), [2.5, 97.5])
+        return f"{x.mean():+.0f} [{lo:+.0f}, {hi:+.0f}]"
+
+    rows = ["# Where along the episode the guidance's effect comes from", "",
+            f"`{command}` (experiments/guidance_diagnostics.py --paired). Each agent acts guided only at some steps "
+            "of each episode and unguided (its own networks, the same noise) at the others; shifted averages, "
+            "episodes that walk again, and paired differences over the episodes with 95 % bootstrap intervals.", "",
+            "| agent | guidance | shifted average | walks again | minus unguided at every step | "
+            "minus guided at every step |", "|---|---|---:|---:|---:|---:|"]
+    for base, variants in sorted(groups.items(), key=lambda kv: kv[1].pop("_order")):
+        every, never = variants.get("guided at every step"), variants.get("unguided at every step")
+        for name, d in sorted(variants.items(), key=lambda kv: (kv[0] != "guided at every step",
+                                                                kv[0] != "unguided at every step", kv[0])):
+            c = d["conditions"]["shifted"]
+            rows.append(f"| {base} | {name} | {c['average']:.1f} | {c['walks_again']}/{d['episodes']} | "
+                        f"{diff(d, never) if never else '—'} | {diff(d, every) if every else '—'} |")
+    return "\n".join(rows + [""])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("agents", nargs="+", metavar="AGENT", help="GPDP checkpoint folders with their guidance")
+    ap.add_argument("agents", nargs="*", metavar="AGENT", help="GPDP checkpoint folders with their guidance")
+    ap.add_argument("--paired", nargs="+", type=Path, default=None, metavar="DIR",
+                    help="instead of evaluating: the --out-dir folders of --guide-at interventions, compared per "
+                         "agent and episode with the agent guided and unguided at every step (--out: the table)")
     ap.add_argument("--episodes", type=int, default=10, help="protocol episodes per condition (default: 10)")
     ap.add_argument("--seed", type=int, default=0, help="run seed, as gpdp evaluate --seed (default: 0)")
     ap.add_argument("--guidance-mode", default=None, choices=("eq6", "confidence"),
@@ -216,19 +297,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sampler-variance", default=None, choices=("beta", "posterior"),
                     help="default: each agent's own")
     ap.add_argument("--env", default=None, help="task (default: the one the agent was trained on)")
+    ap.add_argument("--guide-at", default="0:", metavar="FIRST:END",
+                    help="act guided only at the episode steps [FIRST, END), unguided elsewhere (an intervention; "
+                         "default 0:, every step). 0:400: through the failure; 400:: after it")
     ap.add_argument("--records", action="append", default=[], type=Path,
                     help="a folder of protocol records (a paper-scale TASK/curve) to compare the returns with")
     ap.add_argument("--out", type=Path, default=None, help="one agent: its JSON")
     ap.add_argument("--out-dir", type=Path, default=None, help="one JSON per agent and table.md")
     a = ap.parse_args(argv)
+    command = "python experiments/guidance_diagnostics.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    if a.paired is not None:
+        text = paired_table(a.paired, command)
+        print(text)
+        if a.out is not None:
+            atomic_write(a.out, lambda f: f.write(text.encode()))
+        return 0
+    if not a.agents:
+        ap.error("name the agents to evaluate, or --paired DIR ... to compare interventions")
     if a.episodes < 1:
         ap.error("--episodes must be >= 1")
     if a.out is not None and len(a.agents) != 1:
         ap.error("--out takes one agent; use --out-dir for several")
     diags = []
     try:
+        guide_at = parse_guide_at(a.guide_at)
         for path in a.agents:
-            d = run(path, a.episodes, a.guidance_mode, a.sampler_variance, a.env, a.seed)
+            d = run(path, a.episodes, a.guidance_mode, a.sampler_variance, a.env, a.seed, guide_at)
             checks = [c for c in (compare_with_record(d, r) for r in a.records) if c is not None]
             d["record_check"] = checks[0] if checks else None
             diags.append(d)
@@ -237,7 +331,6 @@ def main(argv: list[str] | None = None) -> int:
     except GPDPError as exc:
         print(f"guidance_diagnostics: error: {exc}", file=sys.stderr)
         return 2
-    command = "python experiments/guidance_diagnostics.py " + " ".join(sys.argv[1:] if argv is None else argv)
     text = table(diags, command)
     print(text)
     if a.out is not None:

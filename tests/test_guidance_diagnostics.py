@@ -68,3 +68,30 @@ def test_the_command_writes_each_agents_record_and_the_table_and_compares_with_a
         guidance_diagnostics.main([str(agent), str(agent), "--out", str(tmp_path / "x.json")])
     assert exc.value.code == 2 and not (tmp_path / "x.json").exists()
     assert "--out takes one agent" in capsys.readouterr().err
+
+
+def test_an_intervention_guides_only_the_steps_it_names_and_is_compared_per_episode(agent, tmp_path, capsys):
+    """`--guide-at` past the episodes' end is the unguided networks' own evaluation, episode by episode; a
+    window in between acts guided there only; `--paired` sets each variant against both."""
+    never = guidance_diagnostics.run(agent, episodes=2, guide_at=(1000, None))
+    ev = gpdp.evaluate(gpdp.load_policy(f"diffusion:{agent}"), condition="both", episodes=2)
+    for cond in ("normal", "shifted"):
+        assert [e["return"] for e in never["conditions"][cond]["episodes"]] == \
+            [e["return"] for e in ev[cond]["episodes"]], cond
+    every = guidance_diagnostics.run(agent, episodes=2)
+    after = guidance_diagnostics.run(agent, episodes=2, guide_at=(400, None))
+    before = [e["phases"]["before"] for e in after["conditions"]["shifted"]["episodes"]]
+    assert before == [e["phases"]["before"] for e in never["conditions"]["shifted"]["episodes"]]  # unguided to 400
+    for name, d in (("every", every), ("never", never), ("after", after)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "d.json").write_text(json.dumps(d))
+    assert guidance_diagnostics.main(["--paired", *(str(tmp_path / n) for n in ("every", "never", "after")),
+                                      "--out", str(tmp_path / "paired.md")]) == 0
+    rows = [r for r in (tmp_path / "paired.md").read_text().splitlines() if r.startswith("| gpdp-run")]
+    assert [r.split(" | ")[1] for r in rows] == ["guided at every step", "unguided at every step",
+                                                 "guided from step 400"]
+    assert rows[0].split(" | ")[-1] == "0 |" and rows[1].split(" | ")[-2] == "0"
+    for bad in ("400", "5:3", "-1:", "a:b"):
+        with pytest.raises(guidance_diagnostics.GPDPError, match="--guide-at takes FIRST:END"):
+            guidance_diagnostics.parse_guide_at(bad)
+    assert guidance_diagnostics.parse_guide_at("0:400") == (0, 400)
