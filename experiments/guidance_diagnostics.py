@@ -275,6 +275,8 @@ def paired_table(folders: list[Path], command: str, num_resamples: int = 10_000)
             "| agent | guidance | shifted average | walks again | minus unguided at every step | "
             "minus guided at every step |", "|---|---|---:|---:|---:|---:|"]
     for base, variants in sorted(groups.items(), key=lambda kv: kv[1].pop("_order")):
+        if len(variants) < 2:  # an agent without interventions
+            continue
         every, never = variants.get("guided at every step"), variants.get("unguided at every step")
         for name, d in sorted(variants.items(), key=lambda kv: (kv[0] != "guided at every step",
                                                                 kv[0] != "unguided at every step", kv[0])):
