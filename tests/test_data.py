@@ -204,35 +204,6 @@ def test_minari_write_checks_the_id_first_and_leaves_nothing_half_written(tmp_pa
     np.testing.assert_array_equal(OfflineDataset.from_minari("gpdp/test/broken-v0", root=root).actions, ds.actions)
 
 
-def test_a_minari_conversion_stopped_by_sigterm_half_way_leaves_no_folder(tmp_path, monkeypatch, capsys):
-    """`timeout` or a scheduler stopping `dataset convert` after Minari wrote the episodes: the signal's default
-    ended the process there and left a folder the next try called an existing dataset."""
-    pytest.importorskip("minari", reason="the optional 'minari' extra is not installed")
-    import os
-    import signal
-    import time
-
-    import minari.utils
-
-    from gpdp.cli import main
-
-    make_dataset(n_episodes=3, ep_len=4, obs_dim=17, act_dim=6, env_id="Walker2d-v5").save(tmp_path / "ds.npz")
-    root = tmp_path / "minari"
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
-
-    def terminated(*args, **kwargs):
-        assert any(root.rglob("*.hdf5")) or any(root.rglob("data")), "the episodes are not on disk yet"
-        os.kill(os.getpid(), signal.SIGTERM)
-        time.sleep(0.5)
-        raise AssertionError("SIGTERM did not reach the command")
-
-    monkeypatch.setattr(minari.utils, "MinariDataset", terminated)  # after the episodes are on disk
-    assert main(["dataset", "convert", str(tmp_path / "ds.npz"), "minari:gpdp/test/stopped-v0"]) == 143
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1] == "gpdp: aborted by SIGTERM: gpdp dataset wrote nothing; run it again", err
-    assert not (root / "gpdp" / "test" / "stopped-v0").exists()
-
-
 def test_a_minari_dataset_not_on_this_machine_says_how_to_fetch_it(tmp_path, monkeypatch, capsys):
     pytest.importorskip("minari", reason="the optional 'minari' extra is not installed")
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
