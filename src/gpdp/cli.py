@@ -4,7 +4,6 @@ Every expected failure (bad input, missing file, existing output) prints one lin
 and exits with status 2. Ctrl-C (SIGINT) or SIGTERM during a long step lets it finish its current dispatch or
 episode and write its checkpoint; then one line, `gpdp: interrupted: ...`, says how far it got and how to
 resume, and the exit status is 128 + the signal (130 / 143). A second Ctrl-C aborts at once (gpdp.interrupt).
-Outside a long step, Ctrl-C and SIGTERM abort; one line says what was lost and what to run, exit 130 / 143.
 """
 
 from __future__ import annotations
@@ -675,11 +674,8 @@ def main(argv: list[str] | None = None) -> int:
     prefer_short_blas_wait()  # the GP's second BLAS thread sleeps after each call (gpdp/blas.py)
     parser = build_parser()
     args = parser.parse_args(argv)
-    import signal
+    from gpdp.interrupt import Interrupted
 
-    from gpdp.interrupt import Interrupted, Terminated, abort_on_sigterm
-
-    old_term = abort_on_sigterm()  # SIGTERM outside a long step: the abort below, not a silent end
     try:
         return HANDLERS[args.command](args)
     except Interrupted as exc:
@@ -688,20 +684,16 @@ def main(argv: list[str] | None = None) -> int:
     except GPDPError as exc:
         print(f"gpdp: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as exc:  # outside a long step's checkpointing, or a second Ctrl-C inside one
-        by, code = ("SIGTERM", 128 + signal.SIGTERM) if isinstance(exc, Terminated) else ("Ctrl-C", 130)
+    except KeyboardInterrupt:  # outside a long step's checkpointing, or a second Ctrl-C inside one
         if hasattr(args, "resume"):
-            print(f"gpdp: aborted by {by}: what was computed since the last checkpoint is lost; run the same "
+            print("gpdp: aborted by Ctrl-C: what was computed since the last checkpoint is lost; run the same "
                   "command with --resume to continue from that checkpoint", file=sys.stderr)
         elif args.command in ("sweep", "reproduce"):  # each step skipped when its output exists
-            print(f"gpdp: aborted by {by}: run the same gpdp {args.command} again to go on from the steps it "
+            print(f"gpdp: aborted by Ctrl-C: run the same gpdp {args.command} again to go on from the steps it "
                   "finished and the checkpoints it kept", file=sys.stderr)
         else:  # evaluate, render, dataset, ...: no checkpoint, and their output is written whole at the end
-            print(f"gpdp: aborted by {by}: gpdp {args.command} wrote nothing; run it again", file=sys.stderr)
-        return code
-    finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
+            print(f"gpdp: aborted by Ctrl-C: gpdp {args.command} wrote nothing; run it again", file=sys.stderr)
+        return 130
 
 
 def _cli_resume_hint(exc) -> str:

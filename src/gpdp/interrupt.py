@@ -10,9 +10,6 @@ names the step reached and how to resume. The command line prints that message o
 A second SIGINT aborts at once (`KeyboardInterrupt`): what was computed since the last checkpoint is lost, and the
 command line says so. A second SIGTERM does not abort: `gpdp sweep --jobs` forwards SIGTERM to steps that may
 already have had the terminal's SIGINT.
-
-Outside a long step (an evaluation, a conversion, between a sweep's steps) the command line makes SIGTERM abort
-like Ctrl-C (`Terminated`), so the cleanup that keeps outputs whole runs and one line says so.
 """
 
 from __future__ import annotations
@@ -46,26 +43,6 @@ class Interrupted(GPDPError):
         hint = resume or "resume with resume=True (API) or --resume (command line)"
         super().__init__(f"{what} interrupted by {signal_name(signum)} at {self.step:,} of {self.total:,}; "
                          f"{where}; {hint}")
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM outside a long step's checkpointing: the command ends as a Ctrl-C there ends it (its cleanup runs,
-    the command line says what was lost and exits 143), not silently by the signal's default."""
-
-
-def _raise_terminated(signum, frame):
-    raise Terminated
-
-
-def abort_on_sigterm():
-    """From the main thread, make SIGTERM raise `Terminated` where no long step holds a `GracefulStop` (one
-    replaces this handler while it runs and puts it back). A handler the caller installed and an ignored SIGTERM
-    (`nohup`) stay as they are. Returns the previous handler for `signal.signal` to restore, or None."""
-    if threading.current_thread() is not threading.main_thread():
-        return None
-    if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
-        return None
-    return signal.signal(signal.SIGTERM, _raise_terminated)
 
 
 class GracefulStop:
