@@ -255,16 +255,17 @@ def test_a_stopped_ray_driver_lets_its_tasks_checkpoint_before_it_exits(tmp_path
     each running step finishes its dispatch and writes its checkpoint before the driver exits 143; the sweep
     called again resumes it and ends with the parameters of the one-at-a-time sweep. (SIGTERM, not Ctrl-C's
     SIGINT, which is handled alike: a background shell, as CI's, starts its children with SIGINT ignored.)"""
-    # one task, one seed, 20000 updates: the tiny sweep's 1000 updates take about a second from the compilation
+    # one task, one seed, 100000 updates: the tiny sweep's 1000 updates take about a second from the compilation
     # cache, less than the cancel takes to reach a Ray task, so its run could end before any stop reached it (with
-    # 5000 updates it did, in a fresh-clone run beside a campaign's training on the other core). No
+    # 5000 and with 20000 updates it did in fresh-clone runs, where the compilation cache makes the tiny run
+    # fast and the cancel took longer than its remaining updates). No
     # periodic checkpoint before the end (checkpoint_every = steps) and a progress row every dispatch: a run's
     # checkpoint can then only come from the stop.
     text = (TINY.replace('tasks = ["Walker2d-v5", "Hopper-v5"]', 'tasks = ["Walker2d-v5"]')
-            .replace("seeds = [0, 1]\nsteps = 1000", "seeds = [0]\nsteps = 20000")
-            .replace("checkpoint_every = 20\nlog_every = 100", "checkpoint_every = 20000\nlog_every = 20")
+            .replace("seeds = [0, 1]\nsteps = 1000", "seeds = [0]\nsteps = 100000")
+            .replace("checkpoint_every = 20\nlog_every = 100", "checkpoint_every = 100000\nlog_every = 20")
             .replace("curves = false", "curves = false\ntables = false"))
-    assert "steps = 20000" in text and "checkpoint_every = 20000" in text and "Hopper" not in text
+    assert "steps = 100000" in text and "checkpoint_every = 100000" in text and "Hopper" not in text
     reference = sweep_main(write_sweep(tmp_path, tmp_path / "one-at-a-time", text), run_command, quiet=True)
     assert len(reference["records"]) == 3 and not any(r["skipped"] for r in reference["records"])
     out = tmp_path / "ray-stop"
@@ -281,7 +282,7 @@ def test_a_stopped_ray_driver_lets_its_tasks_checkpoint_before_it_exits(tmp_path
     while trained() == 0 and time.time() - t0 < 600 and proc.poll() is None:
         time.sleep(0.02)
     at_stop = trained()
-    # far from the end: the run's remaining 19000 updates take many seconds, the cancel a fraction of one
+    # far from the end: the run's remaining 99000 updates take many seconds, the cancel a fraction of one
     assert 0 < at_stop <= 1000, f"the run did not start, or was found late (at {at_stop}; exit {proc.poll()})"
     assert not (run / "loop.json").exists()
     proc.send_signal(signal.SIGTERM)
@@ -291,7 +292,7 @@ def test_a_stopped_ray_driver_lets_its_tasks_checkpoint_before_it_exits(tmp_path
     assert "asking the 1 unfinished Ray tasks to stop at their next checkpoint" in stdout, stdout
     assert not (run / "agent.json").exists(), "the stopped run reached its end"
     kept = json.loads((run / "loop.json").read_text())["step"]
-    assert at_stop <= kept < 20000 and kept % 20 == 0, f"the stop's checkpoint is at {kept}"
+    assert at_stop <= kept < 100000 and kept % 20 == 0, f"the stop's checkpoint is at {kept}"
     res = sweep_main(f, run_command, quiet=True)
     assert json.loads((run / "history.json").read_text())["resumed"]
     assert [r["skipped"] for r in res["records"]] == [True, True, False]
