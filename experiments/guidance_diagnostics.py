@@ -39,7 +39,6 @@ from gpdp.errors import GPDPError
 from gpdp.evaluation import episode_seed, run_episodes
 from gpdp.records import phase_sums
 
-PHASES = ("before", "during", "after")
 MEASURES = ("var_ratio", "weight", "dist_to_gp_mean", "dist_to_unguided")
 
 
@@ -165,9 +164,7 @@ def compare_with_record(diag: dict, records: Path) -> dict | None:
     """The diagnostic's returns against a protocol record of the same agent files in `records` (a
     paper_scale curve folder), episode by episode: the guided record where every step acts guided, the unguided
     one where none does (`guide_at` past the episodes' end); None when there is none, or for an intervention."""
-    first, end = diag.get("guide_at", (0, None))
-    longest = max(e["length"] for c in diag["conditions"].values() for e in c["episodes"])
-    policy = "gpdp" if (first, end) == (0, None) else "diffusion" if first >= longest else None
+    policy = {"guided at every step": "gpdp", "unguided at every step": "diffusion"}.get(_variant(diag))
     if policy is None:
         return None
     for f in sorted(records.glob(f"*-{policy}.json")):

@@ -126,8 +126,6 @@ class ActuatorFailure(gym.Wrapper, gym.utils.RecordConstructorArgs):
         bad = [j for j in config.joints if not 0 <= j < act_dim]
         if bad:
             raise GPDPError(f"actuator failure joints {bad} are outside the action dimension {act_dim}")
-        if config.first_step < 0 or config.num_steps < 0:
-            raise GPDPError("actuator failure first_step and num_steps must be >= 0")
         self.config = config
         self._joints = np.asarray(config.joints, dtype=np.int64)
         self._t = 0
